@@ -1,0 +1,80 @@
+"""Loading and boundary node sets (paper §4.1-4.2): enforced craniotomy displacements, contact nodes.
+
+"Displacement - zero traction" loading: surface nodes in the craniotomy area get enforced displacements;
+every other surface node is a contact node against the rigid skull (the initial boundary).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class Loading:
+    loaded: np.ndarray  # (N,) bool, nodes with an enforced displacement
+    prescribed: np.ndarray  # (N, d) float64 mm, final enforced displacement (zero where not loaded)
+    contact: np.ndarray  # (N,) bool, surface nodes in frictionless contact with the rigid skull
+
+
+def craniotomy_profile(s: np.ndarray, radius: float, depth: float) -> np.ndarray:
+    """Enforced inward displacement magnitude [mm] at distance ``s`` [mm] from the craniotomy centre:
+    depth x (1 + cos(pi s / radius)) / 2 inside the radius (smooth, peak ``depth``), zero outside."""
+    s = np.asarray(s, dtype=np.float64)
+    return np.where(s < radius, depth * 0.5 * (1.0 + np.cos(np.pi * s / radius)), 0.0)
+
+
+def craniotomy(nodes, surface, normals, centre, radius: float, depth: float) -> Loading:
+    """Parametric craniotomy: surface nodes within ``radius`` [mm] of the surface point nearest
+    ``centre`` move along the inward normal by the smooth profile; the rest of the surface is contact."""
+    centre = np.asarray(centre, dtype=np.float64)
+    if centre.shape != (nodes.shape[1],):
+        raise InputError(f"[loading] centre must have {nodes.shape[1]} coordinates, got {centre.tolist()}")
+    if not radius > 0:
+        raise InputError(f"[loading] radius = {radius}: must be > 0")
+    sidx = np.flatnonzero(surface)
+    dist, k = cKDTree(nodes[sidx]).query(centre)
+    if dist > radius:
+        raise InputError(
+            f"[loading] centre = {centre.tolist()} is {dist:.1f} mm from the brain surface (more than radius = {radius} mm)"
+        )
+    c0 = nodes[sidx[k]]
+    s = np.linalg.norm(nodes[sidx] - c0, axis=1)
+    mag = craniotomy_profile(s, radius, depth)
+    loaded = np.zeros(len(nodes), bool)
+    loaded[sidx[mag > 0]] = True
+    prescribed = np.zeros_like(nodes)
+    prescribed[sidx] = -normals[sidx] * mag[:, None]
+    prescribed[~loaded] = 0.0
+    return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded)
+
+
+def surface_displacements(nodes, surface, points, vectors, match_distance: float, path: str = "surface displacements") -> Loading:
+    """Measured surface displacements: every surface node whose nearest listed point is within
+    ``match_distance`` [mm] is loaded, with the displacement interpolated (inverse distance, up to 4
+    nearest listed points; exact at a listed point). Other surface nodes are contact nodes."""
+    points = np.asarray(points, dtype=np.float64)
+    vectors = np.asarray(vectors, dtype=np.float64)
+    d = nodes.shape[1]
+    if points.ndim != 2 or points.shape[1] != d or vectors.shape != points.shape:
+        raise InputError(f"{path}: expected columns for {d} coordinates and {d} displacement components")
+    if len(points) == 0:
+        raise InputError(f"{path}: no points")
+    sidx = np.flatnonzero(surface)
+    k = min(4, len(points))
+    dist, idx = cKDTree(points).query(nodes[sidx], k=k)
+    dist, idx = dist.reshape(len(sidx), k), idx.reshape(len(sidx), k)
+    hit = dist[:, 0] <= match_distance
+    if not hit.any():
+        raise InputError(f"{path}: no listed point is within match_distance = {match_distance} mm of a surface node")
+    w = 1.0 / np.maximum(dist[hit], 1e-9) ** 2
+    w /= w.sum(axis=1, keepdims=True)
+    u = np.einsum("nk,nkd->nd", w, vectors[idx[hit]])
+    loaded = np.zeros(len(nodes), bool)
+    loaded[sidx[hit]] = True
+    prescribed = np.zeros_like(nodes)
+    prescribed[sidx[hit]] = u
+    return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded)

@@ -1,0 +1,152 @@
+"""Image input: NIfTI (through nibabel), ``.npy`` and HDF5 arrays, 2D images and 2D slices of volumes.
+
+Everything downstream works on an axis-aligned grid: voxel ``i`` has its centre at world position
+``origin + spacing * i`` [mm]. NIfTI images are reoriented to the closest canonical (RAS+) orientation
+first, so a flipped or permuted affine gives the same world-space model; oblique affines are refused
+(a rotated grid would need resampling, which changes the data).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class Image:
+    """A scalar image on an axis-aligned grid (d = 2 or 3)."""
+
+    data: np.ndarray  # (*shape,) float64, intensity, arbitrary unit
+    spacing: np.ndarray  # (d,) float64, mm, voxel size
+    origin: np.ndarray  # (d,) float64, mm, world position of voxel (0, ..., 0)'s centre
+    affine: np.ndarray  # (d+1, d+1) float64, canonical voxel index -> world mm (diagonal here)
+    path: str  # where it came from, for messages
+
+    @property
+    def dim(self) -> int:
+        return self.data.ndim
+
+    def voxel_centres(self) -> np.ndarray:
+        """(n_voxels, d) float64 mm: every voxel centre, C order."""
+        idx = np.indices(self.data.shape).reshape(self.dim, -1).T
+        return self.origin + idx * self.spacing
+
+
+def _nifti(path: str, slice_axis: int | None, slice_index: int | None):
+    import nibabel as nib
+
+    try:
+        img = nib.load(path)
+        if img.ndim == 2:  # nibabel keeps 2D images; give them a third axis to reorient
+            img = nib.Nifti1Image(np.asarray(img.dataobj)[..., None], img.affine, img.header)
+        img = nib.as_closest_canonical(img)
+        data = np.asarray(img.dataobj, dtype=np.float64)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except Exception as exc:  # nibabel raises many types for truncated/garbled files
+        raise InputError(f"{path}: cannot read NIfTI image ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+    while data.ndim > 3 and data.shape[-1] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise InputError(f"{path}: expected a 2D or 3D image, got shape {data.shape}")
+    A = np.asarray(img.affine, dtype=np.float64)
+    R = A[:3, :3]
+    if np.abs(R - np.diag(np.diag(R))).max() > 1e-6 * np.abs(np.diag(R)).max():
+        raise InputError(f"{path}: oblique affine (rotated voxel grid) is not supported; resample to an axis-aligned grid")
+    spacing = np.diag(R).copy()
+    origin = A[:3, 3].copy()
+    if slice_axis is not None:
+        data, spacing, origin = _take_slice(path, data, spacing, origin, slice_axis, slice_index)
+    elif data.shape[2] == 1:
+        data, spacing, origin = data[:, :, 0], spacing[:2], origin[:2]
+    return data, spacing, origin
+
+
+def _take_slice(path, data, spacing, origin, axis, index):
+    if data.ndim != 3:
+        raise InputError(f"{path}: [image] slice needs a 3D volume, got shape {data.shape}")
+    if not 0 <= axis < 3:
+        raise InputError(f"[image] slice.axis = {axis}: must be 0, 1 or 2")
+    if not 0 <= index < data.shape[axis]:
+        raise InputError(f"[image] slice.index = {index}: outside 0..{data.shape[axis] - 1} for {path}")
+    keep = [a for a in range(3) if a != axis]
+    return np.take(data, index, axis=axis), spacing[keep], origin[keep]
+
+
+def _array(path: str, dataset: str | None) -> np.ndarray:
+    ext = path.lower()
+    try:
+        if ext.endswith(".npy"):
+            return np.asarray(np.load(path, allow_pickle=False), dtype=np.float64)
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            if not dataset:
+                raise InputError(f"{path}: HDF5 image needs [image] dataset = \"...\"")
+            if dataset not in f:
+                raise InputError(f"{path}: no dataset '{dataset}'")
+            return np.asarray(f[dataset][()], dtype=np.float64)
+    except InputError:
+        raise
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except Exception as exc:
+        raise InputError(f"{path}: cannot read image ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+
+
+def load_image(
+    path: str,
+    spacing=None,
+    origin=None,
+    slice_axis: int | None = None,
+    slice_index: int | None = None,
+    dataset: str | None = None,
+) -> Image:
+    """Read an image into world millimetres.
+
+    ``spacing`` and ``origin`` (mm) apply to ``.npy``/HDF5 arrays only (NIfTI carries its own affine).
+    A 2D case is a 2D image or ``slice_axis``/``slice_index`` of a volume.
+    """
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    low = path.lower()
+    if low.endswith((".nii", ".nii.gz")):
+        data, sp, org = _nifti(path, slice_axis, slice_index)
+    elif low.endswith((".npy", ".h5", ".hdf5")):
+        data = _array(path, dataset)
+        if data.ndim not in (2, 3):
+            raise InputError(f"{path}: expected a 2D or 3D array, got shape {data.shape}")
+        nd = data.ndim
+        sp = np.ones(nd) if spacing is None or len(spacing) == 0 else np.asarray(spacing, dtype=np.float64)
+        org = np.zeros(nd) if origin is None or len(origin) == 0 else np.asarray(origin, dtype=np.float64)
+        if sp.shape != (nd,) or org.shape != (nd,):
+            raise InputError(f"[image] spacing/origin must have {nd} values for {path} (shape {data.shape})")
+        if slice_axis is not None:
+            data, sp, org = _take_slice(path, data, sp, org, slice_axis, slice_index)
+    else:
+        raise InputError(f"{path}: unknown image format (use .nii, .nii.gz, .npy, .h5 or .hdf5)")
+    if data.ndim not in (2, 3) or min(data.shape) < 2:
+        raise InputError(f"{path}: image shape {data.shape} is not a 2D or 3D image")
+    if not np.all(np.isfinite(data)):
+        bad = np.argwhere(~np.isfinite(data))[0]
+        raise InputError(f"{path}: non-finite voxel value at index {tuple(int(i) for i in bad)}")
+    if not np.all(np.isfinite(sp)) or np.any(sp <= 0):
+        raise InputError(f"{path}: voxel spacing {sp.tolist()} must be positive")
+    d = data.ndim
+    affine = np.eye(d + 1)
+    affine[:d, :d] = np.diag(sp)
+    affine[:d, d] = org
+    return Image(data=data, spacing=np.asarray(sp, float), origin=np.asarray(org, float), affine=affine, path=path)
+
+
+def load_channel_like(reference: Image, path: str, **kw) -> np.ndarray:
+    """Another co-registered channel: same shape and grid as ``reference`` or an error naming ``path``."""
+    other = load_image(path, **kw)
+    if other.data.shape != reference.data.shape:
+        raise InputError(f"{path}: shape {other.data.shape} does not match image shape {reference.data.shape}")
+    if not (np.allclose(other.spacing, reference.spacing, atol=1e-4) and np.allclose(other.origin, reference.origin, atol=1e-3)):
+        raise InputError(f"{path}: voxel grid (spacing/origin) does not match the image's")
+    return other.data

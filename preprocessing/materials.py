@@ -1,0 +1,51 @@
+"""Material properties per integration point from fuzzy memberships (paper eq. 12) and elastic moduli."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def blend(memberships: np.ndarray, class_values: np.ndarray) -> np.ndarray:
+    """MP = sum_k u_k MP_k (paper eq. 12): (Q, C) memberships x (C,) class values -> (Q,)."""
+    return np.asarray(memberships) @ np.asarray(class_values, dtype=np.float64)
+
+
+def shear_modulus(E, nu):
+    """Initial shear modulus mu = E / (2 (1 + nu)) [Pa] from Young's modulus E [Pa] and Poisson's ratio nu [1]."""
+    return np.asarray(E) / (2.0 * (1.0 + np.asarray(nu)))
+
+
+def bulk_modulus(E, nu):
+    """Initial bulk modulus kappa = E / (3 (1 - 2 nu)) [Pa]."""
+    return np.asarray(E) / (3.0 * (1.0 - 2.0 * np.asarray(nu)))
+
+
+def p_wave_modulus(E, nu):
+    """Dilatational (P-wave) modulus lambda + 2 mu = kappa + 4 mu / 3 [Pa]; c = sqrt(M / rho)."""
+    return bulk_modulus(E, nu) + 4.0 / 3.0 * shear_modulus(E, nu)
+
+
+def memberships_at_points(domain, memberships_inside: np.ndarray, points, cells=None, cell_of_voxel=None) -> np.ndarray:
+    """Memberships at integration points, (Q, C).
+
+    Nearest voxel (the voxel that contains the point: the paper's choice) by default; with ``cells`` and
+    ``cell_of_voxel`` given, the average over the inside voxels of each point's background cell.
+    ``memberships_inside`` is (n_inside_voxels, C) in the C order of ``domain.mask``.
+    """
+    if cells is not None:
+        C = memberships_inside.shape[1]
+        n = int(max(cell_of_voxel.max(), cells.max())) + 1
+        sums = np.zeros((n, C))
+        np.add.at(sums, cell_of_voxel, memberships_inside)
+        cnt = np.bincount(cell_of_voxel, minlength=n)
+        return sums[cells] / cnt[cells][:, None]
+    lookup = -np.ones(domain.mask.shape, np.int64)
+    lookup[domain.mask] = np.arange(int(domain.mask.sum()))
+    idx = np.floor((points - domain.origin) / domain.spacing + 0.5).astype(np.int64)
+    idx = np.clip(idx, 0, np.array(domain.mask.shape) - 1)
+    k = lookup[tuple(idx.T)]
+    if np.any(k < 0):  # a point on a face shared with an outside voxel: use the nearest inside voxel
+        from scipy.spatial import cKDTree
+
+        bad = k < 0
+        _, k[bad] = cKDTree(domain.inside_voxels()).query(points[bad])
+    return memberships_inside[k]

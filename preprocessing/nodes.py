@@ -1,0 +1,80 @@
+"""The node cloud: surface nodes on the domain boundary plus interior nodes. The nodes form no elements.
+
+Surface nodes are voxel-face centres (so they lie exactly on the voxel-union boundary), thinned to the
+requested spacing; their normals come from the smoothed distance field. Interior nodes are the points
+of a regular lattice at the requested spacing lying at least ``0.4 x spacing`` inside the boundary, so no
+interior node crowds a surface node.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .domain import Domain, boundary_faces
+
+
+@dataclass(frozen=True)
+class NodeCloud:
+    positions: np.ndarray  # (N, d) float64 mm, reference positions
+    surface: np.ndarray  # (N,) bool, node lies on the domain boundary
+    normals: np.ndarray  # (N, d) float64, unit outward normal (surface nodes; zero for interior nodes)
+
+
+def thin_points(x: np.ndarray, min_distance: float, priority: np.ndarray | None = None) -> np.ndarray:
+    """Indices of a subset of ``x`` (n, d) whose points are pairwise >= ``min_distance`` apart.
+
+    Greedy in order of ``priority`` (lowest first, then index), so the result is deterministic. Works on
+    candidate pairs from a k-d tree; the greedy pass touches only conflicting points.
+    """
+    n = len(x)
+    order = np.lexsort((np.arange(n), priority)) if priority is not None else np.arange(n)
+    rank = np.empty(n, np.int64)
+    rank[order] = np.arange(n)
+    pairs = cKDTree(x).query_pairs(min_distance, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.sort(order)
+    # orient each pair so that the first has the better rank
+    a, b = pairs[:, 0], pairs[:, 1]
+    swap = rank[a] > rank[b]
+    a, b = np.where(swap, b, a), np.where(swap, a, b)
+    s = np.argsort(rank[a], kind="stable")
+    a, b = a[s], b[s]
+    removed = np.zeros(n, bool)
+    starts = np.searchsorted(rank[a], np.arange(n))
+    ends = np.searchsorted(rank[a], np.arange(n), side="right")
+    for r in range(n):  # visit points in rank order; only points with conflicts do work
+        lo, hi = starts[r], ends[r]
+        if lo == hi:
+            continue
+        i = order[r]
+        if removed[i]:
+            continue
+        removed[b[lo:hi]] = True
+    return np.sort(np.flatnonzero(~removed))
+
+
+def build_node_cloud(domain: Domain, spacing: float) -> NodeCloud:
+    """Surface + interior nodes at ``spacing`` [mm]."""
+    faces, _ = boundary_faces(domain)
+    # prefer faces whose smoothed distance is closest to zero (flat parts of the boundary), then thin
+    sdf = np.abs(domain.signed_distance(faces))
+    keep = thin_points(faces, 0.75 * spacing, priority=np.round(sdf, 6))
+    surf = faces[keep]
+    # interior lattice, anchored on the mask's bounding box so the cloud does not depend on image padding
+    inside = domain.inside_voxels()
+    lo = inside.min(axis=0)
+    hi = inside.max(axis=0)
+    axes = [np.arange(lo[a], hi[a] + 1e-9, spacing) for a in range(domain.dim)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, domain.dim)
+    interior = grid[domain.contains(grid) & (domain.signed_distance(grid) <= -0.4 * spacing)]
+    if len(surf):  # interior points closer than half a spacing to a surface node are dropped
+        dist, _ = cKDTree(surf).query(interior)
+        interior = interior[dist >= 0.5 * spacing]
+    positions = np.concatenate([surf, interior])
+    surface = np.zeros(len(positions), bool)
+    surface[: len(surf)] = True
+    normals = np.zeros_like(positions)
+    normals[: len(surf)] = domain.outward_normal(surf)
+    return NodeCloud(positions=positions, surface=surface, normals=normals)
