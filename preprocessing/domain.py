@@ -22,6 +22,7 @@ class Domain:
     origin: np.ndarray  # (d,) float64 mm, centre of voxel 0
     sdf: np.ndarray  # (*shape + 2 PAD,) float64 mm, signed distance at (padded) voxel centres, < 0 inside
     sdf_origin: np.ndarray  # (d,) float64 mm, centre of sdf voxel 0 (= origin - PAD * spacing)
+    skull: np.ndarray  # same grid as sdf, float64 mm: sdf smoothed (Gaussian, 1 voxel), the rigid skull
 
     @property
     def dim(self) -> int:
@@ -58,11 +59,15 @@ class Domain:
         g = ((np.atleast_2d(x) - self.sdf_origin) / self.spacing).T
         return ndimage.map_coordinates(self.sdf, g, order=1, mode="nearest")
 
-    def outward_normal(self, x: np.ndarray, smoothing_voxels: float = 1.0) -> np.ndarray:
-        """(n, d) unit outward normals at points (n, d) mm, from the gradient of the smoothed distance field."""
-        sm = ndimage.gaussian_filter(self.sdf, smoothing_voxels) if smoothing_voxels > 0 else self.sdf
+    def skull_distance(self, x: np.ndarray) -> np.ndarray:
+        """(n,) float64 mm: interpolated smoothed signed distance (the contact surface) at points (n, d) mm."""
         g = ((np.atleast_2d(x) - self.sdf_origin) / self.spacing).T
-        grads = np.gradient(sm, *self.spacing)
+        return ndimage.map_coordinates(self.skull, g, order=1, mode="nearest")
+
+    def outward_normal(self, x: np.ndarray) -> np.ndarray:
+        """(n, d) unit outward normals at points (n, d) mm, from the gradient of the smoothed distance field."""
+        g = ((np.atleast_2d(x) - self.sdf_origin) / self.spacing).T
+        grads = np.gradient(self.skull, *self.spacing)
         n = np.stack([ndimage.map_coordinates(gr, g, order=1, mode="nearest") for gr in grads], axis=1)
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
@@ -83,12 +88,17 @@ def signed_distance_grid(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
 def make_domain(mask: np.ndarray, spacing, origin) -> Domain:
     spacing = np.asarray(spacing, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
+    sdf = signed_distance_grid(np.asarray(mask, bool), spacing)
+    # The raw distance of a voxelised boundary is staircase-shaped: its gradient flips between axis
+    # directions at every step, which makes contact normals chatter. A one-voxel Gaussian keeps linear
+    # (flat-wall) distance exact and rounds corners by less than a voxel (DESIGN §2).
     return Domain(
         mask=np.asarray(mask, bool),
         spacing=spacing,
         origin=origin,
-        sdf=signed_distance_grid(np.asarray(mask, bool), spacing),
+        sdf=sdf,
         sdf_origin=origin - PAD * spacing,
+        skull=ndimage.gaussian_filter(sdf, 1.0, mode="nearest"),
     )
 
 

@@ -1,0 +1,297 @@
+"""Case files (TOML, DESIGN §4): parsing, defaults, validation and ``--set KEY=VALUE`` overrides.
+
+Every error is an :class:`preprocessing.InputError` naming the file and key at fault.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import os
+import tomllib
+
+from preprocessing import InputError
+
+PAPER_MATERIALS = {
+    "parenchyma": {"E": 3000.0, "nu": 0.49},
+    "ventricles": {"E": 10.0, "nu": 0.1},
+    "tumour": {"E": 6000.0, "nu": 0.49},
+}
+
+# key -> (type(s), default); None default = optional/absent; REQUIRED must be given
+REQUIRED = object()
+SCHEMA = {
+    "image": {
+        "path": (str, REQUIRED),
+        "channels": (list, []),
+        "spacing": (list, []),
+        "origin": (list, []),
+        "slice": (dict, None),
+        "mask": (str, ""),
+        "dataset": (str, ""),
+    },
+    "classes": {
+        "names": (list, ["parenchyma", "ventricles", "tumour"]),
+        "init": (list, []),
+        "fuzziness": ((int, float), 2.0),
+    },
+    "materials": {"density": ((int, float), 1000.0)},  # plus one table per class name
+    "discretisation": {
+        "node_spacing": ((int, float), 3.0),
+        "cell_size": ((int, float), 3.0),
+        "gauss_per_cell": (int, 1),
+        "dilatation": ((int, float), 2.0),
+        "visibility": (bool, True),
+        "material_sampling": (str, "nearest"),
+    },
+    "loading": {
+        "type": (str, REQUIRED),
+        "centre": (list, None),
+        "radius": ((int, float), 25.0),
+        "depth": ((int, float), 5.75),
+        "path": (str, None),
+        "match_distance": ((int, float), None),
+    },
+    "contact": {"skull": (str, "rigid")},
+    "solver": {
+        "arch": (str, "cpu"),
+        "precision": (str, "f64"),
+        "tolerance": ((int, float), 0.01),
+        "consecutive": (int, 50),
+        "max_steps": (int, 20000),
+        "ramp_steps": (int, 200),
+        "log_every": (int, 50),
+    },
+}
+
+
+def _type_name(t):
+    if isinstance(t, tuple):
+        return "number"
+    return {str: "string", list: "array", dict: "table", bool: "boolean", int: "integer"}.get(t, t.__name__)
+
+
+def _check_type(where, value, t):
+    if t is bool or t == bool:
+        ok = isinstance(value, bool)
+    elif isinstance(t, tuple):  # numbers: bool is not a number
+        ok = isinstance(value, t) and not isinstance(value, bool)
+    elif t is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, t)
+    if not ok:
+        raise InputError(f"{where}: expected a {_type_name(t)}, got {value!r}")
+
+
+def parse_value(text: str):
+    """A ``--set`` value: TOML syntax (numbers, booleans, arrays, quoted strings), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_set(raw: dict, assignment: str) -> None:
+    """Apply one ``KEY=VALUE`` override (KEY like ``materials.tumour.E`` or ``solver.tolerance``)."""
+    if "=" not in assignment:
+        raise InputError(f"--set {assignment!r}: expected KEY=VALUE")
+    key, text = assignment.split("=", 1)
+    parts = key.strip().split(".")
+    if len(parts) < 2 or not all(parts):
+        raise InputError(f"--set {key!r}: expected SECTION.KEY")
+    node = raw
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise InputError(f"--set {key!r}: {p} is not a table")
+    node[parts[-1]] = parse_value(text.strip())
+
+
+def load_case(path: str, overrides=()) -> tuple[dict, str]:
+    """Read, override and validate a case file. Returns (resolved case dict, its TOML text)."""
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such case file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read case file ({exc})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: TOML syntax error: {exc}") from None
+    for o in overrides:
+        apply_set(raw, o)
+    case = resolve(raw, path)
+    return case, dumps(case)
+
+
+def resolve(raw: dict, path: str) -> dict:
+    """Fill defaults and validate ``raw`` (a parsed case); relative paths become relative to ``path``."""
+    raw = copy.deepcopy(raw)
+    base = os.path.dirname(os.path.abspath(path))
+    for section in raw:
+        if section not in SCHEMA:
+            raise InputError(f"{path}: unknown section [{section}]")
+        if not isinstance(raw[section], dict):
+            raise InputError(f"{path}: {section} must be a table")
+    case = {}
+    names = raw.get("classes", {}).get("names", SCHEMA["classes"]["names"][1])
+    if not (isinstance(names, list) and names and all(isinstance(n, str) and n for n in names)):
+        raise InputError(f"{path}: [classes] names: expected a non-empty array of strings, got {names!r}")
+    if len(set(names)) != len(names):
+        raise InputError(f"{path}: [classes] names: duplicate class name in {names}")
+    for section, keys in SCHEMA.items():
+        given = raw.get(section, {})
+        out = {}
+        if section == "loading" and "loading" not in raw:
+            raise InputError(f"{path}: missing required section [loading]")
+        for key, value in given.items():
+            if key not in keys and not (section == "materials" and key in names):
+                raise InputError(f"{path}: unknown key [{section}] {key}")
+        for key, (t, default) in keys.items():
+            if key in given:
+                _check_type(f"{path}: [{section}] {key}", given[key], t)
+                out[key] = given[key]
+            elif default is REQUIRED:
+                raise InputError(f"{path}: missing required key [{section}] {key}")
+            elif default is not None:
+                out[key] = copy.deepcopy(default)
+        case[section] = out
+    # materials per class
+    mats = raw.get("materials", {})
+    for n in names:
+        m = mats.get(n, PAPER_MATERIALS.get(n))
+        if m is None:
+            raise InputError(f"{path}: [materials] {n}: no material for class '{n}' (give {{ E = ..., nu = ... }})")
+        if not isinstance(m, dict) or set(m) - {"E", "nu"} or not {"E", "nu"} <= set(m):
+            raise InputError(f"{path}: [materials] {n}: expected {{ E = ..., nu = ... }}, got {m!r}")
+        E, nu = m["E"], m["nu"]
+        _check_type(f"{path}: [materials] {n}.E", E, (int, float))
+        _check_type(f"{path}: [materials] {n}.nu", nu, (int, float))
+        if not (math.isfinite(E) and E > 0):
+            raise InputError(f"{path}: [materials] {n}.E = {E}: must be > 0 Pa")
+        if not (-1.0 < nu < 0.5):
+            raise InputError(f"{path}: [materials] {n}.nu = {nu}: must lie in (-1, 0.5)")
+        case["materials"][n] = {"E": float(E), "nu": float(nu)}
+    if not case["materials"]["density"] > 0:
+        raise InputError(f"{path}: [materials] density = {case['materials']['density']}: must be > 0")
+    _validate(case, path, names)
+    # paths relative to the case file
+    img = case["image"]
+    img["path"] = os.path.normpath(os.path.join(base, img["path"]))
+    img["channels"] = [os.path.normpath(os.path.join(base, c)) for c in img["channels"]]
+    if img["mask"]:
+        img["mask"] = os.path.normpath(os.path.join(base, img["mask"]))
+    if case["loading"].get("path"):
+        case["loading"]["path"] = os.path.normpath(os.path.join(base, case["loading"]["path"]))
+    return case
+
+
+def _numbers(where, value, n=None):
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+        raise InputError(f"{where}: expected numbers, got {value!r}")
+    if n is not None and len(value) not in n:
+        raise InputError(f"{where}: expected {' or '.join(map(str, n))} values, got {len(value)}")
+
+
+def _validate(case, path, names):
+    img = case["image"]
+    if not all(isinstance(c, str) for c in img["channels"]):
+        raise InputError(f"{path}: [image] channels: expected an array of paths")
+    for key in ("spacing", "origin"):
+        if img[key]:
+            _numbers(f"{path}: [image] {key}", img[key], (2, 3))
+    if any(v <= 0 for v in img["spacing"]):
+        raise InputError(f"{path}: [image] spacing = {img['spacing']}: must be > 0")
+    if img.get("slice") is not None:
+        s = img["slice"]
+        if set(s) != {"axis", "index"} or not all(isinstance(s[k], int) and not isinstance(s[k], bool) for k in s):
+            raise InputError(f"{path}: [image] slice: expected {{ axis = <int>, index = <int> }}, got {s!r}")
+    cls = case["classes"]
+    C = len(names)
+    nch = 1 + len(img["channels"])
+    init = cls["init"]
+    if init:
+        flat = [x for row in init for x in (row if isinstance(row, list) else [row])]
+        _numbers(f"{path}: [classes] init", flat)
+        shape_ok = (nch == 1 and len(init) == C and not any(isinstance(r, list) for r in init)) or (
+            len(init) == C and all(isinstance(r, list) and len(r) == nch for r in init)
+        )
+        if not shape_ok:
+            raise InputError(f"{path}: [classes] init: expected {C} centroid(s) of {nch} channel value(s) (one per class in names)")
+    if not cls["fuzziness"] > 1:
+        raise InputError(f"{path}: [classes] fuzziness = {cls['fuzziness']}: must be > 1")
+    dis = case["discretisation"]
+    for key in ("node_spacing", "cell_size", "dilatation"):
+        if not (math.isfinite(dis[key]) and dis[key] > 0):
+            raise InputError(f"{path}: [discretisation] {key} = {dis[key]}: must be > 0")
+    if dis["dilatation"] < 1.0:
+        raise InputError(f"{path}: [discretisation] dilatation = {dis['dilatation']}: must be >= 1 (supports would be empty)")
+    if not 1 <= dis["gauss_per_cell"] <= 5:
+        raise InputError(f"{path}: [discretisation] gauss_per_cell = {dis['gauss_per_cell']}: must be 1..5")
+    if dis["material_sampling"] not in ("nearest", "cell-average"):
+        raise InputError(f"{path}: [discretisation] material_sampling = {dis['material_sampling']!r}: use 'nearest' or 'cell-average'")
+    ld = case["loading"]
+    if ld["type"] == "craniotomy":
+        if ld.get("centre") is None:
+            raise InputError(f"{path}: [loading] centre is required for type = \"craniotomy\"")
+        _numbers(f"{path}: [loading] centre", ld["centre"], (2, 3))
+        if not ld["radius"] > 0:
+            raise InputError(f"{path}: [loading] radius = {ld['radius']}: must be > 0")
+        if not math.isfinite(ld["depth"]):
+            raise InputError(f"{path}: [loading] depth = {ld['depth']}: must be finite")
+        for k in ("path", "match_distance"):
+            ld.pop(k, None)
+    elif ld["type"] == "surface-displacements":
+        if not ld.get("path"):
+            raise InputError(f"{path}: [loading] path is required for type = \"surface-displacements\"")
+        if ld.get("match_distance") is not None and not ld["match_distance"] > 0:
+            raise InputError(f"{path}: [loading] match_distance = {ld['match_distance']}: must be > 0")
+        for k in ("centre", "radius", "depth"):
+            ld.pop(k, None)
+    else:
+        raise InputError(f"{path}: [loading] type = {ld['type']!r}: use \"craniotomy\" or \"surface-displacements\"")
+    if case["contact"]["skull"] not in ("rigid", "none"):
+        raise InputError(f"{path}: [contact] skull = {case['contact']['skull']!r}: use \"rigid\" or \"none\"")
+    sol = case["solver"]
+    if sol["arch"] not in ("cpu", "gpu"):
+        raise InputError(f"{path}: [solver] arch = {sol['arch']!r}: use \"cpu\" or \"gpu\"")
+    if sol["precision"] not in ("f32", "f64"):
+        raise InputError(f"{path}: [solver] precision = {sol['precision']!r}: use \"f32\" or \"f64\"")
+    if not (math.isfinite(sol["tolerance"]) and sol["tolerance"] > 0):
+        raise InputError(f"{path}: [solver] tolerance = {sol['tolerance']}: must be > 0 mm")
+    for key in ("consecutive", "max_steps", "log_every"):
+        if not sol[key] >= 1:
+            raise InputError(f"{path}: [solver] {key} = {sol[key]}: must be >= 1")
+    if sol["ramp_steps"] < 0:
+        raise InputError(f"{path}: [solver] ramp_steps = {sol['ramp_steps']}: must be >= 0")
+
+
+def dumps(case: dict) -> str:
+    """The resolved case as TOML text (for the results file's ``case`` attribute)."""
+    lines = []
+    for section, body in case.items():
+        lines.append(f"[{section}]")
+        for k, v in body.items():
+            lines.append(f"{_key(k)} = {_toml(v)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _key(k):
+    return k if k.replace("_", "").replace("-", "").isalnum() else f'"{k}"'
+
+
+def _toml(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_key(k)} = {_toml(x)}" for k, x in v.items()) + " }"
+    raise TypeError(v)

@@ -1,0 +1,138 @@
+"""``mtled``: demo, run, sweep, verify, bench, view (DESIGN §3).
+
+Exit status: 0 done; 1 the simulation failed; 2 bad input or usage (one ``error:`` line on stderr).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import traceback
+from importlib import resources
+
+from preprocessing import InputError
+
+from .case import load_case
+from .solve import SolveFailed
+
+DEMO_CASE = "demo.toml"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def demo_case_path() -> str:
+    return str(resources.files("app") / "data" / DEMO_CASE)
+
+
+def _summary(s, out):
+    print(
+        f"nodes {s.nodes}, integration points {s.integration_points}, steps {s.steps}, "
+        f"converged {s.converged}, peak displacement {s.peak_displacement_mm:.3f} mm, "
+        f"wall time {s.wall_s:.2f} s (preprocessing {s.preprocess_s:.2f} s, solve {s.solve_s:.2f} s)"
+    )
+    if out:
+        print(f"wrote {os.path.join(out, 'result.h5')} and {os.path.join(out, 'recording.rrd')}")
+
+
+def cmd_run(args, case_path, default_out):
+    from .run import run_case
+
+    case, text = load_case(case_path, args.set or [])
+    out = args.out or default_out
+    s = run_case(case, text, out, progress=not args.quiet)
+    _summary(s, out)
+    return 0
+
+
+def cmd_sweep(args):
+    from .sweep import run_sweep
+
+    out = args.out or os.path.join("out", os.path.splitext(os.path.basename(args.case))[0] + "-sweep")
+    run_sweep(args.case, args.vary, out, overrides=args.set or [], progress=not args.quiet)
+    return 0
+
+
+def cmd_view(args):
+    if not os.path.exists(args.file):
+        raise InputError(f"{args.file}: no such recording")
+    import subprocess
+
+    return subprocess.call([sys.executable, "-m", "rerun", args.file])
+
+
+def build_parser():
+    p = _Parser(prog="mtled", description="Fuzzy mesh-free TLED brain-shift simulation (no segmentation, no meshing).")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    d = sub.add_parser("demo", help="the embedded default case (MNI slice with a tumour)")
+    d.add_argument("--out", help="output directory (default out/demo)")
+    d.add_argument("--set", action="append", metavar="KEY=VALUE")
+    d.add_argument("--quiet", action="store_true")
+    r = sub.add_parser("run", help="one simulation")
+    r.add_argument("case")
+    r.add_argument("--out")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE")
+    r.add_argument("--quiet", action="store_true")
+    s = sub.add_parser("sweep", help="a parameter study over every combination of --vary values")
+    s.add_argument("case")
+    s.add_argument("--vary", action="append", required=True, metavar="KEY=V1,V2,...")
+    s.add_argument("--set", action="append", metavar="KEY=VALUE")
+    s.add_argument("--out")
+    s.add_argument("--quiet", action="store_true")
+    v = sub.add_parser("verify", help="fuzzy mesh-free model against a finite-element model")
+    v.add_argument("--out")
+    b = sub.add_parser("bench", help="performance report")
+    b.add_argument("--out")
+    w = sub.add_parser("view", help="open the rerun viewer on a recording")
+    w.add_argument("file")
+    return p
+
+
+def _on_term(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, _on_term)
+    try:
+        if args.command == "demo":
+            return cmd_run(args, demo_case_path(), os.path.join("out", "demo"))
+        if args.command == "run":
+            return cmd_run(args, args.case, os.path.join("out", os.path.splitext(os.path.basename(args.case))[0]))
+        if args.command == "sweep":
+            return cmd_sweep(args)
+        if args.command == "view":
+            return cmd_view(args)
+        if args.command == "verify":
+            from .verify import main as verify_main
+
+            return verify_main(args.out or os.path.join("out", "verify"))
+        if args.command == "bench":
+            from .bench import main as bench_main
+
+            return bench_main(args.out or os.path.join("out", "bench"))
+    except InputError as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except SolveFailed as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: simulation failed: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("error: interrupted; no result written", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""Results file (DESIGN §5, HDF5) and NIfTI outputs, written atomically (temporary name, then rename)."""
+from __future__ import annotations
+
+import os
+
+import h5py
+import numpy as np
+
+VERSION = "0.1.0"
+
+
+def _tmp(path):
+    return os.path.join(os.path.dirname(path) or ".", "." + os.path.basename(path) + ".partial")
+
+
+def write_results(path: str, case_text: str, model, run, node_displacement, field, warped) -> None:
+    """Write result.h5; ``run`` is an app.solve.Relaxation."""
+    tmp = _tmp(path)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["case"] = case_text
+            f.attrs["converged"] = bool(run.converged)
+            f.attrs["steps"] = int(run.steps)
+            f.attrs["wall_seconds"] = float(run.seconds)
+            f.attrs["version"] = VERSION
+
+            def ds(name, data, unit):
+                d = f.create_dataset(name, data=data, compression="gzip" if np.asarray(data).size > 4096 else None)
+                d.attrs["unit"] = unit
+                return d
+
+            ds("nodes/position", model.nodes, "mm")
+            ds("nodes/displacement", node_displacement, "mm")
+            ds("nodes/loaded", model.loading.loaded, "1")
+            ds("nodes/contact", model.loading.contact, "1")
+            ds("integration/position", model.points, "mm")
+            ds("integration/weight", model.weights, f"mm^{model.dim}")
+            ds("integration/E", model.E, "Pa")
+            ds("integration/nu", model.nu, "1")
+            m = ds("classification/membership", model.classification.memberships, "1")
+            m.attrs["classes"] = np.array(model.classification.names, dtype=h5py.string_dtype())
+            ds("field/displacement", field, "mm")
+            ds("field/warped_image", warped, "image intensity")
+            ds("convergence/max_displacement_change", run.max_change, "mm")
+            ds("convergence/estimated_error", run.estimated_error, "mm")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_nifti(path: str, data: np.ndarray, affine: np.ndarray) -> None:
+    """A 3D NIfTI (vector images as 4D with the components last) with the input's axis-aligned affine."""
+    import nibabel as nib
+
+    tmp = _tmp(path)
+    if tmp.endswith(".gz.partial"):
+        tmp = tmp[: -len(".gz.partial")] + ".partial.nii.gz"
+    try:
+        img = nib.Nifti1Image(np.asarray(data, dtype=np.float32), affine)
+        if data.ndim == 4:
+            img.header.set_intent("vector")
+        nib.save(img, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)

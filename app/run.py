@@ -1,0 +1,163 @@
+"""One simulation from a resolved case: prepare, solve, write results and the recording."""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from preprocessing.fields import approximated_at_nodes, displacement_field, warp_image
+
+from . import results
+from .pipeline import prepare
+from .recording import Recorder
+from .runtime import init_taichi
+from .solve import SolveFailed, relax
+
+OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz")
+
+
+@dataclass
+class RunSummary:
+    nodes: int
+    integration_points: int
+    steps: int
+    converged: bool
+    peak_displacement_mm: float
+    mean_displacement_mm: float
+    preprocess_s: float
+    solve_s: float
+    wall_s: float
+    node_displacement: np.ndarray  # (N, d) mm, approximated
+    field: np.ndarray  # (*image shape, d) mm
+
+
+class _Progress:
+    """A progress bar on stderr (silent when stderr is not a terminal)."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.bar = None
+        if enabled and sys.stderr.isatty():
+            from rich.console import Console
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.bar = Progress(
+                TextColumn("relaxing"), BarColumn(), TextColumn("step {task.completed}"), TextColumn("{task.fields[err]}"),
+                TimeRemainingColumn(), console=Console(stderr=True), transient=True,
+            )
+            self.task = self.bar.add_task("relax", total=total, err="")
+            self.bar.start()
+
+    def update(self, step: int, est: float):
+        if self.bar is not None:
+            self.bar.update(self.task, completed=step, err=f"est. error {est:.3g} mm")
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def clean_outputs(out_dir: str) -> None:
+    """Remove a previous run's outputs so a new run never mixes with them."""
+    for name in OUTPUTS:
+        p = os.path.join(out_dir, name)
+        if os.path.exists(p):
+            os.remove(p)
+
+
+def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, recorder: Recorder | None = None,
+             write: bool = True) -> RunSummary:
+    """Run ``case``; writes DIR/result.h5 (+ NIfTI for 3D) and DIR/recording.rrd unless ``write`` is false.
+
+    Raises InputError (bad input) or SolveFailed (diverged / not converged: no result file is written).
+    """
+    from taichi_kernels.solver import TLEDSolver
+    from taichi_kernels.system import build_system
+
+    t0 = time.perf_counter()
+    sol_cfg = case["solver"]
+    init_taichi(sol_cfg["arch"], sol_cfg["precision"])
+    prepared = prepare(case)
+    model = prepared.model
+    t_pre = time.perf_counter() - t0
+    if write:
+        os.makedirs(out_dir, exist_ok=True)
+        clean_outputs(out_dir)
+    own = recorder is None and write
+    rec = Recorder(os.path.join(out_dir, "recording.rrd"), model.dim) if own else recorder
+    focus = None
+    if model.dim == 3:
+        c = model.nodes[model.loading.loaded].mean(axis=0) if model.loading.loaded.any() else model.nodes.mean(axis=0)
+        focus = int(np.clip(round((c[2] - model.domain.origin[2]) / model.domain.spacing[2]), 0, model.domain.mask.shape[2] - 1))
+    if rec is not None:
+        rec.start(prepared.image.data, model.classification, focus)
+    system = build_system(model)
+    solver = TLEDSolver(system, sol_cfg["max_steps"], sol_cfg["precision"])
+    peak = float(np.linalg.norm(model.loading.prescribed, axis=1).max()) if model.loading.loaded.any() else None
+    bar = _Progress(sol_cfg["max_steps"], progress)
+    log_every = sol_cfg["log_every"]
+    state = {"next_log": 0}
+
+    def report(first, mc, est):
+        step = first + len(mc)
+        bar.update(step, float(est[-1]) if len(est) else float("nan"))
+        if rec is None:
+            return
+        rec.convergence(first, mc, est)
+        if step >= state["next_log"]:
+            u = approximated_at_nodes(model, solver.displacement())
+            rec.model(step, model.nodes, u, peak)
+            state["next_log"] = step + log_every
+        rec.flush()
+
+    t1 = time.perf_counter()
+    try:
+        run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"], progress=report)
+    except SolveFailed as exc:
+        bar.close()
+        if rec is not None:
+            r = exc.result
+            rec.model(r.steps, model.nodes, approximated_at_nodes(model, r.nodal), peak)
+            rec.flush()
+            if own:
+                rec.close()
+        raise
+    except BaseException:
+        bar.close()
+        if rec is not None:
+            rec.flush()
+            if own:
+                rec.close()
+        raise
+    bar.close()
+    t_solve = time.perf_counter() - t1
+    u_nodes = approximated_at_nodes(model, run.nodal)
+    field = displacement_field(model, run.nodal)
+    warped = warp_image(prepared.image.data, prepared.image.spacing, field)
+    if rec is not None:
+        rec.model(run.steps, model.nodes, u_nodes, peak)
+        rec.finish(run.steps, field, warped)
+        if own:
+            rec.close()
+    if write:
+        if model.dim == 3:
+            results.write_nifti(os.path.join(out_dir, "displacement.nii.gz"), np.nan_to_num(field), prepared.image.affine)
+            results.write_nifti(os.path.join(out_dir, "warped.nii.gz"), warped, prepared.image.affine)
+        run.seconds = time.perf_counter() - t0
+        results.write_results(os.path.join(out_dir, "result.h5"), case_text, model, run, u_nodes, field, warped)
+    mag = np.linalg.norm(field[prepared.mask], axis=-1)
+    return RunSummary(
+        nodes=model.n_nodes,
+        integration_points=model.n_points,
+        steps=run.steps,
+        converged=run.converged,
+        peak_displacement_mm=float(mag.max()),
+        mean_displacement_mm=float(mag.mean()),
+        preprocess_s=t_pre,
+        solve_s=t_solve,
+        wall_s=time.perf_counter() - t0,
+        node_displacement=u_nodes,
+        field=field,
+    )

@@ -1,0 +1,36 @@
+"""Taichi initialisation (the only place that calls ``ti.init``)."""
+from __future__ import annotations
+
+import os
+import sys
+
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # otherwise ti.init tries the network
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+
+_state = {"key": None, "arch": None}
+
+
+def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -> str:
+    """Initialise Taichi once per (arch, precision); returns the arch actually used.
+
+    ``gpu`` tries cuda, then vulkan, then cpu with a warning (never ``ti.gpu``: it segfaults on machines
+    without a GPU). Kernel compilation is cached across runs (Taichi's offline cache).
+    """
+    key = (arch, precision)
+    if _state["key"] == key:
+        return _state["arch"]
+    import io
+    import contextlib
+
+    import taichi as ti
+
+    fp = ti.f64 if precision == "f64" else ti.f32
+    targets = [ti.cuda, ti.vulkan, ti.cpu] if arch == "gpu" else ti.cpu
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):  # "Starting on arch=..." goes to stdout
+        ti.init(arch=targets, default_fp=fp, offline_cache=True, log_level=ti.ERROR, random_seed=0)
+    used = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
+    if arch == "gpu" and used in ("x64", "arm64"):
+        print("warning: no CUDA or Vulkan device found; running on the CPU", file=sys.stderr)
+    _state.update(key=key, arch=used)
+    return used

@@ -1,0 +1,111 @@
+"""The step loop: adaptive dynamic relaxation driven from the host, with the termination of eq. 9."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from taichi_kernels import relaxation as dr
+
+
+class SolveFailed(RuntimeError):
+    """The solve diverged or did not converge; ``result`` keeps the diagnostics so far."""
+
+    def __init__(self, message: str, result: "Relaxation"):
+        super().__init__(message)
+        self.result = result
+
+
+@dataclass
+class Relaxation:
+    converged: bool
+    steps: int
+    nodal: np.ndarray  # (N, d) mm, MLS nodal parameters (not the approximated displacement)
+    max_change: np.ndarray  # (steps,) mm, max |u^{n+1} - u^n| per step (paper Figure 10)
+    estimated_error: np.ndarray  # (steps,) mm, eq. 9
+    rho: np.ndarray  # (steps,), convergence-rate estimate used per step
+    min_J: np.ndarray  # (steps,), smallest Jacobian over the integration points
+    seconds: float  # wall time of the loop
+    lambda_min: float  # final lowest-eigenvalue estimate [1/s^2]
+
+
+def relax(
+    solver,
+    tolerance: float,
+    consecutive: int,
+    max_steps: int,
+    ramp_steps: int = 200,
+    adapt_every: int = 10,
+    check_every: int = 25,
+    progress=None,
+) -> Relaxation:
+    """Run dynamic relaxation until the estimated error stays below ``tolerance`` [mm] for
+    ``consecutive`` steps after the load ramp (eq. 9), or fail.
+
+    ``progress(step, max_change, estimated_error)`` is called every ``check_every`` steps with the new
+    history slices, for progress bars and live recordings. Raises :class:`SolveFailed`.
+    """
+    sys = solver.sys
+    dt, lam_max = sys.dt, sys.lam_max
+    lam_min = 1e-4 * lam_max
+    alpha, beta = dr.damping_coefficients(dr.optimal_damping(lam_min), dt)
+    rho = dr.convergence_rate(alpha, beta, lam_min)
+    rhos = np.zeros(max_steps)
+    done = 0  # steps already reported
+    run = 0  # consecutive steps below tolerance
+    t0 = time.perf_counter()
+    converged = False
+    n = 0
+    solver.reset()
+
+    def snapshot(steps):
+        mc, jm = solver.history(0, steps)
+        return Relaxation(
+            converged, steps, solver.displacement(), mc, dr.estimated_error(mc, rhos[:steps]), rhos[:steps].copy(), jm,
+            time.perf_counter() - t0, lam_min,
+        )
+
+    while n < max_steps:
+        solver.step(alpha, beta, dr.load_ramp(n, ramp_steps))
+        rhos[n] = rho
+        n += 1
+        if n % adapt_every == 0 and n >= 2:
+            lam = dr.rayleigh_lowest(*solver.rayleigh_sums(), lam_max)
+            if lam is not None:
+                lam_min = lam
+                alpha, beta = dr.damping_coefficients(dr.optimal_damping(lam_min), dt)
+                rho = dr.convergence_rate(alpha, beta, lam_min)
+        if n % check_every == 0 or n == max_steps:
+            mc, jm = solver.history(done, n)
+            est = dr.estimated_error(mc, rhos[done:n])
+            bad_q, bad_node = solver.failure()
+            if bad_q >= 0 or bad_node >= 0 or not np.all(np.isfinite(mc)):
+                res = snapshot(n)
+                if bad_q >= 0:
+                    x = np.round(sys_points(solver, bad_q), 2).tolist()
+                    raise SolveFailed(f"diverged: J <= 0 at integration point {bad_q} (x = {x} mm) by step {n}", res)
+                x = np.round(sys.X[max(bad_node, 0)], 2).tolist()
+                raise SolveFailed(f"diverged: non-finite displacement at node {bad_node} (x = {x} mm) by step {n}", res)
+            for k in range(len(est)):
+                step_k = done + k
+                run = run + 1 if (step_k >= ramp_steps and est[k] < tolerance) else 0
+                if run >= consecutive:
+                    converged = True
+                    break
+            if progress is not None:
+                progress(done, mc, est)
+            done = n
+            if converged:
+                break
+    res = snapshot(n)
+    if not converged:
+        raise SolveFailed(
+            f"did not converge within max_steps = {max_steps} (estimated error {res.estimated_error[-1]:.3g} mm > tolerance {tolerance} mm)",
+            res,
+        )
+    return res
+
+
+def sys_points(solver, q: int) -> np.ndarray:
+    return getattr(solver, "points", np.full(solver.d, np.nan))[q] if hasattr(solver, "points") else np.full(solver.d, np.nan)

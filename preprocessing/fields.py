@@ -1,0 +1,44 @@
+"""Output fields from a solution: MLS displacement at voxel centres and the warped image."""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from .mls import shape_functions
+
+
+def approximated_at_nodes(model, nodal: np.ndarray) -> np.ndarray:
+    """(N, d) mm: the approximated displacement u^h(X_j) = sum_k phi_k(X_j) u_k at the nodes."""
+    return model.node_sf.interpolate(nodal)
+
+
+def displacement_field(model, nodal: np.ndarray) -> np.ndarray:
+    """(*image shape, d) mm: u^h at every voxel centre inside the mask, NaN outside."""
+    dom = model.domain
+    pts = dom.inside_voxels()
+    sf = shape_functions(pts, model.nodes, model.radii, domain=dom, gradients=False)
+    field = np.full(dom.mask.shape + (model.dim,), np.nan)
+    field[dom.mask] = sf.interpolate(nodal)
+    return field
+
+
+def warp_image(image: np.ndarray, spacing: np.ndarray, field: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """The preoperative image resampled into the deformed configuration.
+
+    The deformation maps X -> x = X + u(X). For each output voxel centre x the reference point is the
+    fixed point X = x - u(X) (iterated, trilinear sampling of u, extended outside the mask by its nearest
+    inside value), and the output is the image at X (linear interpolation). Exact for translations.
+    """
+    d = image.ndim
+    u = np.array(field, dtype=np.float64)
+    inside = np.all(np.isfinite(u), axis=-1)
+    if not inside.all():
+        _, idx = ndimage.distance_transform_edt(~inside, return_indices=True)
+        u = u[tuple(idx)]
+    grid = np.indices(image.shape).astype(np.float64)  # voxel coordinates of x
+    comps = [u[..., a] / spacing[a] for a in range(d)]  # displacement in voxel units
+    X = grid.copy()
+    for _ in range(iterations):
+        uX = np.stack([ndimage.map_coordinates(c, X.reshape(d, -1), order=1, mode="nearest").reshape(image.shape) for c in comps])
+        X = grid - uX
+    return ndimage.map_coordinates(image.astype(np.float64), X.reshape(d, -1), order=1, mode="nearest").reshape(image.shape)

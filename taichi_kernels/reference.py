@@ -1,0 +1,92 @@
+"""A plain NumPy implementation of one relaxation step: the reference for kernel tests and benchmarks.
+
+Same mathematics as :mod:`taichi_kernels.solver`, written for clarity (vectorised, no Taichi).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from .neohookean import first_piola_kirchhoff
+from .system import System
+
+
+def deformation_gradients(sys: System, u: np.ndarray) -> np.ndarray:
+    """F_q = I + sum_j u_j (x) grad phi_j(x_q), (Q, d, d)."""
+    d = sys.dim
+    outer = u[sys.idx][:, :, None] * sys.grad[:, None, :]
+    return np.eye(d)[None] + np.add.reduceat(outer, sys.ptr[:-1], axis=0)
+
+
+def internal_forces(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nodal forces f = -sum_q w_q P_q grad phi_j (paper eq. 3, sign: the force on the node) and J (Q,).
+
+    Units: Pa mm^(d-1) (N in 3D, N/mm in plane strain scaled by 1e-6... consistent with the mass unit)."""
+    F = deformation_gradients(sys, u)
+    P = first_piola_kirchhoff(F, sys.mu, sys.kappa)
+    rows = np.repeat(np.arange(sys.n_points), np.diff(sys.ptr))
+    pair = sys.w[rows, None] * np.einsum("nab,nb->na", P[rows], sys.grad)
+    f = np.zeros((sys.n_nodes, sys.dim))
+    np.add.at(f, sys.idx, -pair)
+    return f, np.linalg.det(F)
+
+
+def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
+    """Project u onto sum_j Phi_bj u_j = ramp * ubar_b in the mass metric (see system.py)."""
+    if len(sys.bnode) == 0:
+        return u
+    B = len(sys.bnode)
+    rows = np.repeat(np.arange(B), np.diff(sys.bptr))
+    approx = np.zeros((B, sys.dim))
+    np.add.at(approx, rows, sys.bphi[:, None] * u[sys.bidx])
+    lam = sys.ainv @ (ramp * sys.ubar - approx)
+    corr = np.zeros_like(u)
+    np.add.at(corr, sys.bidx, sys.bphi[:, None] * lam[rows])
+    return u + corr / sys.mass[:, None]
+
+
+def project_contact(sys: System, u: np.ndarray, iterations: int = 2) -> np.ndarray:
+    """Frictionless rigid skull: move penetrating contact nodes back along the distance gradient."""
+    if len(sys.knode) == 0:
+        return u
+    grid = sys.sdf.reshape(tuple(sys.sdf_shape))
+    grads = np.gradient(grid, *sys.sdf_spacing)
+    u = u.copy()
+    k = sys.knode
+    for _ in range(iterations):
+        x = sys.X[k] + u[k]
+        c = ((x - sys.sdf_origin) / sys.sdf_spacing).T
+        g = ndimage.map_coordinates(grid, c, order=1, mode="nearest") - sys.koff
+        n = np.stack([_bilinear_gradient(grid, c, a, sys.sdf_spacing) for a in range(sys.dim)], axis=1)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+        pen = g > 0
+        u[k[pen]] -= g[pen, None] * n[pen]
+    return u
+
+
+def _bilinear_gradient(grid, c, axis, spacing):
+    """d/dx_axis of the multilinear interpolant of ``grid`` at voxel coordinates c (d, n)."""
+    d = grid.ndim
+    shape = np.array(grid.shape)
+    i0 = np.clip(np.floor(c).astype(np.int64), 0, (shape - 2)[:, None])
+    t = np.clip(c - i0, 0.0, 1.0)
+    out = np.zeros(c.shape[1])
+    for corner in range(2**d):
+        bits = [(corner >> a) & 1 for a in range(d)]
+        wgt = np.ones(c.shape[1])
+        for a in range(d):
+            if a == axis:
+                wgt = wgt * (1.0 if bits[a] else -1.0) / spacing[a]
+            else:
+                wgt = wgt * (t[a] if bits[a] else 1.0 - t[a])
+        out += wgt * grid[tuple(i0[a] + bits[a] for a in range(d))]
+    return out
+
+
+def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: float):
+    """One damped explicit step (eq. 5) with essential BCs and contact. Returns (u_new, f, J, max|du|)."""
+    f, J = internal_forces(sys, u)
+    u_new = u + alpha * (u - u_prev) + beta * f / sys.mass[:, None]
+    u_new = impose_essential(sys, u_new, ramp)
+    u_new = project_contact(sys, u_new)
+    return u_new, f, J, float(np.abs(u_new - u).max())

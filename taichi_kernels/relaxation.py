@@ -1,0 +1,57 @@
+"""Dynamic relaxation parameters (paper eqs. 5-9; Joldes, Wittek & Miller 2011, adaptive DR).
+
+The explicit update u^{n+1} = u^n + alpha (u^n - u^{n-1}) + beta M^-1 f^n with mass-proportional
+damping c has, for an eigenmode of M^-1 K with eigenvalue lambda, the error recurrence
+z^2 - (1 + alpha - beta lambda) z + alpha = 0. The lowest mode governs convergence; damping it
+critically (c = 2 sqrt(lambda_min)) is optimal. lambda_min is estimated during the run by the Rayleigh
+quotient of the last displacement increment, which DR aligns with the lowest mode.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def damping_coefficients(c: float, dt: float) -> tuple[float, float]:
+    """alpha = (2 - c dt)/(2 + c dt) (eq. 6) and beta = 2 dt^2/(2 + c dt) (eq. 7); c [1/s], dt [s]."""
+    return (2.0 - c * dt) / (2.0 + c * dt), 2.0 * dt * dt / (2.0 + c * dt)
+
+
+def optimal_damping(lambda_min: float) -> float:
+    """Critical damping of the lowest mode, c = 2 sqrt(lambda_min) [1/s]; lambda_min in 1/s^2."""
+    return 2.0 * math.sqrt(max(lambda_min, 0.0))
+
+
+def convergence_rate(alpha: float, beta: float, lam: float) -> float:
+    """rho = largest |z| solving z^2 - (1 + alpha - beta lam) z + alpha = 0: the factor by which the
+    error of the mode with eigenvalue ``lam`` shrinks per step (eq. 8)."""
+    b = 1.0 + alpha - beta * lam
+    disc = b * b - 4.0 * alpha
+    if disc < 0.0:
+        return math.sqrt(max(alpha, 0.0))
+    r = math.sqrt(disc)
+    return max(abs(0.5 * (b + r)), abs(0.5 * (b - r)))
+
+
+def estimated_error(max_change: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """Estimated max absolute error rho/(1 - rho) ||u^{n+1} - u^n||_inf [mm] (eq. 9)."""
+    rho = np.minimum(np.asarray(rho, dtype=np.float64), 1.0 - 1e-12)
+    return rho / (1.0 - rho) * np.asarray(max_change)
+
+
+def rayleigh_lowest(du_dot_df: float, du_m_du: float, lam_max: float) -> float | None:
+    """Estimate of lambda_min = -du.df / du.M du [1/s^2] (K du ~ -df); None when not meaningful."""
+    if not (du_m_du > 0.0) or not math.isfinite(du_dot_df):
+        return None
+    lam = -du_dot_df / du_m_du
+    if not (lam > 0.0):
+        return None
+    return min(lam, lam_max)
+
+
+def load_ramp(step: int, ramp_steps: int) -> float:
+    """Smooth load factor in [0, 1]: (1 - cos(pi s))/2 with s = step / ramp_steps, then 1."""
+    if ramp_steps <= 0 or step >= ramp_steps:
+        return 1.0
+    return 0.5 * (1.0 - math.cos(math.pi * step / ramp_steps))

@@ -1,0 +1,132 @@
+"""The arrays one relaxation step needs, derived once from a preprocessing Model (NumPy only).
+
+* **Fictitious mass** (adaptive DR, Joldes et al. 2011): in dynamic relaxation the mass only shapes the
+  path to the static solution, so each integration point's density is scaled so that its critical time
+  step equals ``dt * safety``. Every point then runs at its own stability limit; very soft regions
+  (ventricles, E = 10 Pa) no longer hold back convergence.
+* **Gather lists**: integration point q writes w_q P_q grad phi_j into a per-pair buffer; node j sums its
+  own pairs in a fixed order, so forces are bitwise reproducible (no atomics).
+* **Exact essential BCs**: MLS does not interpolate, so the constraint is on the *approximated*
+  displacement at each loaded node b, sum_j Phi_bj u_j = ubar_b. After each explicit update the
+  nodal parameters are projected onto that constraint in the metric of M,
+  u <- u + M^-1 Phi_B^T (Phi_B M^-1 Phi_B^T)^-1 (ubar - Phi_B u). At a fixed point M^-1 f lies in the
+  range of M^-1 Phi_B^T, i.e. the constrained equilibrium (Lagrange multipliers = reactions).
+* **Contact**: contact nodes, the skull's signed distance field and each node's initial offset.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class System:
+    dim: int
+    n_nodes: int
+    X: np.ndarray  # (N, d) mm, reference node positions
+    mass: np.ndarray  # (N,) fictitious lumped mass, consistent unit Pa s^2 mm^(d-2)
+    ptr: np.ndarray  # (Q+1,) int32, CSR of point supports
+    idx: np.ndarray  # (nnz,) int32, node of each pair
+    grad: np.ndarray  # (nnz, d) 1/mm, grad phi_j(x_q)
+    w: np.ndarray  # (Q,) mm^d, quadrature weights
+    mu: np.ndarray  # (Q,) Pa
+    kappa: np.ndarray  # (Q,) Pa
+    nptr: np.ndarray  # (N+1,) int32, CSR node -> its pairs
+    npair: np.ndarray  # (nnz,) int32, pair ids grouped by node, ascending
+    free: np.ndarray  # (N,) int32, 1 where the node is not loaded (Rayleigh quotient)
+    # essential BCs
+    bnode: np.ndarray  # (B,) int32, loaded nodes
+    bptr: np.ndarray  # (B+1,) int32, CSR of Phi_B rows
+    bidx: np.ndarray  # (nnzB,) int32
+    bphi: np.ndarray  # (nnzB,) shape function values
+    ubar: np.ndarray  # (B, d) mm, final enforced displacement
+    ainv: np.ndarray  # (B, B), (Phi_B M^-1 Phi_B^T)^-1
+    cnode: np.ndarray  # (K,) int32, nodes touched by the EBC correction
+    cptr: np.ndarray  # (K+1,) int32
+    cb: np.ndarray  # (nnzC,) int32, row b of Phi_B
+    cphi: np.ndarray  # (nnzC,) Phi_bj
+    # contact
+    knode: np.ndarray  # (Kc,) int32, contact nodes
+    koff: np.ndarray  # (Kc,) mm, allowed signed distance (initial value, >= 0)
+    sdf: np.ndarray  # (n_sdf,) mm, flattened (C order) signed distance grid
+    sdf_shape: np.ndarray  # (d,) int32
+    sdf_origin: np.ndarray  # (d,) mm
+    sdf_spacing: np.ndarray  # (d,) mm
+    dt: float  # s
+    lam_max: float  # 1/s^2, bound on the largest eigenvalue of M^-1 K
+
+    @property
+    def n_points(self) -> int:
+        return len(self.w)
+
+
+def fictitious_density_scale(dt_points: np.ndarray, dt: float, safety: float) -> np.ndarray:
+    """(Q,) factor s_q on rho so that point q's critical step becomes dt * safety: (dt safety / dt_q)^2
+    (the critical step scales with sqrt(rho))."""
+    return (dt * safety / dt_points) ** 2
+
+
+def build_system(model, mass_scaling: bool = True, safety: float = 1.1) -> System:
+    d = model.dim
+    sf = model.sf
+    N = model.n_nodes
+    counts = sf.counts()
+    dt = model.dt
+    scale = fictitious_density_scale(model.dt_points, dt, safety) if mass_scaling else np.ones(model.n_points)
+    # consistent units: rho [kg/m^3] * 1e-6 = Pa s^2 / mm^2; times w [mm^d] -> Pa s^2 mm^(d-2)
+    share = model.density * 1e-6 * scale * model.weights / counts
+    mass = np.bincount(sf.indices, weights=np.repeat(share, counts), minlength=N)
+    npair = np.argsort(sf.indices, kind="stable").astype(np.int32)
+    nptr = np.concatenate([[0], np.cumsum(np.bincount(sf.indices, minlength=N))]).astype(np.int32)
+    loaded = model.loading.loaded
+    bnode = np.flatnonzero(loaded).astype(np.int32)
+    Phi = model.node_sf.matrix(N).tocsr()[bnode]
+    Phi.sort_indices()
+    if len(bnode):
+        Minv = 1.0 / mass
+        A = (Phi.multiply(Minv[None, :]) @ Phi.T).toarray()
+        ainv = np.linalg.inv(A)
+    else:
+        ainv = np.zeros((0, 0))
+    PhiT = Phi.T.tocsr()
+    PhiT.sort_indices()
+    touched = np.flatnonzero(np.diff(PhiT.indptr) > 0).astype(np.int32)
+    sub = PhiT[touched]
+    contact = np.flatnonzero(model.loading.contact).astype(np.int32)
+    dom = model.domain
+    X = model.nodes
+    koff = np.maximum(dom.skull_distance(X[contact]), 0.0) if len(contact) else np.zeros(0)
+    return System(
+        dim=d,
+        n_nodes=N,
+        X=X,
+        mass=mass,
+        ptr=sf.indptr.astype(np.int32),
+        idx=sf.indices.astype(np.int32),
+        grad=sf.grad,
+        w=model.weights,
+        mu=model.mu,
+        kappa=model.kappa,
+        nptr=nptr,
+        npair=npair,
+        free=(~loaded).astype(np.int32),
+        bnode=bnode,
+        bptr=Phi.indptr.astype(np.int32),
+        bidx=Phi.indices.astype(np.int32),
+        bphi=Phi.data.astype(np.float64),
+        ubar=model.loading.prescribed[bnode],
+        ainv=ainv,
+        cnode=touched,
+        cptr=sub.indptr.astype(np.int32),
+        cb=sub.indices.astype(np.int32),
+        cphi=sub.data.astype(np.float64),
+        knode=contact,
+        koff=koff,
+        sdf=dom.skull.ravel().astype(np.float64),
+        sdf_shape=np.array(dom.skull.shape, np.int32),
+        sdf_origin=dom.sdf_origin,
+        sdf_spacing=dom.spacing,
+        dt=dt,
+        lam_max=(2.0 / (dt * safety)) ** 2,
+    )
