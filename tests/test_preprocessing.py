@@ -1,0 +1,155 @@
+"""Integration grid, FCM, image orientation, time step, lumped mass, loading."""
+import nibabel as nib
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from preprocessing import InputError, build_model, classify, load_image
+from preprocessing.domain import boundary_integral, make_domain
+from preprocessing.fcm import fuzzy_c_means
+from preprocessing.integration import build_integration
+from preprocessing.mask import compute_mask
+from tests.phantoms import brain_phantom
+
+
+def disc_domain(spacing=(1.0, 1.0)):
+    x, y = np.meshgrid(np.arange(60), np.arange(48), indexing="ij")
+    mask = ((x - 30) / 26.0) ** 2 + ((y - 24) / 20.0) ** 2 <= 1
+    return make_domain(mask, spacing, [-10.0, 5.0])
+
+
+@pytest.mark.parametrize("gauss", [1, 2, 3])
+def test_integration_weights_sum_to_the_exact_area_and_first_moments(gauss):
+    dom = disc_domain()
+    ip = build_integration(dom, cell_size=3.0, gauss_per_cell=gauss)
+    assert dom.contains(ip.positions).all()
+    np.testing.assert_allclose(ip.weights.sum(), dom.volume, rtol=1e-12)
+    # first moments of the voxel union (exact for voxel-aligned cells)
+    exact = dom.inside_voxels().sum(axis=0) * dom.voxel_volume
+    np.testing.assert_allclose((ip.weights[:, None] * ip.positions).sum(axis=0), exact, rtol=1e-12)
+
+
+def test_divergence_theorem_on_a_linear_field():
+    """sum_q w_q div v = flux of v through the voxel faces, v(x) = A x + b."""
+    dom = disc_domain(spacing=(0.8, 1.2))
+    A = np.array([[0.3, -1.1], [0.7, 2.0]])
+    ip = build_integration(dom, cell_size=2.4, gauss_per_cell=2)
+    volume_side = np.trace(A) * ip.weights.sum()
+    flux = boundary_integral(dom, lambda x: x @ A.T + np.array([0.5, -2.0]))
+    np.testing.assert_allclose(volume_side, flux, rtol=1e-10)
+
+
+def test_fcm_classifies_a_blurred_noisy_phantom_and_keeps_class_order():
+    img, mask, labels = brain_phantom(shape=(120, 100), blur=1.0, noise=0.03)
+    x = img[mask][:, None]
+    init = np.array([[0.45], [0.15], [0.85]])  # parenchyma, ventricles, tumour
+    res = fuzzy_c_means(x, init)
+    np.testing.assert_allclose(res.memberships.sum(axis=1), 1.0, atol=1e-12)
+    assert res.converged
+    acc = np.mean(np.argmax(res.memberships, axis=1) == labels[mask])
+    assert acc >= 0.95, acc
+    # naming the classes in another order permutes the memberships the same way
+    perm = [2, 0, 1]
+    res2 = fuzzy_c_means(x, init[perm])
+    np.testing.assert_allclose(res2.memberships, res.memberships[:, perm], atol=1e-5)
+
+
+def _nifti_model(tmp_path, data, affine, name):
+    p = tmp_path / name
+    nib.save(nib.Nifti1Image(data, affine), p)
+    im = load_image(str(p))
+    mask = compute_mask(im.data)
+    cl = classify(im, [], mask, ["parenchyma", "ventricles", "tumour"], [0.5, 0.1, 0.9])
+    return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, 4.0, 4.0, 1, 2.0, True)
+
+
+def test_flipped_or_permuted_affine_gives_the_same_world_model(tmp_path):
+    img, _, _ = brain_phantom(shape=(60, 50), noise=0.0)
+    vol = np.repeat(img[:, :, None], 1, axis=2).astype(np.float32)
+    A = np.diag([1.0, 1.0, 1.0, 1.0])
+    A[:3, 3] = [-30.0, -20.0, 4.0]
+    ref = _nifti_model(tmp_path, vol, A, "ref.nii.gz")
+    # x flipped: voxel i now holds what was at nx-1-i, affine maps it to the same world point
+    B = A.copy()
+    B[0, 0] = -1.0
+    B[0, 3] = A[0, 3] + (vol.shape[0] - 1)
+    flipped = _nifti_model(tmp_path, vol[::-1].copy(), B, "flip.nii.gz")
+    # x and y swapped in storage
+    P = np.zeros((4, 4))
+    P[0, 1] = P[1, 0] = P[2, 2] = P[3, 3] = 1.0
+    P[:3, 3] = A[:3, 3]
+    swapped = _nifti_model(tmp_path, vol.transpose(1, 0, 2).copy(), P, "swap.nii.gz")
+    for other in (flipped, swapped):
+        np.testing.assert_allclose(np.sort(other.nodes, axis=0), np.sort(ref.nodes, axis=0), atol=1e-9)
+        np.testing.assert_allclose(other.weights.sum(), ref.weights.sum(), rtol=1e-12)
+        np.testing.assert_allclose(np.sort(other.E), np.sort(ref.E), rtol=1e-9)
+
+
+def phantom_model(**kw):
+    img, mask, _ = brain_phantom(shape=(70, 56), noise=0.0)
+    from preprocessing.image import Image
+
+    im = Image(img, np.ones(2), np.zeros(2), np.eye(3), "phantom")
+    cl = classify(im, [], mask, ["parenchyma", "ventricles", "tumour"], [0.5, 0.1, 0.9])
+    args = dict(node_spacing=4.0, cell_size=4.0, loading={"type": "craniotomy", "centre": [60.0, 28.0], "radius": 15.0, "depth": 3.0})
+    args.update(kw)
+    return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, **args)
+
+
+def test_lumped_mass_conserves_total_mass():
+    m = phantom_model()
+    # kg per mm thickness: rho [kg/m^3] * area [mm^2] * 1e-9
+    np.testing.assert_allclose(m.mass.sum(), 1000.0 * m.weights.sum() * 1e-9, rtol=1e-12)
+
+
+def test_stable_time_step_bounds_the_largest_eigenvalue():
+    """dt_q (Joldes et al. 2012) is a lower bound of the true critical step 2/sqrt(lambda_max(M^-1 K))."""
+    from taichi_kernels.reference import internal_forces
+    from taichi_kernels.system import build_system
+
+    m = phantom_model(node_spacing=6.0, cell_size=6.0)
+    s = build_system(m, mass_scaling=False)
+    n = m.n_nodes * 2
+    K = np.zeros((n, n))
+    h = 1e-7
+    for k in range(n):
+        u = np.zeros(n)
+        u[k] = h
+        fp, _ = internal_forces(s, u.reshape(-1, 2))
+        fm, _ = internal_forces(s, -u.reshape(-1, 2))
+        K[:, k] = -(fp - fm).ravel() / (2 * h)
+    Minv = np.repeat(1.0 / s.mass, 2)
+    lam = np.max(np.abs(np.linalg.eigvals(Minv[:, None] * K)))
+    dt_true = 2.0 / np.sqrt(lam)
+    assert m.dt_points.min() <= dt_true
+    assert m.dt_points.min() >= dt_true / 6.0, (m.dt_points.min(), dt_true)
+    # undamped explicit run of the linearised model: stable at dt, blows up at 1.2x the critical step
+    def run(dt, steps=3000):
+        rng = np.random.default_rng(0)
+        u0 = rng.standard_normal(n) * 1e-3
+        up, uc = u0.copy(), u0.copy()
+        with np.errstate(all="ignore"):
+            for _ in range(steps):
+                un = 2 * uc - up - dt * dt * Minv * (K @ uc)
+                up, uc = uc, un
+                if not np.abs(uc).max() < 1e6:
+                    return np.inf
+        return np.abs(uc).max()
+    assert run(m.dt) < 1e-2
+    assert run(1.2 * dt_true) > 1e3
+
+
+def test_craniotomy_loads_the_surface_near_the_centre_inward():
+    m = phantom_model()
+    ld = m.loading
+    assert ld.loaded.any() and not (ld.loaded & ld.contact).any()
+    assert np.all(m.surface[ld.loaded])
+    assert np.all(np.einsum("nd,nd->n", ld.prescribed[ld.loaded], m.normals[ld.loaded]) < 0)  # inward
+    np.testing.assert_allclose(np.linalg.norm(ld.prescribed, axis=1).max(), 3.0, rtol=0.05)
+    with pytest.raises(InputError, match="from the brain surface"):
+        phantom_model(loading={"type": "craniotomy", "centre": [300.0, 300.0], "radius": 15.0, "depth": 3.0})
+
+
+def test_spacing_too_coarse_is_an_error():
+    with pytest.raises(InputError, match="node_spacing"):
+        phantom_model(node_spacing=40.0)
