@@ -1,0 +1,39 @@
+"""Small models for kernel and physics tests."""
+import numpy as np
+
+from preprocessing import build_model, classify
+from preprocessing.image import Image
+
+
+def uniform_classification(mask):
+    from preprocessing.model import Classification
+
+    u = np.zeros((1,) + mask.shape)
+    u[0][mask] = 1.0
+    return Classification(("tissue",), u, np.array([[1.0]]), 0)
+
+
+def block_model(shape=(15, 10, 0), spacing=2.0, node_spacing=2.0, cell_size=2.0, E=3000.0, nu=0.49, loading=None,
+                contact=True, dilatation=2.0):
+    """A box of shape voxels (3D if shape[2] > 0) with uniform material."""
+    dims = [s for s in shape if s > 0]
+    mask = np.ones(dims, bool)
+    mask = np.pad(mask, 2)
+    d = len(dims)
+    im = Image(mask.astype(float), np.full(d, spacing), np.zeros(d), np.eye(d + 1), "block")
+    cl = uniform_classification(mask)
+    return build_model(im, mask, cl, [E], [nu], 1000.0, node_spacing, cell_size, 1, dilatation, True, loading=loading, contact=contact)
+
+
+def face_loading(model_kw, faces):
+    """Surface-displacement loading on whole box faces: faces = {(axis, side): vector}, side 0 low / 1 high."""
+    base = block_model(**model_kw)
+    X = base.nodes[base.surface]
+    lo, hi = base.nodes.min(axis=0), base.nodes.max(axis=0)
+    pts, vec = [], []
+    for (axis, side), v in faces.items():
+        level = lo[axis] if side == 0 else hi[axis]
+        on = np.abs(X[:, axis] - level) < 1e-9
+        pts.append(X[on])
+        vec.append(np.broadcast_to(np.asarray(v, float), X[on].shape))
+    return {"type": "surface-displacements", "points": np.concatenate(pts), "vectors": np.concatenate(vec), "match_distance": 1e-6}

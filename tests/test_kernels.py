@@ -1,0 +1,137 @@
+"""Taichi kernels against the NumPy reference, patch test, reproducibility, DR against Newton."""
+import numpy as np
+import pytest
+
+from app.solve import relax
+from taichi_kernels import reference
+from taichi_kernels.neohookean import first_piola_kirchhoff, strain_energy_density
+from taichi_kernels.system import build_system
+from tests.models import block_model, face_loading
+
+
+def test_stress_is_the_derivative_of_the_energy():
+    rng = np.random.default_rng(0)
+    for d in (2, 3):
+        F = np.eye(d)[None] + 0.2 * rng.standard_normal((5, d, d))
+        mu, kappa = np.full(5, 1000.0), np.full(5, 5e4)
+        P = first_piola_kirchhoff(F, mu, kappa)
+        h = 1e-6
+        for a in range(d):
+            for b in range(d):
+                E = np.zeros((d, d))
+                E[a, b] = h
+                dU = (strain_energy_density(F + E, mu, kappa) - strain_energy_density(F - E, mu, kappa)) / (2 * h)
+                np.testing.assert_allclose(P[:, a, b], dU, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("shape", [(9, 7, 0), (6, 5, 4)])
+def test_taichi_step_matches_numpy_reference(taichi_f64, shape):
+    from taichi_kernels.solver import TLEDSolver
+
+    m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(0, 1): [0.5] + [0.0] * (len(shape) - (shape[2] == 0) - 1)}))
+    s = build_system(m)
+    rng = np.random.default_rng(5)
+    u_prev = 0.05 * rng.standard_normal(m.nodes.shape)
+    u = u_prev + 0.01 * rng.standard_normal(m.nodes.shape)
+    sol = TLEDSolver(s, 10)
+    sol.reset()
+    sol.u[0].from_numpy(u_prev)
+    sol.u[1].from_numpy(u)
+    sol.step(0.95, 0.3 * s.dt**2, 0.7)
+    ref, f_ref, _, _ = reference.relaxation_step(s, u_prev, u, 0.95, 0.3 * s.dt**2, 0.7)
+    np.testing.assert_allclose(sol.displacement(), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(sol.f[0].to_numpy(), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
+
+
+@pytest.mark.parametrize("shape", [(16, 14, 0), (14, 14, 14)])
+def test_patch_test_linear_field(shape):
+    """u = A X gives F = I + A at every integration point, and zero force at nodes deep inside (symmetric
+    lattice: nodes and Gauss points coincide, so integration is consistent there)."""
+    m = block_model(shape=shape)
+    s = build_system(m)
+    d = m.dim
+    A = 0.02 * np.arange(1, d * d + 1).reshape(d, d) / d
+    u = m.nodes @ A.T
+    F = reference.deformation_gradients(s, u)
+    np.testing.assert_allclose(F, np.broadcast_to(np.eye(d) + A, F.shape), atol=1e-10)
+    f, _ = reference.internal_forces(s, u)
+    depth = -m.domain.signed_distance(m.nodes)
+    deep = depth > 2 * m.radii.max() + 1.0
+    assert deep.sum() >= 4
+    scale = np.abs(f).max()
+    assert np.abs(f[deep]).max() <= 1e-10 * scale
+
+
+def test_forces_are_bitwise_reproducible(taichi_f64):
+    from taichi_kernels.solver import TLEDSolver
+
+    m = block_model(shape=(20, 14, 0), loading=face_loading({"shape": (20, 14, 0)}, {(1, 1): [0.0, -1.0]}))
+    out = []
+    for _ in range(2):
+        sol = TLEDSolver(build_system(m), 300)
+        for n in range(300):
+            sol.step(0.97, 0.5 * m.dt**2, min(1.0, n / 100))
+        out.append(sol.displacement())
+    assert np.array_equal(out[0], out[1])
+
+
+def newton_reference(s, node_sf, n_iter=30):
+    """Static equilibrium with Phi_B u = ubar by Newton on the KKT system (finite-difference stiffness)."""
+    N, d = s.n_nodes, s.dim
+    Phi = node_sf.matrix(N).toarray()[s.bnode]
+    C = np.kron(Phi, np.eye(d))  # rows (b, a) on dofs (j, a)
+    ubar = s.ubar.ravel()
+    n = N * d
+    u = np.zeros(n)
+    lam = np.zeros(len(ubar))
+    for _ in range(n_iter):
+        f, _ = reference.internal_forces(s, u.reshape(N, d))
+        f = f.ravel()
+        K = np.zeros((n, n))
+        h = 1e-7
+        for k in range(n):
+            e = np.zeros(n)
+            e[k] = h
+            K[:, k] = -(reference.internal_forces(s, (u + e).reshape(N, d))[0].ravel() - reference.internal_forces(s, (u - e).reshape(N, d))[0].ravel()) / (2 * h)
+        # stationarity: -f - C^T lam = 0 ; constraint C u = ubar
+        r1 = -f - C.T @ lam
+        r2 = C @ u - ubar
+        KKT = np.block([[K, -C.T], [C, np.zeros((len(ubar), len(ubar)))]])
+        step = np.linalg.solve(KKT, -np.concatenate([r1, r2]))
+        u += step[:n]
+        lam += step[n:]
+        if np.abs(step[:n]).max() < 1e-10:
+            break
+    return u.reshape(N, d)
+
+
+def test_dynamic_relaxation_reaches_the_newton_solution(taichi_f64):
+    from taichi_kernels.solver import TLEDSolver
+
+    kw = {"shape": (8, 5, 0), "contact": False}
+    m = block_model(**kw, loading=face_loading(kw, {(0, 0): [0.0, 0.0], (0, 1): [1.2, 0.4]}))
+    s = build_system(m)
+    u_newton = newton_reference(s, m.node_sf)
+    tol = 1e-4
+    run = relax(TLEDSolver(s, 20000), tol, 50, 20000, ramp_steps=50)
+    approx_dr = m.node_sf.interpolate(run.nodal)
+    approx_nt = m.node_sf.interpolate(u_newton)
+    assert run.converged
+    assert np.abs(approx_dr - approx_nt).max() <= 10 * tol
+    # the loaded nodes carry the prescribed *approximated* displacement
+    np.testing.assert_allclose(approx_dr[s.bnode], s.ubar, atol=1e-9)
+
+
+def test_exact_essential_bcs_beat_naive_nodal_imposition(taichi_f64):
+    """Setting nodal parameters to the prescribed values leaves an error in the approximated field;
+    the projection removes it."""
+    kw = {"shape": (10, 6, 0), "contact": False}
+    m = block_model(**kw, loading=face_loading(kw, {(0, 0): [0.0, 0.0], (0, 1): [1.0, 0.5]}))
+    s = build_system(m)
+    u = np.zeros(m.nodes.shape)
+    u[s.bnode] = s.ubar  # naive
+    naive_err = np.abs(m.node_sf.interpolate(u)[s.bnode] - s.ubar).max()
+    exact = reference.impose_essential(s, u, 1.0)
+    exact_err = np.abs(m.node_sf.interpolate(exact)[s.bnode] - s.ubar).max()
+    assert naive_err > 0.05
+    assert exact_err < 1e-12
