@@ -110,14 +110,9 @@ def main(argv=None) -> int:
             return cmd_sweep(args)
         if args.command == "view":
             return cmd_view(args)
-        if args.command == "verify":
-            from .verify import main as verify_main
-
-            return verify_main(args.out or os.path.join("out", "verify"))
-        if args.command == "bench":
-            from .bench import main as bench_main
-
-            return bench_main(args.out or os.path.join("out", "bench"))
+        if args.command in ("verify", "bench"):
+            issue = {"verify": 5, "bench": 6}[args.command]
+            raise InputError(f"mtled {args.command} is not implemented yet (issue {issue})")
     except InputError as exc:
         if args.debug:
             traceback.print_exc()

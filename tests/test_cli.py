@@ -1,0 +1,127 @@
+"""End-to-end CLI on a tiny case: results file, recording read back, bad inputs, warp."""
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from preprocessing.fields import warp_image
+from tests.phantoms import brain_phantom
+
+CASE = """
+[image]
+path = "img.npy"
+spacing = [1.0, 1.0]
+
+[classes]
+init = [0.5, 0.1, 0.9]
+
+[discretisation]
+node_spacing = 4.0
+cell_size = 4.0
+
+[loading]
+type = "craniotomy"
+centre = [64.0, 28.0]
+radius = 15.0
+depth = 3.0
+
+[solver]
+max_steps = 4000
+log_every = 200
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    d = tmp_path_factory.mktemp("case")
+    img, _, _ = brain_phantom(shape=(70, 56))
+    np.save(d / "img.npy", img)
+    (d / "case.toml").write_text(CASE)
+    return d
+
+
+def mtled(*args, cwd=None):
+    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="0")
+    return subprocess.run([sys.executable, "-m", "app", *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
+
+
+def test_run_writes_results_and_recording(tiny):
+    import pyarrow.compute as pc
+    import rerun as rr
+
+    out = tiny / "out"
+    p = mtled("run", str(tiny / "case.toml"), "--out", str(out), "--set", "solver.tolerance=0.02")
+    assert p.returncode == 0, p.stderr
+    with h5py.File(out / "result.h5") as f:
+        assert f.attrs["converged"] and f.attrs["steps"] > 0
+        assert "tolerance = 0.02" in f.attrs["case"]
+        N = f["nodes/position"].shape[0]
+        assert f["nodes/displacement"].shape == (N, 2)
+        field = f["field/displacement"][()]
+        assert field.shape == (70, 56, 2)
+        inside = np.isfinite(field[..., 0])
+        assert np.isnan(field[~inside]).all() and inside.sum() > 1000
+        np.testing.assert_allclose(np.nanmax(np.linalg.norm(field, axis=-1)), 3.0, rtol=0.1)  # the enforced peak
+        assert f["classification/membership"].shape == (3, 70, 56)
+        mc = f["convergence/max_displacement_change"][()]
+        est = f["convergence/estimated_error"][()]
+        assert len(mc) == f.attrs["steps"] and (est[-50:] < 0.02).all()
+        np.testing.assert_allclose(f["integration/weight"][()].sum(), inside.sum(), rtol=1e-12)
+    rec = rr.chunk.RrdReader(str(out / "recording.rrd"))
+    chunks = rec.stream().filter(content="/convergence/max_displacement_change", is_static=False).to_chunks()
+    pairs = []
+    for c in chunks:
+        b = c.to_record_batch()
+        pairs += list(zip(b.column("step").to_pylist(), pc.list_flatten(b.column("Scalars:scalars")).to_pylist()))
+    pairs.sort()
+    np.testing.assert_allclose([v for _, v in pairs], mc, rtol=1e-12)
+    for path in ("/image/preoperative", "/image/membership/tumour", "/image/displacement_magnitude", "/image/warped", "/model/nodes", "/model/displacement"):
+        assert rec.stream().filter(content=path).to_chunks(), path
+
+
+@pytest.mark.parametrize(
+    "case_edit,message",
+    [
+        (("[solver]", "[solver]\nbogus = 1"), "unknown key [solver] bogus"),
+        (("max_steps = 4000", "max_steps = 4000\ntolerance = -1.0"), "tolerance"),
+        (("node_spacing = 4.0", "node_spacing = 0.0"), "node_spacing"),
+        (("init = [0.5, 0.1, 0.9]", "init = [0.5, 0.1]"), "init"),
+        (("type = \"craniotomy\"", "type = \"magic\""), "type"),
+        (("centre = [64.0, 28.0]", "centre = [500.0, 500.0]"), "from the brain surface"),
+        (("path = \"img.npy\"", "path = \"missing.npy\""), "no such file"),
+        (("[solver]", "[solver]\narch = \"tpu\""), "arch"),
+        (("[image]", "[image"), "TOML syntax"),
+        (("node_spacing = 4.0", "node_spacing = 60.0"), "too coarse"),
+    ],
+)
+def test_bad_input_is_one_error_line_and_exit_2(tiny, tmp_path, case_edit, message):
+    text = CASE.replace(*case_edit)
+    (tmp_path / "case.toml").write_text(text)
+    if os.path.exists(tiny / "img.npy"):
+        os.symlink(tiny / "img.npy", tmp_path / "img.npy")
+    p = mtled("run", str(tmp_path / "case.toml"), "--out", str(tmp_path / "out"))
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], p.stderr
+    assert not (tmp_path / "out" / "result.h5").exists()
+
+
+def test_warp_of_a_translation_reproduces_the_shifted_image():
+    x, y = np.meshgrid(np.arange(40.0), np.arange(30.0), indexing="ij")
+    img = np.exp(-((x - 18) ** 2 + (y - 14) ** 2) / 30.0)
+    spacing = np.array([0.5, 0.5])
+    t = np.array([1.5, -1.0])  # mm = 3 and -2 voxels
+    field = np.broadcast_to(t, img.shape + (2,))
+    warped = warp_image(img, spacing, field)
+    expected = np.exp(-((x - 21) ** 2 + (y - 12) ** 2) / 30.0)
+    np.testing.assert_allclose(warped[5:-5, 5:-5], expected[5:-5, 5:-5], atol=1e-12)
+
+
+def test_set_values_are_parsed_as_toml():
+    from app.case import parse_value
+
+    assert parse_value("3") == 3 and parse_value("0.5") == 0.5 and parse_value("true") is True
+    assert parse_value("[1, 2]") == [1, 2] and parse_value("\"f32\"") == "f32" and parse_value("f32") == "f32"
