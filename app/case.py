@@ -161,7 +161,8 @@ def resolve(raw: dict, path: str) -> dict:
     # materials per class
     mats = raw.get("materials", {})
     for n in names:
-        m = mats.get(n, PAPER_MATERIALS.get(n))
+        given_m = mats.get(n)
+        m = {**PAPER_MATERIALS.get(n, {}), **given_m} if isinstance(given_m, dict) else given_m if given_m is not None else PAPER_MATERIALS.get(n)
         if m is None:
             raise InputError(f"{path}: [materials] {n}: no material for class '{n}' (give {{ E = ..., nu = ... }})")
         if not isinstance(m, dict) or set(m) - {"E", "nu"} or not {"E", "nu"} <= set(m):

@@ -125,3 +125,19 @@ def test_set_values_are_parsed_as_toml():
 
     assert parse_value("3") == 3 and parse_value("0.5") == 0.5 and parse_value("true") is True
     assert parse_value("[1, 2]") == [1, 2] and parse_value("\"f32\"") == "f32" and parse_value("f32") == "f32"
+
+
+def test_sweep_writes_one_row_per_combination(tiny, tmp_path):
+    import csv
+
+    out = tmp_path / "sweep"
+    p = mtled("sweep", str(tiny / "case.toml"), "--vary", "materials.tumour.E=3000,12000", "--set", "solver.tolerance=0.05",
+              "--out", str(out), "--quiet")
+    assert p.returncode == 0, p.stderr
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert [float(r["materials.tumour.E"]) for r in rows] == [3000.0, 12000.0]
+    assert float(rows[0]["peak_difference_mm"]) == 0.0
+    # displacement loading: a 4x stiffer tumour changes the field by far less than the 3 mm load
+    assert 0.0 < float(rows[1]["peak_difference_mm"]) < 1.0
+    assert all(r["converged"] == "True" for r in rows)
+    assert (out / "recording.rrd").exists()
