@@ -114,7 +114,8 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
 
     t1 = time.perf_counter()
     try:
-        run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"], progress=report)
+        run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"], progress=report,
+                    points=model.points)
     except SolveFailed as exc:
         bar.close()
         if rec is not None:

@@ -39,12 +39,14 @@ def relax(
     adapt_every: int = 10,
     check_every: int = 25,
     progress=None,
+    points=None,
 ) -> Relaxation:
     """Run dynamic relaxation until the estimated error stays below ``tolerance`` [mm] for
     ``consecutive`` steps after the load ramp (eq. 9), or fail.
 
     ``progress(step, max_change, estimated_error)`` is called every ``check_every`` steps with the new
-    history slices, for progress bars and live recordings. Raises :class:`SolveFailed`.
+    history slices, for progress bars and live recordings. ``points`` (Q, d) mm, the integration points,
+    lets a J <= 0 failure name its position. Raises :class:`SolveFailed`.
     """
     sys = solver.sys
     dt, lam_max = sys.dt, sys.lam_max
@@ -83,7 +85,7 @@ def relax(
             if bad_q >= 0 or bad_node >= 0 or not np.all(np.isfinite(mc)):
                 res = snapshot(n)
                 if bad_q >= 0:
-                    x = np.round(sys_points(solver, bad_q), 2).tolist()
+                    x = np.round(points[bad_q], 2).tolist() if points is not None else "unknown"
                     raise SolveFailed(f"diverged: J <= 0 at integration point {bad_q} (x = {x} mm) by step {n}", res)
                 x = np.round(sys.X[max(bad_node, 0)], 2).tolist()
                 raise SolveFailed(f"diverged: non-finite displacement at node {bad_node} (x = {x} mm) by step {n}", res)
@@ -106,6 +108,3 @@ def relax(
         )
     return res
 
-
-def sys_points(solver, q: int) -> np.ndarray:
-    return getattr(solver, "points", np.full(solver.d, np.nan))[q] if hasattr(solver, "points") else np.full(solver.d, np.nan)
