@@ -93,8 +93,12 @@ def build_parser():
     return p
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so the same clean-up as Ctrl-C runs."""
+
+
 def _on_term(signum, frame):
-    raise KeyboardInterrupt
+    raise Terminated
 
 
 def main(argv=None) -> int:
@@ -123,9 +127,10 @@ def main(argv=None) -> int:
             traceback.print_exc()
         print(f"error: simulation failed: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        # the recording is flushed and closed by run_case; result files only ever appear complete
         print("error: interrupted; no result written", file=sys.stderr)
-        return 130
+        return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
     return 0
 
 

@@ -67,26 +67,13 @@ def clean_outputs(out_dir: str) -> None:
             os.remove(p)
 
 
-def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, recorder: Recorder | None = None,
-             write: bool = True) -> RunSummary:
-    """Run ``case``; writes DIR/result.h5 (+ NIfTI for 3D) and DIR/recording.rrd unless ``write`` is false.
-
-    Raises InputError (bad input) or SolveFailed (diverged / not converged: no result file is written).
-    """
+def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
+    """The part of :func:`run_case` that runs with the recording open."""
     from taichi_kernels.solver import TLEDSolver
     from taichi_kernels.system import build_system
 
-    t0 = time.perf_counter()
-    sol_cfg = case["solver"]
-    init_taichi(sol_cfg["arch"], sol_cfg["precision"])
-    prepared = prepare(case)
     model = prepared.model
-    t_pre = time.perf_counter() - t0
-    if write:
-        os.makedirs(out_dir, exist_ok=True)
-        clean_outputs(out_dir)
-    own = recorder is None and write
-    rec = Recorder(os.path.join(out_dir, "recording.rrd"), model.dim) if own else recorder
+    sol_cfg = case["solver"]
     focus = None
     if model.dim == 3:
         c = model.nodes[model.loading.loaded].mean(axis=0) if model.loading.loaded.any() else model.nodes.mean(axis=0)
@@ -96,7 +83,6 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
     system = build_system(model)
     solver = TLEDSolver(system, sol_cfg["max_steps"], sol_cfg["precision"])
     peak = float(np.linalg.norm(model.loading.prescribed, axis=1).max()) if model.loading.loaded.any() else None
-    bar = _Progress(sol_cfg["max_steps"], progress)
     log_every = sol_cfg["log_every"]
     state = {"next_log": 0}
 
@@ -117,22 +103,10 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
         run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"], progress=report,
                     points=model.points)
     except SolveFailed as exc:
-        bar.close()
-        if rec is not None:
+        if rec is not None:  # keep the last state beside the convergence curve
             r = exc.result
             rec.model(r.steps, model.nodes, approximated_at_nodes(model, r.nodal), peak)
-            rec.flush()
-            if own:
-                rec.close()
         raise
-    except BaseException:
-        bar.close()
-        if rec is not None:
-            rec.flush()
-            if own:
-                rec.close()
-        raise
-    bar.close()
     t_solve = time.perf_counter() - t1
     u_nodes = approximated_at_nodes(model, run.nodal)
     field = displacement_field(model, run.nodal)
@@ -140,14 +114,41 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
     if rec is not None:
         rec.model(run.steps, model.nodes, u_nodes, peak)
         rec.finish(run.steps, field, warped)
-        if own:
-            rec.close()
     if write:
         if model.dim == 3:
             results.write_nifti(os.path.join(out_dir, "displacement.nii.gz"), np.nan_to_num(field), prepared.image.affine)
             results.write_nifti(os.path.join(out_dir, "warped.nii.gz"), warped, prepared.image.affine)
         run.seconds = time.perf_counter() - t0
         results.write_results(os.path.join(out_dir, "result.h5"), case_text, model, run, u_nodes, field, warped)
+    return run, t_solve, u_nodes, field, warped
+
+
+def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, recorder: Recorder | None = None,
+             write: bool = True) -> RunSummary:
+    """Run ``case``; writes DIR/result.h5 (+ NIfTI for 3D) and DIR/recording.rrd unless ``write`` is false.
+
+    Raises InputError (bad input) or SolveFailed (diverged / not converged: no result file is written).
+    """
+    t0 = time.perf_counter()
+    sol_cfg = case["solver"]
+    prepared = prepare(case)  # all input validation happens here, before Taichi starts
+    init_taichi(sol_cfg["arch"], sol_cfg["precision"])
+    model = prepared.model
+    t_pre = time.perf_counter() - t0
+    if write:
+        os.makedirs(out_dir, exist_ok=True)
+        clean_outputs(out_dir)
+    own = recorder is None and write
+    rec = Recorder(os.path.join(out_dir, "recording.rrd"), model.dim) if own else recorder
+    bar = _Progress(sol_cfg["max_steps"], progress)
+    try:  # whatever ends the run (failure, Ctrl-C, SIGTERM), the recording is flushed and closed
+        run, t_solve, u_nodes, field, warped = _solve(case, case_text, out_dir, prepared, rec, bar, write, t0)
+    finally:
+        bar.close()
+        if rec is not None:
+            rec.flush()
+            if own:
+                rec.close()
     mag = np.linalg.norm(field[prepared.mask], axis=-1)
     return RunSummary(
         nodes=model.n_nodes,

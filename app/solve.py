@@ -83,6 +83,8 @@ def relax(
             est = dr.estimated_error(mc, rhos[done:n])
             bad_q, bad_node = solver.failure()
             if bad_q >= 0 or bad_node >= 0 or not np.all(np.isfinite(mc)):
+                if progress is not None:  # the diagnostics up to the failure reach the recording
+                    progress(done, mc, est)
                 res = snapshot(n)
                 if bad_q >= 0:
                     x = np.round(points[bad_q], 2).tolist() if points is not None else "unknown"

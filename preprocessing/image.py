@@ -7,6 +7,7 @@ first, so a flipped or permuted affine gives the same world-space model; oblique
 """
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass
 
@@ -35,11 +36,28 @@ class Image:
         return self.origin + idx * self.spacing
 
 
+def _raw_zooms(path, img) -> np.ndarray:
+    """Voxel sizes as stored in the file (nibabel's loaded header has already replaced zeros by 1)."""
+    import nibabel as nib
+
+    n = min(img.ndim, 3)
+    try:
+        with nib.openers.ImageOpener(path) as f:
+            hdr = type(img.header).from_fileobj(f, check=False)
+        return np.asarray(hdr["pixdim"][1 : 1 + n], dtype=np.float64)
+    except Exception:  # another header flavour: trust the loaded one
+        return np.asarray(img.header.get_zooms()[:n], dtype=np.float64)
+
+
 def _nifti(path: str, slice_axis: int | None, slice_index: int | None):
     import nibabel as nib
 
+    quiet = logging.getLogger("nibabel")  # header fixes are logged to stderr; we report them as errors instead
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
     try:
         img = nib.load(path)
+        zooms = _raw_zooms(path, img)
         if img.ndim == 2:  # nibabel keeps 2D images; give them a third axis to reorient
             img = nib.Nifti1Image(np.asarray(img.dataobj)[..., None], img.affine, img.header)
         img = nib.as_closest_canonical(img)
@@ -48,6 +66,10 @@ def _nifti(path: str, slice_axis: int | None, slice_index: int | None):
         raise InputError(f"{path}: no such file") from None
     except Exception as exc:  # nibabel raises many types for truncated/garbled files
         raise InputError(f"{path}: cannot read NIfTI image ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+    finally:
+        quiet.setLevel(level)
+    if not np.all(np.isfinite(zooms) & (zooms > 0)):  # nibabel would silently replace 0 by 1
+        raise InputError(f"{path}: voxel spacing (pixdim) {zooms.tolist()} must be positive")
     while data.ndim > 3 and data.shape[-1] == 1:
         data = data[..., 0]
     if data.ndim != 3:

@@ -50,7 +50,6 @@ def project_contact(sys: System, u: np.ndarray, iterations: int = 2) -> np.ndarr
     if len(sys.knode) == 0:
         return u
     grid = sys.sdf.reshape(tuple(sys.sdf_shape))
-    grads = np.gradient(grid, *sys.sdf_spacing)
     u = u.copy()
     k = sys.knode
     for _ in range(iterations):

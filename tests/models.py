@@ -1,7 +1,7 @@
 """Small models for kernel and physics tests."""
 import numpy as np
 
-from preprocessing import build_model, classify
+from preprocessing import build_model
 from preprocessing.image import Image
 
 

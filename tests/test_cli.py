@@ -1,4 +1,4 @@
-"""End-to-end CLI on a tiny case: results file, recording read back, bad inputs, warp."""
+"""End-to-end CLI on a tiny case: results file, recording read back, warp, sweep (bad inputs: test_reliability)."""
 import os
 import subprocess
 import sys
@@ -80,33 +80,6 @@ def test_run_writes_results_and_recording(tiny):
     np.testing.assert_allclose([v for _, v in pairs], mc, rtol=1e-12)
     for path in ("/image/preoperative", "/image/membership/tumour", "/image/displacement_magnitude", "/image/warped", "/model/nodes", "/model/displacement"):
         assert rec.stream().filter(content=path).to_chunks(), path
-
-
-@pytest.mark.parametrize(
-    "case_edit,message",
-    [
-        (("[solver]", "[solver]\nbogus = 1"), "unknown key [solver] bogus"),
-        (("max_steps = 4000", "max_steps = 4000\ntolerance = -1.0"), "tolerance"),
-        (("node_spacing = 4.0", "node_spacing = 0.0"), "node_spacing"),
-        (("init = [0.5, 0.1, 0.9]", "init = [0.5, 0.1]"), "init"),
-        (("type = \"craniotomy\"", "type = \"magic\""), "type"),
-        (("centre = [64.0, 28.0]", "centre = [500.0, 500.0]"), "from the brain surface"),
-        (("path = \"img.npy\"", "path = \"missing.npy\""), "no such file"),
-        (("[solver]", "[solver]\narch = \"tpu\""), "arch"),
-        (("[image]", "[image"), "TOML syntax"),
-        (("node_spacing = 4.0", "node_spacing = 60.0"), "too coarse"),
-    ],
-)
-def test_bad_input_is_one_error_line_and_exit_2(tiny, tmp_path, case_edit, message):
-    text = CASE.replace(*case_edit)
-    (tmp_path / "case.toml").write_text(text)
-    if os.path.exists(tiny / "img.npy"):
-        os.symlink(tiny / "img.npy", tmp_path / "img.npy")
-    p = mtled("run", str(tmp_path / "case.toml"), "--out", str(tmp_path / "out"))
-    assert p.returncode == 2, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], p.stderr
-    assert not (tmp_path / "out" / "result.h5").exists()
 
 
 def test_warp_of_a_translation_reproduces_the_shifted_image():

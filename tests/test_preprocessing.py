@@ -2,7 +2,6 @@
 import nibabel as nib
 import numpy as np
 import pytest
-from scipy import ndimage
 
 from preprocessing import InputError, build_model, classify, load_image
 from preprocessing.domain import boundary_integral, make_domain
