@@ -86,8 +86,11 @@ def build_parser():
     s.add_argument("--quiet", action="store_true")
     v = sub.add_parser("verify", help="fuzzy mesh-free model against a finite-element model")
     v.add_argument("--out")
-    b = sub.add_parser("bench", help="performance report")
-    b.add_argument("--out")
+    b = sub.add_parser("bench", help="performance report: DIR/bench.json and a summary table")
+    b.add_argument("--out", help="output directory (default out/bench)")
+    b.add_argument("--arch", choices=["cpu", "gpu"], default="cpu")
+    b.add_argument("--precision", choices=["f32", "f64"], default="f64")
+    b.add_argument("--no-scaling", action="store_true", help="skip the step-time scaling study")
     w = sub.add_parser("view", help="open the rerun viewer on a recording")
     w.add_argument("file")
     return p
@@ -114,9 +117,13 @@ def main(argv=None) -> int:
             return cmd_sweep(args)
         if args.command == "view":
             return cmd_view(args)
-        if args.command in ("verify", "bench"):
-            issue = {"verify": 5, "bench": 6}[args.command]
-            raise InputError(f"mtled {args.command} is not implemented yet (issue {issue})")
+        if args.command == "bench":
+            from .bench import SCALING_SPACINGS, run_bench
+
+            run_bench(args.out or os.path.join("out", "bench"), args.arch, args.precision, () if args.no_scaling else SCALING_SPACINGS)
+            return 0
+        if args.command == "verify":
+            raise InputError("mtled verify is not implemented yet (issue 5)")
     except InputError as exc:
         if args.debug:
             traceback.print_exc()

@@ -1,15 +1,19 @@
-"""Taichi kernels for one dynamic-relaxation step, and a small driver that holds the device arrays.
+"""Taichi kernels for one dynamic-relaxation step, in a small ``@ti.data_oriented`` class that holds the
+model in Taichi fields (nodes, integration points, CSR supports and the precomputed MLS gradients).
 
-All kernels take ``ti.types.ndarray`` arguments and the dimension as a template, so each compiles once
-per (d, precision) and serves every model size (no per-model recompilation in sweeps). Floating-point
-precision follows ``ti.init(default_fp=...)``, which the app sets (``precision = "f32" | "f64"``).
+Fields rather than ndarray arguments: a kernel launch with ~30 ndarray arguments costs ~0.6 ms of Python
+overhead in Taichi 1.7 (measured here), more than the whole 2D step; field kernels launch in ~30 us. The
+price is one compilation per model (kernels are instantiated per instance); Taichi's offline cache makes
+that cheap for a model seen before. Floating-point precision follows ``ti.init(default_fp=...)``.
 
 Step = two launches:
   1. ``_forces_update``: per integration point, F = I + sum_j u_j (x) grad phi_j, S (ABAQUS
-     neo-Hookean), P = F S, pair contributions w_q P grad phi_j into a buffer; then per node a gather of
-     its own pairs (fixed order: bitwise reproducible) and the damped update of eq. 5.
+     neo-Hookean), P = F S, stored as w_q P_q (Q d^2 reals, cache-sized); then per node a gather over its
+     own pairs, read node-major (fixed order: bitwise reproducible, no atomics), and the damped update
+     of eq. 5.
   2. ``_constraints``: exact essential BCs (projection, see system.py), frictionless rigid-skull contact,
      and the step's max |u^{n+1} - u^n| and divergence flags.
+The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotate by index, not by copy.
 """
 
 import numpy as np
@@ -17,7 +21,7 @@ import taichi as ti
 
 from .system import System
 
-nd = ti.types.ndarray()
+SERIAL_PAIRS = 60_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores)
 
 
 @ti.func
@@ -33,44 +37,6 @@ def _neo_hookean_pk2(F, mu, kappa, d: ti.template()):
     Jm23 = ti.pow(Jp, -2.0 / 3.0)
     S = mu * Jm23 * (ti.Matrix.identity(float, d) - I1 / 3.0 * Cinv) + kappa * J * (J - 1.0) * Cinv
     return S, J
-
-
-@ti.kernel
-def _forces_update(
-    d: ti.template(),
-    step: ti.i32,
-    alpha: float,
-    beta: float,
-    ptr: nd, idx: nd, grad: nd, w: nd, mu: nd, kappa: nd, pf: nd,
-    nptr: nd, npair: nd, mass: nd,
-    u_prev: nd, u: nd, u_new: nd, f: nd,
-    jmin: nd, bad: nd,
-):
-    for q in range(w.shape[0]):
-        F = ti.Matrix.identity(float, d)
-        for k in range(ptr[q], ptr[q + 1]):
-            j = idx[k]
-            for a in ti.static(range(d)):
-                for b in ti.static(range(d)):
-                    F[a, b] += u[j, a] * grad[k, b]
-        S, J = _neo_hookean_pk2(F, mu[q], kappa[q], d)
-        P = F @ S
-        ti.atomic_min(jmin[step], J)
-        if J <= 0.0:
-            ti.atomic_max(bad[0], q + 1)
-        for k in range(ptr[q], ptr[q + 1]):
-            for a in ti.static(range(d)):
-                acc = 0.0
-                for b in ti.static(range(d)):
-                    acc += P[a, b] * grad[k, b]
-                pf[k, a] = w[q] * acc
-    for j in range(mass.shape[0]):
-        for a in ti.static(range(d)):
-            acc = 0.0
-            for k in range(nptr[j], nptr[j + 1]):
-                acc -= pf[npair[k], a]
-            f[j, a] = acc
-            u_new[j, a] = u[j, a] + alpha * (u[j, a] - u_prev[j, a]) + beta * acc / mass[j]
 
 
 @ti.func
@@ -106,177 +72,236 @@ def _sdf_sample(d: ti.template(), x, sdf: ti.template(), shape: ti.template(), o
     return val, g
 
 
-@ti.kernel
-def _constraints(
-    d: ti.template(),
-    step: ti.i32,
-    ramp: float,
-    n_b: ti.i32,
-    n_c: ti.i32,
-    n_k: ti.i32,
-    mass: nd, u: nd, u_new: nd,
-    bptr: nd, bidx: nd, bphi: nd, ubar: nd, ainv: nd, res: nd, lam: nd,
-    cnode: nd, cptr: nd, cb: nd, cphi: nd,
-    X: nd, knode: nd, koff: nd, sdf: nd, sdf_shape: nd, sdf_origin: nd, sdf_spacing: nd,
-    hist: nd, bad: nd,
-):
-    # essential BCs: residual of the approximated displacement at loaded nodes
-    for b in range(n_b):
-        for a in ti.static(range(d)):
-            acc = ramp * ubar[b, a]
-            for k in range(bptr[b], bptr[b + 1]):
-                acc -= bphi[k] * u_new[bidx[k], a]
-            res[b, a] = acc
-    for b in range(n_b):
-        for a in ti.static(range(d)):
-            acc = 0.0
-            for c in range(n_b):
-                acc += ainv[b, c] * res[c, a]
-            lam[b, a] = acc
-    for i in range(n_c):
-        j = cnode[i]
-        for a in ti.static(range(d)):
-            acc = 0.0
-            for k in range(cptr[i], cptr[i + 1]):
-                acc += cphi[k] * lam[cb[k], a]
-            u_new[j, a] += acc / mass[j]
-    # frictionless rigid skull: project penetrating contact nodes along the distance gradient
-    for i in range(n_k):
-        j = knode[i]
-        x = ti.Vector([0.0] * d)
-        for a in ti.static(range(d)):
-            x[a] = X[j, a] + u_new[j, a]
-        for _ in range(2):
-            val, g = _sdf_sample(d, x, sdf, sdf_shape, sdf_origin, sdf_spacing)
-            gap = val - koff[i]
-            if gap > 0.0:
-                x -= gap * g / ti.max(g.norm(), 1e-30)
-        for a in ti.static(range(d)):
-            u_new[j, a] = x[a] - X[j, a]
-    for j in range(mass.shape[0]):
-        m = 0.0
-        for a in ti.static(range(d)):
-            v = u_new[j, a]
-            if not (v == v) or ti.abs(v) > 1e30:
-                ti.atomic_max(bad[1], j + 1)
-            m = ti.max(m, ti.abs(v - u[j, a]))
-        ti.atomic_max(hist[step], m)
 
-
-@ti.kernel
-def _rayleigh(d: ti.template(), u_prev: nd, u: nd, f_prev: nd, f: nd, mass: nd, free: nd, out: nd):
-    """Serial (reproducible) sums du.df and du.M du over free nodes."""
-    num = 0.0
-    den = 0.0
-    ti.loop_config(serialize=True)
-    for j in range(mass.shape[0]):
-        if free[j] != 0:
-            for a in ti.static(range(d)):
-                du = u[j, a] - u_prev[j, a]
-                num += du * (f[j, a] - f_prev[j, a])
-                den += mass[j] * du * du
-    out[0] = num
-    out[1] = den
-
-
-def _nd(arr: np.ndarray, dtype):
-    a = np.ascontiguousarray(arr)
-    if a.size == 0:  # Taichi rejects empty ndarrays: keep one dummy element, never read
-        a = np.zeros((1,) + a.shape[1:], dtype=a.dtype)
-    t = ti.ndarray(dtype, a.shape)
-    t.from_numpy(a.astype(np.float64 if dtype == ti.f64 else np.float32 if dtype == ti.f32 else np.int32))
-    return t
-
-
+@ti.data_oriented
 class TLEDSolver:
-    """Device arrays for one model and the per-step launches. The app drives the loop.
+    """Taichi fields for one model and the per-step launches. The app drives the loop.
 
-    ``precision`` must match ``ti.init(default_fp=...)``.
+    ``precision`` must match ``ti.init(default_fp=...)``. Call :meth:`close` to free the fields (sweeps).
     """
 
-    def __init__(self, system: System, max_steps: int, precision: str = "f64"):
-        self.sys = system
-        self.real = ti.f64 if precision == "f64" else ti.f32
-        r, i = self.real, ti.i32
-        s = system
-        d = s.dim
-        self.d = d
+    def __init__(self, system: System, max_steps: int, precision: str = "f64", serial_pairs: int = SERIAL_PAIRS):
+        self.sys = s = system
+        # On the CPU a parallel loop costs ~60 us of thread-pool dispatch on this class of machine (more than
+        # a surface-sized loop's work): the surface loops always run serially there, the volume loops when the
+        # model has fewer than ``serial_pairs`` support pairs. GPUs keep every loop parallel.
+        on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
+        self.serial_surface = bool(on_cpu)
+        self.serial_volume = bool(on_cpu and len(s.idx) < serial_pairs)
+        self.real = r = ti.f64 if precision == "f64" else ti.f32
+        self.np_real = np.float64 if precision == "f64" else np.float32
+        self.d = d = s.dim
         self.max_steps = int(max_steps)
-        self.ptr, self.idx, self.grad = _nd(s.ptr, i), _nd(s.idx, i), _nd(s.grad, r)
-        self.w, self.mu, self.kappa = _nd(s.w, r), _nd(s.mu, r), _nd(s.kappa, r)
-        self.pf = ti.ndarray(r, (len(s.idx), d))
-        self.nptr, self.npair, self.mass = _nd(s.nptr, i), _nd(s.npair, i), _nd(s.mass, r)
-        self.free = _nd(s.free, i)
-        N = s.n_nodes
-        self.u = [ti.ndarray(r, (N, d)) for _ in range(3)]  # rotating u^{n-1}, u^n, u^{n+1}
-        self.f = [ti.ndarray(r, (N, d)) for _ in range(2)]
-        self.nb = len(s.bnode)
-        self.bptr = _nd(s.bptr, i)
-        self.bidx, self.bphi = _nd(s.bidx, i), _nd(s.bphi, r)
-        self.ubar = _nd(s.ubar, r)
-        self.ainv = _nd(s.ainv if self.nb else np.zeros((1, 1)), r)
-        self.res, self.lam = ti.ndarray(r, (max(self.nb, 1), d)), ti.ndarray(r, (max(self.nb, 1), d))
-        self.cnode = _nd(s.cnode, i)
-        self.cptr, self.cb, self.cphi = _nd(s.cptr, i), _nd(s.cb, i), _nd(s.cphi, r)
-        self.X = _nd(s.X, r)
-        self.knode = _nd(s.knode, i)
-        self.koff = _nd(s.koff, r)
-        self.sdf, self.sdf_shape = _nd(s.sdf, r), _nd(s.sdf_shape, i)
-        self.sdf_origin, self.sdf_spacing = _nd(s.sdf_origin, r), _nd(s.sdf_spacing, r)
-        self.hist = ti.ndarray(r, (self.max_steps,))
-        self.jmin = ti.ndarray(r, (self.max_steps,))
-        self.bad = ti.ndarray(i, (2,))
-        self.ray = ti.ndarray(r, (2,))
+        self.n_b, self.n_c, self.n_k = len(s.bnode), len(s.cnode), len(s.knode)
+        N, Q, nnz = s.n_nodes, s.n_points, len(s.idx)
+        fb = ti.FieldsBuilder()
+        i32 = ti.i32
+
+        def field(dtype, shape):
+            shape = tuple(max(int(n), 1) for n in np.atleast_1d(shape))  # Taichi has no empty fields
+            f = ti.field(dtype)
+            fb.dense((ti.i, ti.ij, ti.ijk)[len(shape) - 1], shape).place(f)
+            return f
+
+        # model (static)
+        self.ptr, self.idx, self.grad = field(i32, Q + 1), field(i32, nnz), field(r, (nnz, d))
+        self.w, self.mu, self.kappa = field(r, Q), field(r, Q), field(r, Q)
+        self.wP = field(r, (Q, d, d))  # w_q P_q, the only per-point output of the first pass
+        # node-major copies of the pairs so the gather pass reads them contiguously
+        self.nptr, self.gradT, self.qT = field(i32, N + 1), field(r, (nnz, d)), field(i32, nnz)
+        self.mass, self.free = field(r, N), field(i32, N)
+        self.bptr, self.bidx, self.bphi = field(i32, self.n_b + 1), field(i32, len(s.bidx)), field(r, len(s.bphi))
+        self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (self.n_b, self.n_b))
+        self.res, self.lam = field(r, (self.n_b, d)), field(r, (self.n_b, d))
+        self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
+        self.X, self.knode, self.koff = field(r, (N, d)), field(i32, self.n_k), field(r, self.n_k)
+        self.sdf, self.sdf_shape = field(r, len(s.sdf)), field(i32, d)
+        self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
+        # state
+        self.u = field(r, (3, N, d))  # slots: see _slots
+        self.f = field(r, (2, N, d))  # f(u^n) in slot step % 2
+        self.hist, self.jmin = field(r, self.max_steps), field(r, self.max_steps)
+        self.bad = field(i32, 2)
+        self.ray = field(r, 2)
+        self._tree = fb.finalize()
+        rows = np.repeat(np.arange(Q, dtype=np.int32), np.diff(s.ptr))
+        self._load(self.gradT, s.grad[s.npair])
+        self._load(self.qT, rows[s.npair])
+        for name in ("ptr", "idx", "grad", "w", "mu", "kappa", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
+                     "cnode", "cptr", "cb", "cphi", "X", "knode", "koff", "sdf", "sdf_shape", "sdf_origin", "sdf_spacing"):
+            self._load(getattr(self, name), getattr(s, name))
+        self._load(self.ainv, s.ainv if self.n_b else np.zeros((1, 1)))
         self.reset()
+
+    def _load(self, f, a):
+        a = np.asarray(a)
+        if a.size == 0:
+            return
+        full = np.zeros(f.shape, dtype=np.int32 if f.dtype == ti.i32 else self.np_real)
+        full[tuple(slice(0, n) for n in a.shape)] = a
+        f.from_numpy(full)
+
+    def close(self):
+        """Free the fields (the solver is unusable afterwards)."""
+        if self._tree is not None:
+            self._tree.destroy()
+            self._tree = None
+
+    def _slots(self, n):
+        """(u^{n-1}, u^n, u^{n+1}) slots for step n."""
+        return (n + 2) % 3, n % 3, (n + 1) % 3
 
     def reset(self, u0: np.ndarray | None = None):
         """Zero state (or start from u0 (N, d) mm), zero history."""
-        for a in self.u:
-            a.fill(0)
-        for a in self.f:
-            a.fill(0)
-        if u0 is not None:
-            self.u[0].from_numpy(u0.astype(self.u[0].to_numpy().dtype))
-            self.u[1].from_numpy(u0.astype(self.u[0].to_numpy().dtype))
+        self.u.fill(0)
+        self.f.fill(0)
         self.hist.fill(0)
         self.jmin.fill(1e30)
         self.bad.fill(0)
         self.step_index = 0
+        if u0 is not None:
+            self.set_state(u0, u0)
+
+    def set_state(self, u_prev: np.ndarray, u: np.ndarray):
+        """Set u^{n-1} and u^n (N, d) mm for the next step (kernel tests)."""
+        a = self.u.to_numpy()
+        p, c, _ = self._slots(self.step_index)
+        a[p], a[c] = u_prev, u
+        self.u.from_numpy(a.astype(self.np_real))
 
     def step(self, alpha: float, beta: float, ramp: float):
-        """One relaxation step: u^{n+1} from u^n, u^{n-1}; then rotates the buffers."""
+        """One relaxation step: u^{n+1} from u^n and u^{n-1}."""
         n = self.step_index
         if n >= self.max_steps:
             raise RuntimeError("step limit of the history buffer reached")
-        u_prev, u, u_new = self.u
-        f = self.f[1]
-        _forces_update(
-            self.d, n, alpha, beta, self.ptr, self.idx, self.grad, self.w, self.mu, self.kappa, self.pf,
-            self.nptr, self.npair, self.mass, u_prev, u, u_new, f, self.jmin, self.bad,
-        )
-        _constraints(
-            self.d, n, ramp, self.nb, len(self.sys.cnode), len(self.sys.knode), self.mass, u, u_new,
-            self.bptr, self.bidx, self.bphi, self.ubar, self.ainv, self.res, self.lam,
-            self.cnode, self.cptr, self.cb, self.cphi,
-            self.X, self.knode, self.koff, self.sdf, self.sdf_shape, self.sdf_origin, self.sdf_spacing,
-            self.hist, self.bad,
-        )
-        self.u = [u, u_new, u_prev]
-        self.f = [f, self.f[0]]
+        p, c, w = self._slots(n)
+        self._forces_update(n, p, c, w, n % 2, alpha, beta)
+        self._constraints(n, c, w, ramp)
         self.step_index = n + 1
+
+    @ti.kernel
+    def _forces_update(self, step: ti.i32, p: ti.i32, c: ti.i32, o: ti.i32, fs: ti.i32, alpha: float, beta: float):
+        d = ti.static(self.d)
+        ptr, idx, grad, w, mu, kappa, wP = ti.static(self.ptr, self.idx, self.grad, self.w, self.mu, self.kappa, self.wP)
+        nptr, gradT, qT, mass, u, f = ti.static(self.nptr, self.gradT, self.qT, self.mass, self.u, self.f)
+        ti.loop_config(serialize=self.serial_volume)
+        for q in range(ti.static(self.sys.n_points)):
+            F = ti.Matrix.identity(float, d)
+            for k in range(ptr[q], ptr[q + 1]):
+                j = idx[k]
+                for a in ti.static(range(d)):
+                    for b in ti.static(range(d)):
+                        F[a, b] += u[c, j, a] * grad[k, b]
+            S, J = _neo_hookean_pk2(F, mu[q], kappa[q], d)
+            P = F @ S
+            ti.atomic_min(self.jmin[step], J)
+            if J <= 0.0:
+                ti.atomic_max(self.bad[0], q + 1)
+            for a in ti.static(range(d)):
+                for b in ti.static(range(d)):
+                    wP[q, a, b] = w[q] * P[a, b]
+        # f_j = -sum_q w_q P_q grad phi_j(x_q) (eq. 3), gathered over node j's own pairs in a fixed order
+        ti.loop_config(serialize=self.serial_volume)
+        for j in range(ti.static(self.sys.n_nodes)):
+            fj = ti.Vector([0.0] * d)
+            for k in range(nptr[j], nptr[j + 1]):
+                q = qT[k]
+                for a in ti.static(range(d)):
+                    for b in ti.static(range(d)):
+                        fj[a] -= wP[q, a, b] * gradT[k, b]
+            for a in ti.static(range(d)):
+                f[fs, j, a] = fj[a]
+                u[o, j, a] = u[c, j, a] + alpha * (u[c, j, a] - u[p, j, a]) + beta * fj[a] / mass[j]
+
+    @ti.kernel
+    def _constraints(self, step: ti.i32, c: ti.i32, o: ti.i32, ramp: float):
+        d = ti.static(self.d)
+        u, mass = ti.static(self.u, self.mass)
+        bptr, bidx, bphi, ubar, ainv, res, lam = ti.static(self.bptr, self.bidx, self.bphi, self.ubar, self.ainv, self.res, self.lam)
+        cnode, cptr, cb, cphi = ti.static(self.cnode, self.cptr, self.cb, self.cphi)
+        n_b, n_c, n_k = ti.static(self.n_b, self.n_c, self.n_k)
+        # essential BCs: residual of the approximated displacement at loaded nodes
+        ti.loop_config(serialize=self.serial_surface)
+        for b in range(n_b):
+            for a in ti.static(range(d)):
+                acc = ramp * ubar[b, a]
+                for k in range(bptr[b], bptr[b + 1]):
+                    acc -= bphi[k] * u[o, bidx[k], a]
+                res[b, a] = acc
+        ti.loop_config(serialize=self.serial_surface)
+        for b in range(n_b):
+            for a in ti.static(range(d)):
+                acc = 0.0
+                for e in range(n_b):
+                    acc += ainv[b, e] * res[e, a]
+                lam[b, a] = acc
+        ti.loop_config(serialize=self.serial_surface)
+        for i in range(n_c):
+            j = cnode[i]
+            for a in ti.static(range(d)):
+                acc = 0.0
+                for k in range(cptr[i], cptr[i + 1]):
+                    acc += cphi[k] * lam[cb[k], a]
+                u[o, j, a] += acc / mass[j]
+        # frictionless rigid skull: project penetrating contact nodes along the distance gradient
+        ti.loop_config(serialize=self.serial_surface)
+        for i in range(n_k):
+            j = self.knode[i]
+            x = ti.Vector([0.0] * d)
+            for a in ti.static(range(d)):
+                x[a] = self.X[j, a] + u[o, j, a]
+            for _ in range(2):
+                val, g = _sdf_sample(d, x, self.sdf, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                gap = val - self.koff[i]
+                if gap > 0.0:
+                    x -= gap * g / ti.max(g.norm(), 1e-30)
+            for a in ti.static(range(d)):
+                u[o, j, a] = x[a] - self.X[j, a]
+        ti.loop_config(serialize=self.serial_volume)
+        for j in range(ti.static(self.sys.n_nodes)):
+            m = 0.0
+            for a in ti.static(range(d)):
+                v = u[o, j, a]
+                if not (v == v) or ti.abs(v) > 1e30:
+                    ti.atomic_max(self.bad[1], j + 1)
+                m = ti.max(m, ti.abs(v - u[c, j, a]))
+            ti.atomic_max(self.hist[step], m)
+
+    @ti.kernel
+    def _rayleigh(self, p: ti.i32, c: ti.i32, fp: ti.i32, fc: ti.i32):
+        """Serial (reproducible) sums du.df and du.M du over free nodes."""
+        d = ti.static(self.d)
+        u, f, mass = ti.static(self.u, self.f, self.mass)
+        num = 0.0
+        den = 0.0
+        ti.loop_config(serialize=True)
+        for j in range(ti.static(self.sys.n_nodes)):
+            if self.free[j] != 0:
+                for a in ti.static(range(d)):
+                    du = u[c, j, a] - u[p, j, a]
+                    num += du * (f[fc, j, a] - f[fp, j, a])
+                    den += mass[j] * du * du
+        self.ray[0] = num
+        self.ray[1] = den
 
     def rayleigh_sums(self) -> tuple[float, float]:
         """(du.df, du.M du) over free nodes for the last two states: the lowest-eigenvalue estimate's parts.
 
         Uses u^n - u^{n-1} with the forces f(u^n) - f(u^{n-1}) evaluated in the last two steps."""
-        # after step(): self.u = [u^n, u^{n+1}, u^{n-1}] and self.f = [f(u^n), f(u^{n-1})]
-        _rayleigh(self.d, self.u[2], self.u[0], self.f[1], self.f[0], self.mass, self.free, self.ray)
+        n = self.step_index - 1  # the step just taken computed f(u^n) with u^n in slot n % 3
+        _, c, _ = self._slots(n)
+        p = self._slots(n - 1)[1]
+        self._rayleigh(p, c, (n - 1) % 2, n % 2)
         out = self.ray.to_numpy()
         return float(out[0]), float(out[1])
 
     def displacement(self) -> np.ndarray:
         """(N, d) mm: the newest nodal parameters u^{n+1}."""
-        return self.u[1].to_numpy().astype(np.float64)
+        return self.u.to_numpy()[self.step_index % 3][: self.sys.n_nodes].astype(np.float64)
+
+    def forces(self) -> np.ndarray:
+        """(N, d): the internal forces f(u^n) of the last step."""
+        return self.f.to_numpy()[(self.step_index - 1) % 2][: self.sys.n_nodes].astype(np.float64)
 
     def history(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
         """max |du| per step [mm] and min J per step for steps start..stop-1."""

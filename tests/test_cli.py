@@ -114,3 +114,60 @@ def test_sweep_writes_one_row_per_combination(tiny, tmp_path):
     assert 0.0 < float(rows[1]["peak_difference_mm"]) < 1.0
     assert all(r["converged"] == "True" for r in rows)
     assert (out / "recording.rrd").exists()
+
+
+CASE3D = """
+[image]
+path = "vol.nii.gz"
+
+[classes]
+init = [0.5, 0.1, 0.9]
+
+[discretisation]
+node_spacing = 4.0
+cell_size = 4.0
+
+[loading]
+type = "craniotomy"
+centre = [{cx}, {cy}, {cz}]
+radius = 12.0
+depth = 2.0
+
+[solver]
+tolerance = 0.02
+max_steps = 6000
+"""
+
+
+def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64):
+    """A small 3D ellipsoid brain (2 mm voxels, shifted origin): converges, the approximated peak equals the
+    enforced depth, and the NIfTI outputs carry the input affine and the same field as result.h5."""
+    import nibabel as nib
+
+    from app.cli import main
+
+    n = (30, 26, 22)
+    x, y, z = np.meshgrid(*[(np.arange(k) - (k - 1) / 2) / k for k in n], indexing="ij")
+    inside = (x / 0.45) ** 2 + (y / 0.42) ** 2 + (z / 0.4) ** 2 <= 1
+    vent = ((x / 0.08) ** 2 + (y / 0.2) ** 2 + (z / 0.15) ** 2) <= 1
+    img = np.where(inside, np.where(vent, 0.1, 0.5), 0.0) + 0.01 * np.random.default_rng(1).standard_normal(n) * inside
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    affine[:3, 3] = [-30.0, -26.0, -22.0]
+    nib.save(nib.Nifti1Image(img.astype(np.float32), affine), str(tmp_path / "vol.nii.gz"))
+    # craniotomy centred on the +x pole of the ellipsoid (world mm)
+    top = affine[:3, :3] @ np.array([(n[0] - 1) / 2 + 0.45 * n[0], (n[1] - 1) / 2, (n[2] - 1) / 2]) + affine[:3, 3]
+    (tmp_path / "case.toml").write_text(CASE3D.format(cx=top[0], cy=top[1], cz=top[2]))
+    out = tmp_path / "out"
+    assert main(["run", str(tmp_path / "case.toml"), "--out", str(out), "--quiet"]) == 0
+    disp = nib.load(str(out / "displacement.nii.gz"))
+    warped = nib.load(str(out / "warped.nii.gz"))
+    np.testing.assert_allclose(disp.affine, affine)
+    np.testing.assert_allclose(warped.affine, affine)
+    assert disp.shape == n + (3,) and warped.shape == n
+    with h5py.File(out / "result.h5") as f:
+        field = f["field/displacement"][()]
+        u = f["nodes/displacement"][()]
+        loaded = f["nodes/loaded"][()]
+    np.testing.assert_allclose(np.asarray(disp.dataobj), np.nan_to_num(field).astype(np.float32))
+    np.testing.assert_allclose(np.linalg.norm(u[loaded], axis=1).max(), 2.0, rtol=1e-6)  # approximated = enforced
+    assert np.nanmax(np.linalg.norm(field, axis=-1)) <= 2.0 * 1.05

@@ -34,13 +34,11 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape):
     u_prev = 0.05 * rng.standard_normal(m.nodes.shape)
     u = u_prev + 0.01 * rng.standard_normal(m.nodes.shape)
     sol = TLEDSolver(s, 10)
-    sol.reset()
-    sol.u[0].from_numpy(u_prev)
-    sol.u[1].from_numpy(u)
+    sol.set_state(u_prev, u)
     sol.step(0.95, 0.3 * s.dt**2, 0.7)
     ref, f_ref, _, _ = reference.relaxation_step(s, u_prev, u, 0.95, 0.3 * s.dt**2, 0.7)
     np.testing.assert_allclose(sol.displacement(), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
-    np.testing.assert_allclose(sol.f[0].to_numpy(), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
+    np.testing.assert_allclose(sol.forces(), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
 
 
 @pytest.mark.parametrize("shape", [(16, 14, 0), (14, 14, 14)])

@@ -181,14 +181,19 @@ def test_a_run_killed_mid_solve_leaves_no_result_and_a_readable_recording(tmp_pa
     p = subprocess.Popen([sys.executable, "-m", "app", "run", str(case), "--out", str(out), "--quiet"],
                          stderr=subprocess.PIPE, text=True, env=env)
     rec = out / "recording.rrd"
-    deadline = time.time() + 120
-    while time.time() < deadline and p.poll() is None:
-        if rec.exists() and not (out / "result.h5").exists() and len(_recorded_steps(rec)) >= 25:
-            break  # solving: old outputs cleaned, convergence being streamed
-        time.sleep(0.2)
-    assert p.poll() is None, p.stderr.read()
-    p.send_signal(sig)
-    _, err = p.communicate(timeout=60)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and p.poll() is None:
+            if rec.exists() and not (out / "result.h5").exists() and len(_recorded_steps(rec)) >= 25:
+                break  # solving: old outputs cleaned, convergence being streamed
+            time.sleep(0.2)
+        assert p.poll() is None, "the run ended before it could be interrupted"
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:  # never leave a runaway solver behind
+            p.kill()
+            p.wait()
     assert p.returncode == 128 + sig, err
     assert err.strip().splitlines() == ["error: interrupted; no result written"], err
     assert sorted(os.listdir(out)) == ["recording.rrd"]  # no result.h5, no .partial

@@ -1,0 +1,224 @@
+"""``mtled bench``: performance figures (issue 6), written to DIR/bench.json and printed.
+
+Every figure is measured in this process, on this machine, in the same run as the figures it is compared
+with: the Taichi step against the NumPy reference step on the same model, and the step against a
+bandwidth bound from a large NumPy copy measured just before. No recorder, no progress bar: the solve is
+timed as the kernels and the step loop run it.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import time
+from importlib import resources
+
+import numpy as np
+
+from .case import load_case
+from .pipeline import prepare
+from .runtime import init_taichi
+from .solve import relax
+
+CASES = (
+    ("2d-demo", ("app", "data/demo.toml")),
+    ("3d-mni", ("examples", "mni3d.toml")),
+)
+SCALING_SPACINGS = (10.0, 8.0, 6.0, 5.0, 4.0)  # mm, 3D MNI node spacing = cell size: ~16x in integration points
+
+
+def _case_path(where):
+    pkg, rel = where
+    if pkg == "app":
+        return str(resources.files("app") / rel)
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), pkg, rel)
+
+
+def memory_bandwidth(n_bytes: int = 1 << 28, repeats: int = 5) -> float:
+    """Bytes/s of a large NumPy copy (read + write counted), best of ``repeats``."""
+    a = np.ones(n_bytes // 8)
+    b = np.empty_like(a)
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        np.copyto(b, a)
+        best = min(best, time.perf_counter() - t)
+    return 2.0 * a.nbytes / best
+
+
+def step_bytes(system, real_bytes: int) -> int:
+    """The fewest bytes one relaxation step must move: every input read once, the new state written once.
+
+    Per support pair: grad phi (d reals) and the node index (4 B). Per integration point: w, mu, kappa
+    (3 reals) and the CSR offset (4 B). Per node: u^n and u^{n-1} read, u^{n+1} written (3 d reals) and the
+    mass (1 real). Not counted: the pair buffer and gather lists of our two-pass kernel, constraint data
+    (surface-sized), and caches (a perfectly fused kernel could avoid them)."""
+    d, nnz, Q, N = system.dim, len(system.idx), system.n_points, system.n_nodes
+    return nnz * (d * real_bytes + 4) + Q * (3 * real_bytes + 4) + N * (3 * d * real_bytes + real_bytes)
+
+
+def _sync():
+    import taichi as ti
+
+    ti.sync()
+
+
+def _median_step(solver, n: int) -> float:
+    """Median wall time of ``n`` individually synchronised steps (loaded, mid-relaxation state)."""
+    times = []
+    for _ in range(n):
+        t = time.perf_counter()
+        solver.step(0.99, 0.5 * solver.sys.dt**2, 1.0)
+        _sync()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3, timed_steps: int = 50) -> dict:
+    from taichi_kernels import reference
+    from taichi_kernels.solver import TLEDSolver
+    from taichi_kernels.system import build_system
+
+    sol = case["solver"]
+    t0 = time.perf_counter()
+    model = prepare(case).model
+    system = build_system(model)
+    preprocess_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    solver = TLEDSolver(system, sol["max_steps"], sol["precision"])
+    solver.step(0.99, 0.5 * system.dt**2, 0.0)  # first launches: compile (or load from the offline cache)
+    solver.rayleigh_sums()
+    _sync()
+    first_s = time.perf_counter() - t1
+    step_s = _median_step(solver, timed_steps)
+    compile_s = max(first_s - step_s, 0.0)
+    run = relax(solver, sol["tolerance"], sol["consecutive"], sol["max_steps"], sol["ramp_steps"], points=model.points)
+    solve_s = run.seconds
+    real_bytes = 8 if sol["precision"] == "f64" else 4
+    u = run.nodal
+    numpy_times = []
+    for _ in range(numpy_repeats):
+        t = time.perf_counter()
+        reference.relaxation_step(system, u, u, 0.99, 0.5 * system.dt**2, 1.0)
+        numpy_times.append(time.perf_counter() - t)
+    solver.close()
+    nbytes = step_bytes(system, real_bytes)
+    return {
+        "name": name,
+        "dim": model.dim,
+        "nodes": model.n_nodes,
+        "integration_points": model.n_points,
+        "support_pairs": int(len(system.idx)),
+        "steps": run.steps,
+        "converged": bool(run.converged),
+        "preprocess_s": preprocess_s,
+        "compile_s": compile_s,
+        "solve_s": solve_s,
+        "total_s": preprocess_s + first_s + solve_s,
+        "step_s": step_s,
+        "numpy_step_s": statistics.median(numpy_times),
+        "bound_step_s": nbytes / bandwidth,
+        "bytes_per_step": nbytes,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def scaling(case: dict, spacings=SCALING_SPACINGS, timed_steps: int = 20) -> list[dict]:
+    """Median step time of the 3D case at several node spacings (cell size = node spacing)."""
+    from taichi_kernels.solver import TLEDSolver
+    from taichi_kernels.system import build_system
+
+    rows = []
+    for h in spacings:
+        c = dict(case, discretisation=dict(case["discretisation"], node_spacing=h, cell_size=h))
+        system = build_system(prepare(c).model)
+        solver = TLEDSolver(system, timed_steps + 2, c["solver"]["precision"])
+        solver.step(0.99, 0.5 * system.dt**2, 1.0)
+        _sync()
+        rows.append({"node_spacing": h, "integration_points": system.n_points, "support_pairs": int(len(system.idx)),
+                     "step_s": _median_step(solver, timed_steps)})
+        solver.close()
+    return rows
+
+
+def machine(arch_used: str, bandwidth: float) -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    info = {"cpu": cpu, "cores": os.cpu_count(), "arch": arch_used, "memory_bandwidth_gb_s": bandwidth / 1e9,
+            "python": platform.python_version(), "platform": platform.platform()}
+    if arch_used not in ("x64", "arm64"):
+        try:
+            import subprocess
+
+            out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True, text=True, timeout=10)
+            info["gpu"] = out.stdout.strip() or None
+        except (OSError, subprocess.SubprocessError):
+            info["gpu"] = None
+    return info
+
+
+def run_bench(out_dir: str, arch: str = "cpu", precision: str = "f64", scaling_spacings=SCALING_SPACINGS, cases=CASES) -> dict:
+    import taichi as ti
+
+    used = init_taichi(arch, precision)
+    bandwidth = memory_bandwidth()
+    results = []
+    mni = None
+    for name, where in cases:
+        path = _case_path(where)
+        case, _ = load_case(path, [f'solver.arch="{arch}"', f'solver.precision="{precision}"'])
+        if name.startswith("3d"):
+            mni = case
+        results.append(bench_case(name, case, bandwidth))
+        print(_line(results[-1]), flush=True)
+    report = {"cases": results, "machine": machine(used, bandwidth), "taichi": ".".join(map(str, ti.__version__)),
+              "precision": precision}
+    if mni is not None and scaling_spacings:
+        rows = scaling(mni, scaling_spacings)
+        q = np.log([r["integration_points"] for r in rows])
+        t = np.log([r["step_s"] for r in rows])
+        report["scaling"] = rows
+        report["scaling_exponent"] = float(np.polyfit(q, t, 1)[0])
+    os.makedirs(out_dir, exist_ok=True)
+    tmp = os.path.join(out_dir, ".bench.json.partial")
+    with open(tmp, "w") as f:
+        json.dump(report, f, indent=2)
+    os.replace(tmp, os.path.join(out_dir, "bench.json"))
+    print(summary(report))
+    return report
+
+
+def _line(c: dict) -> str:
+    return (f"{c['name']}: {c['nodes']} nodes, {c['integration_points']} points, {c['steps']} steps "
+            f"(converged {c['converged']}), solve {c['solve_s']:.2f} s, total {c['total_s']:.2f} s")
+
+
+def summary(r: dict) -> str:
+    m = r["machine"]
+    lines = [f"machine: {m['cpu']}, {m['cores']} cores, arch {m['arch']}" + (f", GPU {m['gpu']}" if m.get("gpu") else "")
+             + f", copy bandwidth {m['memory_bandwidth_gb_s']:.1f} GB/s, {r['precision']}"]
+    hdr = f"{'case':8} {'nodes':>7} {'points':>7} {'steps':>6} {'prep s':>7} {'compile s':>9} {'solve s':>8} {'total s':>8} " \
+          f"{'step ms':>8} {'numpy/step':>10} {'bound/step':>10} {'RSS MB':>7}"
+    lines.append(hdr)
+    for c in r["cases"]:
+        lines.append(
+            f"{c['name']:8} {c['nodes']:7d} {c['integration_points']:7d} {c['steps']:6d} {c['preprocess_s']:7.2f} {c['compile_s']:9.2f} "
+            f"{c['solve_s']:8.2f} {c['total_s']:8.2f} {1e3 * c['step_s']:8.3f} {c['numpy_step_s'] / c['step_s']:9.1f}x "
+            f"{c['bound_step_s'] / c['step_s']:10.0%} {c['peak_rss_mb']:7.0f}"
+        )
+    if "scaling" in r:
+        pts = ", ".join(f"{s['integration_points']}: {1e3 * s['step_s']:.2f} ms" for s in r["scaling"])
+        lines.append(f"scaling (points: step): {pts}; exponent {r['scaling_exponent']:.2f}")
+    return "\n".join(lines)
