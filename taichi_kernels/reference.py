@@ -8,7 +8,7 @@ import numpy as np
 from scipy import ndimage
 
 from .neohookean import first_piola_kirchhoff
-from .system import System
+from .system import PROJECTION_SWEEPS, System
 
 
 def deformation_gradients(sys: System, u: np.ndarray) -> np.ndarray:
@@ -46,46 +46,29 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
 
 
 def project_contact(sys: System, u: np.ndarray, iterations: int = 2) -> np.ndarray:
-    """Frictionless rigid skull: move penetrating contact nodes back along the distance gradient."""
+    """Frictionless rigid skull: move penetrating contact nodes back along the skull normal, the multilinear
+    interpolant of the distance field's central-difference gradient (continuous across cells)."""
     if len(sys.knode) == 0:
         return u
     grid = sys.sdf.reshape(tuple(sys.sdf_shape))
+    grads = np.gradient(grid, *sys.sdf_spacing)
     u = u.copy()
     k = sys.knode
     for _ in range(iterations):
         x = sys.X[k] + u[k]
         c = ((x - sys.sdf_origin) / sys.sdf_spacing).T
         g = ndimage.map_coordinates(grid, c, order=1, mode="nearest") - sys.koff
-        n = np.stack([_bilinear_gradient(grid, c, a, sys.sdf_spacing) for a in range(sys.dim)], axis=1)
+        n = np.stack([ndimage.map_coordinates(gr, c, order=1, mode="nearest") for gr in grads], axis=1)
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
         pen = g > 0
         u[k[pen]] -= g[pen, None] * n[pen]
     return u
 
 
-def _bilinear_gradient(grid, c, axis, spacing):
-    """d/dx_axis of the multilinear interpolant of ``grid`` at voxel coordinates c (d, n)."""
-    d = grid.ndim
-    shape = np.array(grid.shape)
-    i0 = np.clip(np.floor(c).astype(np.int64), 0, (shape - 2)[:, None])
-    t = np.clip(c - i0, 0.0, 1.0)
-    out = np.zeros(c.shape[1])
-    for corner in range(2**d):
-        bits = [(corner >> a) & 1 for a in range(d)]
-        wgt = np.ones(c.shape[1])
-        for a in range(d):
-            if a == axis:
-                wgt = wgt * (1.0 if bits[a] else -1.0) / spacing[a]
-            else:
-                wgt = wgt * (t[a] if bits[a] else 1.0 - t[a])
-        out += wgt * grid[tuple(i0[a] + bits[a] for a in range(d))]
-    return out
-
-
 def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: float):
     """One damped explicit step (eq. 5) with essential BCs and contact. Returns (u_new, f, J, max|du|)."""
     f, J = internal_forces(sys, u)
     u_new = u + alpha * (u - u_prev) + beta * f / sys.mass[:, None]
-    u_new = impose_essential(sys, u_new, ramp)
-    u_new = project_contact(sys, u_new)
+    for _ in range(PROJECTION_SWEEPS):  # alternating projections, as the kernel
+        u_new = project_contact(sys, impose_essential(sys, u_new, ramp))
     return u_new, f, J, float(np.abs(u_new - u).max())

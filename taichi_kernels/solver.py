@@ -19,7 +19,7 @@ The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotat
 import numpy as np
 import taichi as ti
 
-from .system import System
+from .system import PROJECTION_SWEEPS, System
 
 SERIAL_PAIRS = 60_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores)
 
@@ -40,8 +40,11 @@ def _neo_hookean_pk2(F, mu, kappa, d: ti.template()):
 
 
 @ti.func
-def _sdf_sample(d: ti.template(), x, sdf: ti.template(), shape: ti.template(), origin: ti.template(), spacing: ti.template()):
-    """Multilinear interpolation of the flattened grid ``sdf`` at x [mm]: (value, gradient)."""
+def _sdf_sample(d: ti.template(), x, sdfg: ti.template(), shape: ti.template(), origin: ti.template(), spacing: ti.template()):
+    """Multilinear interpolation at x [mm] of the skull's distance and of its (central-difference) gradient,
+    stored per grid point in ``sdfg`` (n_sdf, 1 + d): (value, gradient). Interpolating the gradient grid,
+    rather than differentiating the interpolant, gives a normal field that is continuous across cells, so a
+    node sliding along the wall is not projected back and forth between two cells' normals."""
     i0 = ti.Vector([0] * d)
     t = ti.Vector([0.0] * d)
     for a in ti.static(range(d)):
@@ -50,26 +53,20 @@ def _sdf_sample(d: ti.template(), x, sdf: ti.template(), shape: ti.template(), o
         i = ti.min(ti.max(i, 0), shape[a] - 2)
         i0[a] = i
         t[a] = ti.min(ti.max(c - i, 0.0), 1.0)
-    val = 0.0
-    g = ti.Vector([0.0] * d)
+    r = ti.Vector([0.0] * (d + 1))
     for corner in ti.static(range(2**d)):
         flat = 0
         for a in ti.static(range(d)):
             flat = flat * shape[a] + i0[a] + ((corner >> a) & 1)
-        s = sdf[flat]
         wv = 1.0
         for a in ti.static(range(d)):
             wv *= t[a] if (corner >> a) & 1 else 1.0 - t[a]
-        val += wv * s
-        for ax in ti.static(range(d)):
-            wg = 1.0
-            for a in ti.static(range(d)):
-                if ti.static(a == ax):
-                    wg *= (1.0 if (corner >> a) & 1 else -1.0) / spacing[a]
-                else:
-                    wg *= t[a] if (corner >> a) & 1 else 1.0 - t[a]
-            g[ax] += wg * s
-    return val, g
+        for m in ti.static(range(d + 1)):
+            r[m] += wv * sdfg[flat, m]
+    g = ti.Vector([0.0] * d)
+    for a in ti.static(range(d)):
+        g[a] = r[a + 1]
+    return r[0], g
 
 
 
@@ -115,7 +112,7 @@ class TLEDSolver:
         self.res, self.lam = field(r, (self.n_b, d)), field(r, (self.n_b, d))
         self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
         self.X, self.knode, self.koff = field(r, (N, d)), field(i32, self.n_k), field(r, self.n_k)
-        self.sdf, self.sdf_shape = field(r, len(s.sdf)), field(i32, d)
+        self.sdfg, self.sdf_shape = field(r, (len(s.sdf), d + 1)), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
         # state
         self.u = field(r, (3, N, d))  # slots: see _slots
@@ -126,9 +123,12 @@ class TLEDSolver:
         self._tree = fb.finalize()
         rows = np.repeat(np.arange(Q, dtype=np.int32), np.diff(s.ptr))
         self._load(self.gradT, s.grad[s.npair])
+        grid = s.sdf.reshape(tuple(s.sdf_shape))
+        grads = np.gradient(grid, *s.sdf_spacing)
+        self._load(self.sdfg, np.stack([grid.ravel()] + [g.ravel() for g in grads], axis=1))
         self._load(self.qT, rows[s.npair])
         for name in ("ptr", "idx", "grad", "w", "mu", "kappa", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
-                     "cnode", "cptr", "cb", "cphi", "X", "knode", "koff", "sdf", "sdf_shape", "sdf_origin", "sdf_spacing"):
+                     "cnode", "cptr", "cb", "cphi", "X", "knode", "koff", "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
         self._load(self.ainv, s.ainv if self.n_b else np.zeros((1, 1)))
         self.reset()
@@ -220,43 +220,47 @@ class TLEDSolver:
         bptr, bidx, bphi, ubar, ainv, res, lam = ti.static(self.bptr, self.bidx, self.bphi, self.ubar, self.ainv, self.res, self.lam)
         cnode, cptr, cb, cphi = ti.static(self.cnode, self.cptr, self.cb, self.cphi)
         n_b, n_c, n_k = ti.static(self.n_b, self.n_c, self.n_k)
-        # essential BCs: residual of the approximated displacement at loaded nodes
-        ti.loop_config(serialize=self.serial_surface)
-        for b in range(n_b):
-            for a in ti.static(range(d)):
-                acc = ramp * ubar[b, a]
-                for k in range(bptr[b], bptr[b + 1]):
-                    acc -= bphi[k] * u[o, bidx[k], a]
-                res[b, a] = acc
-        ti.loop_config(serialize=self.serial_surface)
-        for b in range(n_b):
-            for a in ti.static(range(d)):
-                acc = 0.0
-                for e in range(n_b):
-                    acc += ainv[b, e] * res[e, a]
-                lam[b, a] = acc
-        ti.loop_config(serialize=self.serial_surface)
-        for i in range(n_c):
-            j = cnode[i]
-            for a in ti.static(range(d)):
-                acc = 0.0
-                for k in range(cptr[i], cptr[i + 1]):
-                    acc += cphi[k] * lam[cb[k], a]
-                u[o, j, a] += acc / mass[j]
-        # frictionless rigid skull: project penetrating contact nodes along the distance gradient
-        ti.loop_config(serialize=self.serial_surface)
-        for i in range(n_k):
-            j = self.knode[i]
-            x = ti.Vector([0.0] * d)
-            for a in ti.static(range(d)):
-                x[a] = self.X[j, a] + u[o, j, a]
-            for _ in range(2):
-                val, g = _sdf_sample(d, x, self.sdf, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
-                gap = val - self.koff[i]
-                if gap > 0.0:
-                    x -= gap * g / ti.max(g.norm(), 1e-30)
-            for a in ti.static(range(d)):
-                u[o, j, a] = x[a] - self.X[j, a]
+        # The EBC projection moves contact nodes in the loaded nodes' supports and the contact projection
+        # moves them back; alternating the two projections a few times per step lets a loaded block slide
+        # along the skull (a single pass leaves a slowly decaying fight between them: see the curved-wall test).
+        for _sweep in ti.static(range(PROJECTION_SWEEPS)):
+            # essential BCs: residual of the approximated displacement at loaded nodes
+            ti.loop_config(serialize=self.serial_surface)
+            for b in range(n_b):
+                for a in ti.static(range(d)):
+                    acc = ramp * ubar[b, a]
+                    for k in range(bptr[b], bptr[b + 1]):
+                        acc -= bphi[k] * u[o, bidx[k], a]
+                    res[b, a] = acc
+            ti.loop_config(serialize=self.serial_surface)
+            for b in range(n_b):
+                for a in ti.static(range(d)):
+                    acc = 0.0
+                    for e in range(n_b):
+                        acc += ainv[b, e] * res[e, a]
+                    lam[b, a] = acc
+            ti.loop_config(serialize=self.serial_surface)
+            for i in range(n_c):
+                j = cnode[i]
+                for a in ti.static(range(d)):
+                    acc = 0.0
+                    for k in range(cptr[i], cptr[i + 1]):
+                        acc += cphi[k] * lam[cb[k], a]
+                    u[o, j, a] += acc / mass[j]
+            # frictionless rigid skull: project penetrating contact nodes along the distance gradient
+            ti.loop_config(serialize=self.serial_surface)
+            for i in range(n_k):
+                j = self.knode[i]
+                x = ti.Vector([0.0] * d)
+                for a in ti.static(range(d)):
+                    x[a] = self.X[j, a] + u[o, j, a]
+                for _ in range(2):
+                    val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                    gap = val - self.koff[i]
+                    if gap > 0.0:
+                        x -= gap * g / ti.max(g.norm(), 1e-30)
+                for a in ti.static(range(d)):
+                    u[o, j, a] = x[a] - self.X[j, a]
         ti.loop_config(serialize=self.serial_volume)
         for j in range(ti.static(self.sys.n_nodes)):
             m = 0.0

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+PROJECTION_SWEEPS = 3  # alternations of the essential-BC and contact projections per step (kernel and reference)
+
 
 @dataclass(frozen=True)
 class System:

@@ -4,7 +4,7 @@ import pytest
 
 from app.solve import relax
 from taichi_kernels.neohookean import second_piola_kirchhoff
-from taichi_kernels.reference import deformation_gradients
+from taichi_kernels.reference import deformation_gradients, internal_forces
 from taichi_kernels.system import build_system
 from tests.models import block_model, face_loading
 
@@ -51,3 +51,45 @@ def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(t
     # the loaded surface moved inward by the prescribed amount (approximated displacement)
     u = m.node_sf.interpolate(run.nodal)
     np.testing.assert_allclose(u[s.bnode], s.ubar, atol=1e-6)
+
+
+def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration(taichi_f64):
+    """A disc segment (flat top, circular bottom = the rigid wall) whose top is pushed down and sideways:
+    at equilibrium no contact node is outside the wall (<= 1e-3 mm) and the wall's reaction on the pressed
+    nodes is normal to it (tangential part <= 1 % of the normal part). Converges in a few hundred steps:
+    the skull normal is the interpolated gradient grid, continuous across cells (a per-cell normal made the
+    sliding nodes chatter, and this test never converged)."""
+    from preprocessing import build_model
+    from preprocessing.image import Image
+    from taichi_kernels.solver import TLEDSolver
+    from tests.models import uniform_classification
+
+    n, h = 40, 1.0
+    x, y = np.meshgrid(np.arange(n) - n / 2 + 0.5, np.arange(n) - n / 2 + 0.5, indexing="ij")
+    mask = (x**2 + y**2 <= 15.0**2) & (y <= 6.0)
+    im = Image(mask.astype(float), np.full(2, h), np.zeros(2), np.eye(3), "segment")
+    base = build_model(im, mask, uniform_classification(mask), [3000.0], [0.45], 1000.0, 2.0, 2.0, 1, 2.0, True)
+    X = base.nodes[base.surface]
+    top = np.abs(X[:, 1] - X[:, 1].max()) < 1e-9
+    load = {"type": "surface-displacements", "points": X[top], "vectors": np.tile([1.5, -1.0], (top.sum(), 1)), "match_distance": 1e-6}
+    m = build_model(im, mask, uniform_classification(mask), [3000.0], [0.45], 1000.0, 2.0, 2.0, 1, 2.0, True, loading=load)
+    s = build_system(m)
+    run = relax(TLEDSolver(s, 20000), 1e-3, 50, 20000, ramp_steps=100)
+    assert run.converged and run.steps <= 2000
+    k = s.knode
+    xk = m.nodes[k] + run.nodal[k]
+    gap = m.domain.skull_distance(xk) - s.koff
+    assert gap.max() <= 1e-3, gap.max()
+    # reaction = -internal force at the contact nodes that the wall holds (gap ~ 0, force pushing outwards)
+    f, _ = internal_forces(s, run.nodal)
+    nrm = m.domain.outward_normal(xk)
+    fn = np.einsum("ij,ij->i", f[k], nrm)
+    # nodes in the loaded nodes' supports also carry part of the enforced displacement's reaction: not the wall's
+    pressed = (gap > -1e-6) & (fn > 0.05 * fn.max()) & ~np.isin(k, s.cnode)
+    assert pressed.sum() >= 5
+    ft = np.linalg.norm(f[k][pressed] - fn[pressed, None] * nrm[pressed], axis=1)
+    assert ft.max() <= 0.01 * fn[pressed].max(), (ft.max(), fn[pressed].max())
+    # and the block really slid: the pressed nodes moved along the wall, not just into it
+    u = m.node_sf.interpolate(run.nodal)[k][pressed]
+    ut = np.linalg.norm(u - np.einsum("ij,ij->i", u, nrm[pressed])[:, None] * nrm[pressed], axis=1)
+    assert ut.mean() > 0.2, ut.mean()
