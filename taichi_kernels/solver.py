@@ -85,7 +85,7 @@ class TLEDSolver:
         on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
         self.serial_surface = bool(on_cpu)
         self.serial_volume = bool(on_cpu and len(s.idx) < serial_pairs)
-        self.real = r = ti.f64 if precision == "f64" else ti.f32
+        r = ti.f64 if precision == "f64" else ti.f32
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
         self.max_steps = int(max_steps)

@@ -18,14 +18,9 @@ from tests.test_cli import CASE, mtled
 CSV_OK = "x,y,ux,uy\n64.0,28.0,-2.0,0.0\n"
 
 
-def _nifti(path, data, affine=None):
-    import nibabel as nib
-
-    nib.save(nib.Nifti1Image(np.asarray(data, np.float32), np.eye(4) if affine is None else affine), str(path))
-
-
 def _setup(tmp, case_edits=(), files=None):
-    """Write the tiny case into ``tmp`` with edits [(old, new)] and extra files {name: bytes | ndarray}."""
+    """Write the tiny case into ``tmp`` with edits [(old, new)] and extra files {name: bytes | str | .npy array},
+    a value may be a function (image, mask) -> one of those."""
     img, mask, _ = brain_phantom(shape=(70, 56))
     np.save(tmp / "img.npy", img)
     text = CASE
@@ -37,8 +32,6 @@ def _setup(tmp, case_edits=(), files=None):
         content = content(img, mask) if callable(content) else content
         if isinstance(content, (bytes, str)):
             (tmp / name).write_bytes(content.encode() if isinstance(content, str) else content)
-        elif name.endswith((".nii", ".nii.gz")):
-            _nifti(tmp / name, content)
         else:
             np.save(tmp / name, content)
     return tmp / "case.toml"
@@ -62,18 +55,16 @@ def _zero_spacing_nifti(img, mask):
     return gzip.compress(bytes(raw))
 
 
-def _shifted_mask(img, mask):
+def _nifti_bytes(a, affine=None):
     import nibabel as nib
 
+    return gzip.compress(nib.Nifti1Image(np.asarray(a, np.float32), np.eye(4) if affine is None else affine).to_bytes())
+
+
+def _shifted_mask(img, mask):
     aff = np.eye(4)
     aff[:3, 3] = [5.0, 0.0, 0.0]
-    return gzip.compress(nib.Nifti1Image(mask.astype(np.float32), aff).to_bytes())
-
-
-def _nifti_bytes(a):
-    import nibabel as nib
-
-    return gzip.compress(nib.Nifti1Image(np.asarray(a, np.float32), np.eye(4)).to_bytes())
+    return _nifti_bytes(mask, aff)
 
 
 PATH = ('path = "img.npy"',)
