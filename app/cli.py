@@ -57,6 +57,32 @@ def cmd_sweep(args):
     return 0
 
 
+def cmd_verify(args):
+    try:
+        import matplotlib  # noqa: F401
+        import skfem  # noqa: F401
+    except ImportError as exc:
+        raise InputError(f"mtled verify needs the 'verify' extra ({exc.name} is missing): pip install 'fuzzy-mtled[verify]'") from None
+    from .verification import run_verify
+    from .verification.cases import CASES
+
+    specs = CASES
+    if args.case:
+        names = {c.name: c for c in CASES}
+        bad = [n for n in args.case if n not in names]
+        if bad:
+            raise InputError(f"--case {bad[0]!r}: choose from {', '.join(names)}")
+        specs = tuple(names[n] for n in args.case)
+    if not args.h_max > 0:
+        raise InputError(f"--h-max {args.h_max}: must be > 0 mm")
+    if args.fe_levels < 1:
+        raise InputError(f"--fe-levels {args.fe_levels}: must be >= 1")
+    out = args.out or os.path.join("out", "verify")
+    run_verify(out, specs, h_max=args.h_max, max_levels=args.fe_levels, studies=not args.no_studies)
+    print(f"wrote {os.path.join(out, 'verify.md')}, table1.csv, table2.csv, figure9.png, figure10.png and recording.rrd")
+    return 0
+
+
 def cmd_view(args):
     if not os.path.exists(args.file):
         raise InputError(f"{args.file}: no such recording")
@@ -85,7 +111,11 @@ def build_parser():
     s.add_argument("--out")
     s.add_argument("--quiet", action="store_true")
     v = sub.add_parser("verify", help="fuzzy mesh-free model against a finite-element model")
-    v.add_argument("--out")
+    v.add_argument("--out", help="output directory (default out/verify)")
+    v.add_argument("--case", action="append", help="run only this case (case1, case2, case3); repeatable")
+    v.add_argument("--h-max", type=float, default=16.0, help="largest interior FE edge of the coarsest mesh [mm] (default 16)")
+    v.add_argument("--fe-levels", type=int, default=3, help="most FE meshes, halving h each time (default 3)")
+    v.add_argument("--no-studies", action="store_true", help="skip the mesh-free convergence and materials studies")
     b = sub.add_parser("bench", help="performance report: DIR/bench.json and a summary table")
     b.add_argument("--out", help="output directory (default out/bench)")
     b.add_argument("--arch", choices=["cpu", "gpu"], default="cpu")
@@ -123,7 +153,7 @@ def main(argv=None) -> int:
             run_bench(args.out or os.path.join("out", "bench"), args.arch, args.precision, () if args.no_scaling else SCALING_SPACINGS)
             return 0
         if args.command == "verify":
-            raise InputError("mtled verify is not implemented yet (issue 5)")
+            return cmd_verify(args)
     except InputError as exc:
         if args.debug:
             traceback.print_exc()

@@ -3,7 +3,7 @@ happens here, numerics in ``preprocessing``)."""
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -77,11 +77,14 @@ def load_inputs(case: dict) -> tuple[Image, list, np.ndarray]:
     return image, channels, mask
 
 
-def prepare(case: dict) -> Prepared:
-    """Everything up to the solver-ready model."""
+def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
+    """Everything up to the solver-ready model. ``memberships`` (C, *image shape), when given, replaces
+    the FCM memberships (e.g. a hard segmentation as one-hot memberships, for comparison studies)."""
     image, channels, mask = load_inputs(case)
     cls = case["classes"]
     classification = classify(image, channels, mask, cls["names"], cls["init"] or None, m=float(cls["fuzziness"]))
+    if memberships is not None:
+        classification = replace(classification, memberships=np.where(mask, np.asarray(memberships, np.float64), 0.0))
     mats = case["materials"]
     names = cls["names"]
     dis = case["discretisation"]

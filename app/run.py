@@ -32,6 +32,9 @@ class RunSummary:
     wall_s: float
     node_displacement: np.ndarray  # (N, d) mm, approximated
     field: np.ndarray  # (*image shape, d) mm
+    nodal: np.ndarray  # (N, d) mm, MLS nodal parameters (evaluate elsewhere with the model's shape functions)
+    max_change: np.ndarray  # (steps,) mm, max |u^{n+1} - u^n| per step (paper Figure 10)
+    model: object  # the preprocessing Model the run solved
 
 
 class _Progress:
@@ -124,14 +127,16 @@ def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
 
 
 def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, recorder: Recorder | None = None,
-             write: bool = True) -> RunSummary:
+             write: bool = True, memberships: np.ndarray | None = None) -> RunSummary:
     """Run ``case``; writes DIR/result.h5 (+ NIfTI for 3D) and DIR/recording.rrd unless ``write`` is false.
 
-    Raises InputError (bad input) or SolveFailed (diverged / not converged: no result file is written).
+    ``memberships`` (C, *image shape) replaces the fuzzy classification (studies: hard labels as one-hot
+    memberships). Raises InputError (bad input) or SolveFailed (diverged / not converged: no result file
+    is written).
     """
     t0 = time.perf_counter()
     sol_cfg = case["solver"]
-    prepared = prepare(case)  # all input validation happens here, before Taichi starts
+    prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
     init_taichi(sol_cfg["arch"], sol_cfg["precision"])
     model = prepared.model
     t_pre = time.perf_counter() - t0
@@ -162,4 +167,7 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
         wall_s=time.perf_counter() - t0,
         node_displacement=u_nodes,
         field=field,
+        nodal=run.nodal,
+        max_change=run.max_change,
+        model=model,
     )

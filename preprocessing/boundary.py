@@ -13,6 +13,18 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 
 
+# The craniotomy pushes the exposed surface inward along its normal at the scale of the craniotomy, not of
+# the voxel staircase: the direction comes from the distance field smoothed over this width [mm]. With the
+# skull's one-voxel smoothing, neighbouring voxel faces differ by up to ~20 degrees, which shears the
+# surface layer under a 5-7 mm enforced displacement.
+LOADING_NORMAL_SIGMA = 3.0
+
+
+def loading_normals(domain, x: np.ndarray) -> np.ndarray:
+    """(n, d) unit outward normals at boundary points x (n, d) mm for the enforced craniotomy displacement."""
+    return domain.outward_normal(x, sigma=LOADING_NORMAL_SIGMA)
+
+
 @dataclass(frozen=True)
 class Loading:
     loaded: np.ndarray  # (N,) bool, nodes with an enforced displacement

@@ -64,10 +64,12 @@ class Domain:
         g = ((np.atleast_2d(x) - self.sdf_origin) / self.spacing).T
         return ndimage.map_coordinates(self.skull, g, order=1, mode="nearest")
 
-    def outward_normal(self, x: np.ndarray) -> np.ndarray:
-        """(n, d) unit outward normals at points (n, d) mm, from the gradient of the smoothed distance field."""
+    def outward_normal(self, x: np.ndarray, sigma: float | None = None) -> np.ndarray:
+        """(n, d) unit outward normals at points (n, d) mm, from the gradient of the smoothed distance field
+        (the skull's; or, with ``sigma`` [mm], of the raw distance smoothed by a Gaussian of that width)."""
         g = ((np.atleast_2d(x) - self.sdf_origin) / self.spacing).T
-        grads = np.gradient(self.skull, *self.spacing)
+        field = self.skull if sigma is None else ndimage.gaussian_filter(self.sdf, sigma / self.spacing, mode="nearest")
+        grads = np.gradient(field, *self.spacing)
         n = np.stack([ndimage.map_coordinates(gr, g, order=1, mode="nearest") for gr in grads], axis=1)
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 

@@ -146,7 +146,8 @@ def build_model(
     loading = loading or {"type": "none"}
     kind = loading.get("type")
     if kind == "craniotomy":
-        ld = boundary.craniotomy(cloud.positions, cloud.surface, cloud.normals, loading["centre"], loading["radius"], loading["depth"])
+        ld = boundary.craniotomy(cloud.positions, cloud.surface, boundary.loading_normals(domain, cloud.positions),
+                                 loading["centre"], loading["radius"], loading["depth"])
     elif kind == "surface-displacements":
         ld = boundary.surface_displacements(
             cloud.positions, cloud.surface, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements")

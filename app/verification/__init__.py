@@ -1,0 +1,208 @@
+"""`mtled verify`: the fuzzy mesh-free model against a finite-element model built from a hard segmentation
+of the same case (paper §5: Tables I and II, Figures 9 and 10), plus the studies that explain the numbers.
+
+Per case (``cases.CASES``): render the image from known labels, run the mesh-free model through the normal
+pipeline (``run_case``, so DIR/<case>/ holds the usual result.h5 and recording.rrd), solve the FE model on
+the true labels with h-refinement until the strain energy changes by < 1 % (Table I), and compare the two
+displacements at every FE node (Table II). Writes DIR/verify.md (all tables), table1.csv, table2.csv,
+studies.csv, figure9.png, figure10.png and recording.rrd.
+"""
+from __future__ import annotations
+
+import csv
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from preprocessing import InputError, fcm
+from preprocessing.boundary import craniotomy_profile, loading_normals
+from preprocessing.mls import shape_functions
+
+from . import cases as vc
+from .fe import FEModel, SplineField, TriMesh, conforming_mesh
+
+J_PER_M = 1e-6  # Pa mm^2 per mm of thickness -> J per metre of thickness (the unit of the paper's Table I)
+E_LABEL = np.array([0.0, 3000.0, 10.0, 6000.0])  # Pa, by label (outside, parenchyma, ventricles, tumour)
+NU_LABEL = np.array([0.3, 0.49, 0.1, 0.49])
+
+
+@dataclass
+class CaseResult:
+    spec: vc.CaseSpec
+    truth: vc.Truth
+    run: object  # app.run.RunSummary of the mesh-free model
+    fe_levels: list = field(default_factory=list)  # [(h_max mm, elements, nodes, energy J/m, s, Newton its, penetration mm)]
+    fe: object = None  # the finest FEModel
+    fe_solution: object = None
+    diff: np.ndarray = None  # (n_fe_nodes,) mm, |u_meshfree - u_fe| at every FE node
+    diff_map: np.ndarray = None  # (nx, ny) mm, the same at voxel centres, NaN outside
+    area_mean: float = None  # mm, mean of diff_map over the voxels (area-weighted)
+    fe_coarse_error: tuple = None  # (mean, max) mm, coarsest FE level against the finest, at its nodes
+
+
+def meshfree_at(run, x: np.ndarray) -> np.ndarray:
+    """(n, 2) mm: the mesh-free displacement at points x (n, 2), from its MLS approximation (paper §2.3).
+
+    Points within half a voxel of the boundary are evaluated without the visibility criterion: from a
+    convex staircase corner a segment to most nodes leaves the voxel union, so too few nodes stay visible
+    for a regular moment matrix; so close to the boundary no concave feature lies between point and node."""
+    m = run.model
+    x = np.asarray(x, dtype=np.float64)
+    edge = m.domain.signed_distance(x) > -0.5 * float(np.min(m.domain.spacing))
+    u = np.zeros((len(x), m.dim))
+    for sel, dom in ((~edge, m.domain), (edge, None)):
+        if sel.any():
+            u[sel] = shape_functions(x[sel], m.nodes, m.radii, domain=dom, gradients=False).interpolate(run.nodal)
+    return u
+
+
+def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2) -> FEModel:
+    """The FE model of a case on ``mesh``, with the mesh-free model's skull, craniotomy centre and normals,
+    so both solve the same boundary-value problem."""
+    model = run.model
+    dom = model.domain
+    surf = np.flatnonzero(model.surface)
+    ld = model.loading
+    c0 = model.nodes[surf][np.argmax(np.linalg.norm(ld.prescribed[surf], axis=1))]  # the profile's peak
+
+    def loaded(x):
+        return np.linalg.norm(x - c0, axis=1) < spec.radius
+
+    def prescribe(x):
+        s = np.linalg.norm(x - c0, axis=1)
+        return -loading_normals(dom, x) * craniotomy_profile(s, spec.radius, spec.depth)[:, None]
+
+    skull = SplineField(dom.skull, dom.sdf_origin, dom.spacing)
+    return FEModel(mesh, E_LABEL, NU_LABEL, skull, loaded, prescribe, order=order)
+
+
+def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float = 0.01, log=print):
+    """Table I: h-refinement of the FE mesh (largest interior edge h_max, h_max/2, ...; the boundary and
+    the tissue interfaces stay at voxel resolution, the geometry's own) until the strain energy changes by
+    less than ``energy_tol``. (Uniform refinement of the boundary layer is not used: half-voxel elements on
+    the staircase invert where the boundary slides along the smooth skull.)"""
+    prev = None
+    first = None
+    for level in range(max_levels):
+        h = h_max / 2**level
+        mesh = conforming_mesh(res.truth.labels, res.truth.spacing, res.truth.origin, h)
+        t0 = time.perf_counter()
+        fem = fe_model(mesh, res.run, res.spec)
+        sol = fem.solve()
+        dt = time.perf_counter() - t0
+        W = sol.strain_energy * J_PER_M
+        res.fe_levels.append((h, len(mesh.triangles), len(sol.nodes), W, dt, sol.newton_iterations, sol.max_penetration))
+        log(f"  FE h_max {h:g} mm: {len(mesh.triangles)} quadratic triangles, {len(sol.nodes)} nodes, strain energy {W:.5f} J/m, "
+            f"{sol.load_steps} load steps, {sol.newton_iterations} Newton iterations, {dt:.1f} s")
+        if first is None:
+            first = (fem, sol)
+        res.fe, res.fe_solution = fem, sol
+        if prev is not None and abs(W - prev) < energy_tol * abs(W):
+            break
+        prev = W
+    if first[0] is not res.fe:  # the FE model's own discretisation error: coarsest level vs finest
+        e = np.linalg.norm(first[1].displacement - res.fe.interpolate(res.fe_solution, first[1].nodes), axis=1)
+        res.fe_coarse_error = (float(e.mean()), float(e.max()))
+
+
+def compare(res: CaseResult):
+    """Table II: |u_meshfree - u_fe| at every FE node (all lie in the domain), and the Figure 9 map."""
+    sol = res.fe_solution
+    res.diff = np.linalg.norm(meshfree_at(res.run, sol.nodes) - sol.displacement, axis=1)
+    m = res.truth.mask
+    vox = res.truth.origin + np.argwhere(m) * res.truth.spacing
+    dmap = np.full(m.shape, np.nan)
+    dmap[m] = np.linalg.norm(res.run.field[m] - res.fe.interpolate(sol, vox), axis=1)
+    res.diff_map = dmap
+    res.area_mean = float(np.nanmean(dmap))  # area-weighted: the FE nodes crowd at interfaces
+
+
+def prepare_case(spec: vc.CaseSpec, case_dir: str):
+    """Write DIR/<case>/{image,mask,labels}.nii.gz and case.toml; return (truth, case path)."""
+    from ..results import write_nifti
+
+    truth = vc.make_truth(spec)
+    os.makedirs(case_dir, exist_ok=True)
+    write_nifti(os.path.join(case_dir, "image.nii.gz"), truth.image, truth.affine)
+    write_nifti(os.path.join(case_dir, "mask.nii.gz"), truth.mask.astype(np.float32), truth.affine)
+    write_nifti(os.path.join(case_dir, "labels.nii.gz"), truth.labels.astype(np.float32), truth.affine)
+    x = fcm.normalise_intensities(truth.image[None], truth.mask)[:, 0]
+    lab = truth.labels[truth.mask]
+    init = [float(np.median(x[lab == k])) for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]
+    path = os.path.join(case_dir, "case.toml")
+    with open(path, "w") as f:
+        f.write(vc.case_toml(spec, truth, init))
+    return truth, path
+
+
+def run_meshfree(case_path: str, case_dir: str, overrides=(), write=True):
+    from ..case import load_case
+    from ..run import run_case
+
+    case, text = load_case(case_path, list(overrides))
+    return run_case(case, text, case_dir, progress=False, write=write)
+
+
+def run_verify(out: str, specs=vc.CASES, h_max: float = 16.0, max_levels: int = 3, studies: bool = True, log=print) -> list:
+    os.makedirs(out, exist_ok=True)
+    results = []
+    for spec in specs:
+        cdir = os.path.join(out, spec.name)
+        truth, path = prepare_case(spec, cdir)
+        t0 = time.perf_counter()
+        run = run_meshfree(path, cdir)
+        log(f"{spec.name}: mesh-free {run.nodes} nodes, {run.integration_points} integration points, {run.steps} steps, "
+            f"converged {run.converged}, {time.perf_counter() - t0:.1f} s")
+        res = CaseResult(spec=spec, truth=truth, run=run)
+        solve_fe(res, h_max, max_levels, log=log)
+        compare(res)
+        log(f"  difference at {len(res.diff)} FE nodes: average {res.diff.mean():.4f} mm, maximum {res.diff.max():.4f} mm "
+            f"(area-weighted average {res.area_mean:.4f} mm)")
+        results.append(res)
+    study_rows = run_studies(results[0], out, log) if studies else []
+    from .report import write_reports
+
+    write_reports(out, results, study_rows)
+    return results
+
+
+def run_studies(res: CaseResult, out: str, log=print) -> list:
+    """Mesh-free convergence in node spacing, cell size, dilatation and Gauss points per cell, and fuzzy
+    against hard materials, all on the first case against its finest FE solution."""
+    from ..case import load_case
+    from ..run import run_case
+    from ..solve import SolveFailed
+
+    path = os.path.join(out, res.spec.name, "case.toml")
+    sol = res.fe_solution
+    rows = []
+
+    def record(study, value, run):
+        d = np.linalg.norm(meshfree_at(run, sol.nodes) - sol.displacement, axis=1)
+        rows.append(dict(study=study, value=value, nodes=run.nodes, integration_points=run.integration_points, steps=run.steps,
+                         mean_mm=float(d.mean()), max_mm=float(d.max())))
+        log(f"  study {study} = {value}: {run.nodes} nodes, {run.steps} steps, average {d.mean():.4f} mm, maximum {d.max():.4f} mm")
+
+    record("default", "fuzzy materials", res.run)
+    grid = [  # (study, overrides per value); resolution refines nodes and cells together, as the paper does
+        ("resolution", {v: [f"discretisation.node_spacing={v}", f"discretisation.cell_size={v}"] for v in ("4.0", "3.0", "2.0", "1.5")}),
+        ("cell_size", {v: [f"discretisation.cell_size={v}"] for v in ("2.0", "1.5")}),
+        ("dilatation", {v: [f"discretisation.dilatation={v}"] for v in ("1.6", "2.5")}),
+        ("gauss_per_cell", {v: [f"discretisation.gauss_per_cell={v}"] for v in ("2", "3")}),
+    ]
+    for study, values in grid:
+        for v, overrides in values.items():
+            try:
+                run = run_meshfree(path, "", overrides, write=False)
+            except (SolveFailed, InputError) as exc:  # a discretisation the method cannot take is a result too
+                rows.append(dict(study=study, value=v, nodes="", integration_points="", steps="", mean_mm="failed", max_mm=str(exc)))
+                log(f"  study {study} = {v}: {exc}")
+                continue
+            record(study, v, run)
+    # fuzzy against hard materials: the same discretisation with one-hot memberships from the true labels
+    onehot = np.stack([res.truth.labels == k for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]).astype(np.float64)
+    case, text = load_case(path, [])
+    record("materials", "hard (true labels)", run_case(case, text, "", progress=False, write=False, memberships=onehot))
+    return rows

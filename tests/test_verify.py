@@ -1,0 +1,108 @@
+"""`mtled verify`: the FE reference on its own (mesh conformity, consistent tangent, patch test) and a
+CI-sized verification (one case, the coarsest FE mesh) against the measured level and the paper's bar."""
+import csv
+import os
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skfem")
+
+from app.verification.fe import FEModel, SplineField, conforming_mesh, neo_hookean_energy, neo_hookean_stress_tangent  # noqa: E402
+
+
+def _blobs(seed=0, n=40):
+    rng = np.random.default_rng(seed)
+    x, y = np.indices((n, n)) - n / 2 + 0.5
+    labels = np.where(x**2 + y**2 < (0.42 * n) ** 2, 1, 0)
+    for k in (2, 3):
+        c = rng.uniform(-n / 5, n / 5, 2)
+        labels[(labels > 0) & ((x - c[0]) ** 2 + (y - c[1]) ** 2 < (n / 9) ** 2)] = k
+    return labels
+
+
+@pytest.mark.parametrize("h_max", [2.0, 8.0])
+def test_conforming_mesh_follows_every_label_interface(h_max):
+    labels = _blobs()
+    spacing, origin = np.array([1.0, 1.0]), np.array([-19.5, -19.5])
+    mesh = conforming_mesh(labels, spacing, origin, h_max)
+    p = mesh.points[mesh.triangles]  # (m, 3, 2)
+    area2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
+    assert np.all(area2 > 0)  # counter-clockwise, none degenerate
+    np.testing.assert_allclose(area2.sum() / 2, (labels > 0).sum(), rtol=0, atol=1e-9)
+    # every triangle lies in one tissue: points spread over its interior all see its label
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        b = rng.dirichlet([1, 1, 1], len(p))
+        x = np.einsum("mk,mkd->md", b, p)
+        idx = np.floor((x - origin) / spacing + 0.5).astype(int)
+        np.testing.assert_array_equal(labels[idx[:, 0], idx[:, 1]], mesh.label)
+    if h_max > 2:  # the interior is coarser than the interfaces
+        assert len(mesh.triangles) < 0.8 * 2 * (labels > 0).sum()
+
+
+def test_fe_stress_and_tangent_are_the_derivatives_of_the_energy():
+    rng = np.random.default_rng(0)
+    F = np.eye(2)[:, :, None] + 0.2 * rng.standard_normal((2, 2, 7))
+    mu, kappa = np.full(7, 1006.7), np.full(7, 5.0e4)
+    P, A = neo_hookean_stress_tangent(F, mu, kappa)
+    h = 1e-6
+    for k in range(2):
+        for l in range(2):
+            dF = np.zeros_like(F)
+            dF[k, l] = h
+            dW = (neo_hookean_energy(F + dF, mu, kappa) - neo_hookean_energy(F - dF, mu, kappa)) / (2 * h)
+            dP = (neo_hookean_stress_tangent(F + dF, mu, kappa)[0] - neo_hookean_stress_tangent(F - dF, mu, kappa)[0]) / (2 * h)
+            np.testing.assert_allclose(dW, P[k, l], rtol=1e-7, atol=1e-6)
+            np.testing.assert_allclose(dP, A[:, :, k, l], rtol=1e-6, atol=1e-3)
+
+
+def test_fe_patch_test_reproduces_a_homogeneous_finite_deformation():
+    """Boundary displaced by (F - I) X with F = [[1.02, 0.03], [0, 0.95]], skull out of reach: the P2
+    solution is that affine field everywhere, and the strain energy is W(F) x area."""
+    labels = np.zeros((14, 10), int)
+    labels[2:12, 2:8] = 1
+    F = np.array([[1.02, 0.03], [0.0, 0.95]])
+    far = SplineField(np.full((20, 20), -100.0), [-10.0, -10.0], [1.0, 1.0])
+    mesh = conforming_mesh(labels, [1.0, 1.0], [0.0, 0.0], 4.0)
+    fem = FEModel(mesh, [0.0, 3000.0], [0.3, 0.49], far, lambda x: np.ones(len(x), bool), lambda x: x @ (F - np.eye(2)).T)
+    sol = fem.solve(load_steps=2)
+    np.testing.assert_allclose(sol.displacement, sol.nodes @ (F - np.eye(2)).T, atol=1e-9)
+    mu, kappa = 3000.0 / (2 * 1.49), 3000.0 / (3 * (1 - 0.98))
+    np.testing.assert_allclose(sol.strain_energy, neo_hookean_energy(F, mu, kappa) * 60.0, rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def ci_verify(tmp_path_factory):
+    from app.runtime import init_taichi
+    from app.verification import run_verify
+    from app.verification.cases import CASES
+
+    init_taichi("cpu", "f64")
+    out = str(tmp_path_factory.mktemp("verify"))
+    results = run_verify(out, (CASES[0],), h_max=16.0, max_levels=1, studies=False, log=lambda *a: None)
+    return out, results[0]
+
+
+def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
+    """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby): the mesh-free model
+    converges within 2000 steps; the FE model holds every contact node on the skull; the differences
+    stay at the level measured when this test was written (0.19 mm average, 1.08 mm maximum)."""
+    out, r = ci_verify
+    assert r.run.converged and r.run.steps <= 2000
+    assert r.fe_solution.max_penetration <= 1e-3
+    assert r.diff.mean() <= 0.25 and r.diff.max() <= 1.2, (r.diff.mean(), r.diff.max())
+    # the peak enforced displacement reaches both models
+    assert np.linalg.norm(r.fe_solution.displacement, axis=1).max() == pytest.approx(r.spec.depth, rel=1e-9)
+    for name in ("verify.md", "table1.csv", "table2.csv", "figure9.png", "figure10.png", "recording.rrd"):
+        assert os.path.getsize(os.path.join(out, name)) > 0, name
+    with open(os.path.join(out, "table2.csv")) as f:
+        row = next(csv.DictReader(f))
+    assert float(row["mean_difference_mm"]) == pytest.approx(r.diff.mean(), abs=1e-4)
+
+
+@pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.19 mm average / 1.08 mm maximum against the paper's 0.05 / 0.6 mm; "
+                   "the soft ventricles (10 Pa) next to the craniotomy dominate, see README")
+def test_ci_verify_case_meets_the_papers_bar(ci_verify):
+    _, r = ci_verify
+    assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6
