@@ -164,6 +164,15 @@ def main(argv=None) -> int:
             traceback.print_exc()
         print(f"error: simulation failed: {exc}", file=sys.stderr)
         return 1
+    except RuntimeError as exc:
+        from .verification.fe import FEFailed
+
+        if not isinstance(exc, FEFailed):
+            raise
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: verification failed: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as exc:
         # the recording is flushed and closed by run_case; result files only ever appear complete
         print("error: interrupted; no result written", file=sys.stderr)

@@ -149,6 +149,30 @@ def test_craniotomy_loads_the_surface_near_the_centre_inward():
         phantom_model(loading={"type": "craniotomy", "centre": [300.0, 300.0], "radius": 15.0, "depth": 3.0})
 
 
+def test_craniotomy_direction_follows_the_surface_not_the_voxel_staircase():
+    """On a voxelised ellipse the loading normal is within 3 degrees of the exact ellipse normal at every
+    boundary face, and turns like it from face to face (within 1 degree); the skull's one-voxel normal
+    turns by several degrees more at the steps, which sheared the surface layer under a 7 mm load."""
+    from preprocessing.boundary import loading_normals
+    from preprocessing.domain import boundary_faces
+
+    dom = disc_domain()
+    faces, _ = boundary_faces(dom)
+    ring = faces[np.argsort(np.arctan2(faces[:, 1] - 29.0, (faces[:, 0] - 20.0) / 26.0 * 20.0))]
+    p = (ring - [20.0, 29.0]) / [26.0, 20.0]  # ellipse centre (-10 + 30, 5 + 24), semi-axes 26 and 20 mm
+    exact = p / [26.0, 20.0]
+    exact /= np.linalg.norm(exact, axis=1, keepdims=True)
+    n = loading_normals(dom, ring)
+    angle = np.degrees(np.arccos(np.clip(np.einsum("nd,nd->n", n, exact), -1, 1)))
+    assert angle.max() < 3.0, angle.max()
+    def turn(v):
+        return np.degrees(np.arccos(np.clip(np.einsum("nd,nd->n", v, np.roll(v, -1, axis=0)), -1, 1)))
+
+    excess = turn(n) - turn(exact)
+    raw_excess = turn(dom.outward_normal(ring)) - turn(exact)
+    assert np.abs(excess).max() < 1.0 and raw_excess.max() > 3.0, (np.abs(excess).max(), raw_excess.max())
+
+
 def test_spacing_too_coarse_is_an_error():
     with pytest.raises(InputError, match="node_spacing"):
         phantom_model(node_spacing=40.0)

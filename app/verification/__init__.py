@@ -58,7 +58,7 @@ def meshfree_at(run, x: np.ndarray) -> np.ndarray:
     return u
 
 
-def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2) -> FEModel:
+def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL) -> FEModel:
     """The FE model of a case on ``mesh``, with the mesh-free model's skull, craniotomy centre and normals,
     so both solve the same boundary-value problem."""
     model = run.model
@@ -75,13 +75,13 @@ def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2) -> FEModel:
         return -loading_normals(dom, x) * craniotomy_profile(s, spec.radius, spec.depth)[:, None]
 
     skull = SplineField(dom.skull, dom.sdf_origin, dom.spacing)
-    return FEModel(mesh, E_LABEL, NU_LABEL, skull, loaded, prescribe, order=order)
+    return FEModel(mesh, E, nu, skull, loaded, prescribe, order=order)
 
 
-def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float = 0.01, log=print):
+def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float = 0.01, min_levels: int = 3, log=print):
     """Table I: h-refinement of the FE mesh (largest interior edge h_max, h_max/2, ...; the boundary and
     the tissue interfaces stay at voxel resolution, the geometry's own) until the strain energy changes by
-    less than ``energy_tol``. (Uniform refinement of the boundary layer is not used: half-voxel elements on
+    less than ``energy_tol`` (at least ``min_levels`` meshes, so the table shows a sequence). (Uniform refinement of the boundary layer is not used: half-voxel elements on
     the staircase invert where the boundary slides along the smooth skull.)"""
     prev = None
     first = None
@@ -99,7 +99,7 @@ def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float =
         if first is None:
             first = (fem, sol)
         res.fe, res.fe_solution = fem, sol
-        if prev is not None and abs(W - prev) < energy_tol * abs(W):
+        if prev is not None and abs(W - prev) < energy_tol * abs(W) and level + 1 >= min_levels:
             break
         prev = W
     if first[0] is not res.fe:  # the FE model's own discretisation error: coarsest level vs finest
@@ -205,4 +205,15 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     onehot = np.stack([res.truth.labels == k for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]).astype(np.float64)
     case, text = load_case(path, [])
     record("materials", "hard (true labels)", run_case(case, text, "", progress=False, write=False, memberships=onehot))
+    # the soft inclusions: ventricles given parenchyma properties in *both* models (coarsest FE mesh)
+    E, nu = E_LABEL.copy(), NU_LABEL.copy()
+    E[vc.VENTRICLES], nu[vc.VENTRICLES] = E[vc.PARENCHYMA], nu[vc.PARENCHYMA]
+    stiff = run_meshfree(path, "", ["materials.ventricles.E=3000.0", "materials.ventricles.nu=0.49"], write=False)
+    h = res.fe_levels[0][0]
+    fem = fe_model(conforming_mesh(res.truth.labels, res.truth.spacing, res.truth.origin, h), stiff, res.spec, E=E, nu=nu)
+    sol_v = fem.solve()
+    d = np.linalg.norm(meshfree_at(stiff, sol_v.nodes) - sol_v.displacement, axis=1)
+    rows.append(dict(study="ventricles", value="parenchyma properties in both models", nodes=stiff.nodes,
+                     integration_points=stiff.integration_points, steps=stiff.steps, mean_mm=float(d.mean()), max_mm=float(d.max())))
+    log(f"  study ventricles as parenchyma (both models): average {d.mean():.4f} mm, maximum {d.max():.4f} mm")
     return rows

@@ -22,6 +22,10 @@ from scipy.spatial import Delaunay
 # mesh
 
 
+class FEFailed(RuntimeError):
+    """The FE reference did not converge (a verification failure, exit status 1)."""
+
+
 @dataclass(frozen=True)
 class TriMesh:
     points: np.ndarray  # (n, 2) float64 mm, vertices
@@ -219,6 +223,7 @@ class FEModel:
         self.penalty_factor = penalty_factor
         self.k_pen = penalty_factor * float(np.max(E))  # Pa: a contact force p [Pa mm] penetrates ~p/k_pen mm
         self.eps = eps  # mm, width of the penalty's smoothing band
+        self.trace = None  # a callable(str) to follow the Newton iterations
 
     def _F(self, u):
         from skfem.helpers import grad
@@ -294,7 +299,7 @@ class FEModel:
     # needs many damped steps while the contact band settles
     CONTINUATION = ((10.0, 3e-2), (30.0, 1.5e-2), (100.0, 7e-3), (300.0, 3e-3), (1000.0, 1.5e-3))
 
-    def solve(self, load_steps: int = 4, tol: float = 1e-9, max_iter: int = 60, min_fraction: float = 1.0 / 64) -> FESolution:
+    def solve(self, load_steps: int = 4, tol: float = 1e-9, max_iter: int = 30, min_fraction: float = 1.0 / 64) -> FESolution:
         """Newton's method (consistent tangent, backtracking line search on the total potential) over load
         fractions 1/load_steps, ..., 1 with a soft penalty, then penalty continuation up to ``k_pen`` and
         ``eps`` at full load; a load step that fails (J <= 0, no convergence) is retried at half the
@@ -321,14 +326,14 @@ class FEModel:
                 else:
                     inc /= 2
                     if inc < min_fraction / load_steps:
-                        raise RuntimeError(f"FE Newton failed at load fraction {s:.3f} (relative residual {res:.2e})")
+                        raise FEFailed(f"FE Newton failed at load fraction {s:.3f} (relative residual {res:.2e})")
             for i, (k, e) in enumerate(stages[1:]):  # intermediate states need not be converged tightly
                 self.k_pen, self.eps = k, e
                 ok, v, it, res = self._newton(u, D, free, target, tol if i == len(stages) - 2 else max(tol, 1e-4), max_iter,
                                               predictor=False)
                 iters += it
                 if not ok:
-                    raise RuntimeError(f"FE Newton failed in penalty continuation at k = {k:.3g} Pa (relative residual {res:.2e})")
+                    raise FEFailed(f"FE Newton failed in penalty continuation at k = {k:.3g} Pa (relative residual {res:.2e})")
                 u = v
         finally:
             self.k_pen, self.eps = final
@@ -367,8 +372,19 @@ class FEModel:
                     break
                 t /= 2
             if t <= 1e-6:
-                return False, u0, it, rel
+                # near the solution, and near collapsing elements (the 10 Pa ventricles reach J ~ 0.03), the
+                # energy decrease falls below its rounding error: the residual norm is the merit function then
+                t, r0 = 1.0, np.linalg.norm(r[free])
+                while t > 1e-3:
+                    if np.isfinite(self.strain_energy(u + t * d)) and np.linalg.norm(self.assemble(u + t * d)[0][free]) < (1 - 1e-4 * t) * r0:
+                        break
+                    t /= 2
+                if t <= 1e-3:
+                    return False, u0, it, rel
             u = u + t * d
+            if self.trace is not None:
+                F = self._F(u)
+                self.trace(f"    Newton {it}: residual {rel:.2e}, step {t:.3g}, min J {np.min(F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]):.3f}")
         return False, u0, max_iter, rel
 
     def interpolate(self, sol: FESolution, x: np.ndarray) -> np.ndarray:
