@@ -102,7 +102,8 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
 
 
 @pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.19 mm average / 1.08 mm maximum against the paper's 0.05 / 0.6 mm; "
-                   "the soft ventricles (10 Pa) next to the craniotomy dominate, see README")
+                   "contact on MLS nodal parameters lets the approximated surface cross the skull, and the 10 Pa "
+                   "ventricles are not resolved (README, Verification)")
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     _, r = ci_verify
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6

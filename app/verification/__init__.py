@@ -182,7 +182,7 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     def record(study, value, run):
         d = np.linalg.norm(meshfree_at(run, sol.nodes) - sol.displacement, axis=1)
         rows.append(dict(study=study, value=value, nodes=run.nodes, integration_points=run.integration_points, steps=run.steps,
-                         mean_mm=float(d.mean()), max_mm=float(d.max())))
+                         mean_mm=round(float(d.mean()), 4), max_mm=round(float(d.max()), 4)))
         log(f"  study {study} = {value}: {run.nodes} nodes, {run.steps} steps, average {d.mean():.4f} mm, maximum {d.max():.4f} mm")
 
     record("default", "fuzzy materials", res.run)
@@ -214,6 +214,7 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     sol_v = fem.solve()
     d = np.linalg.norm(meshfree_at(stiff, sol_v.nodes) - sol_v.displacement, axis=1)
     rows.append(dict(study="ventricles", value="parenchyma properties in both models", nodes=stiff.nodes,
-                     integration_points=stiff.integration_points, steps=stiff.steps, mean_mm=float(d.mean()), max_mm=float(d.max())))
+                     integration_points=stiff.integration_points, steps=stiff.steps, mean_mm=round(float(d.mean()), 4),
+                     max_mm=round(float(d.max()), 4)))
     log(f"  study ventricles as parenchyma (both models): average {d.mean():.4f} mm, maximum {d.max():.4f} mm")
     return rows

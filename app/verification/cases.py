@@ -33,12 +33,12 @@ class CaseSpec:
     radius: float = 25.0  # mm, craniotomy radius
 
 
-# Tumours in three places (left frontal, right parietal, left frontal near the midline), loaded with the
+# Tumours in three places (left frontal, right parietal, left frontal pole), loaded with the
 # paper's three depths (Table II: 5.75, 7.38 and 4.87 mm).
 CASES = (
     CaseSpec("case1", (-38.0, 20.0), 12.0, 5.75),
     CaseSpec("case2", (40.0, -45.0), 11.0, 7.38),
-    CaseSpec("case3", (-18.0, 58.0), 13.0, 4.87),
+    CaseSpec("case3", (-22.0, 48.0), 13.0, 4.87),
 )
 
 

@@ -96,13 +96,13 @@ def figures(out: str, results):
     for i, r in enumerate(results):
         lab = display_slice(r.truth.labels.astype(float), 2)
         ax[i, 0].imshow(lab, cmap="gray", interpolation="nearest")
-        ax[i, 0].set_title(f"{r.spec.name}: FE labels ({r.fe_levels[-1][1]} triangles)")
+        ax[i, 0].set_title(f"{r.spec.name}: true labels (FE, {r.fe_levels[-1][1]} P2 triangles)", fontsize=9)
         mem = r.run.model.classification.memberships
         rgb = np.stack([display_slice(mem[2], 2), display_slice(0.6 * mem[1], 2), display_slice(mem[0], 2)], -1)
         ax[i, 1].imshow(np.clip(rgb, 0, 1), interpolation="nearest")
-        ax[i, 1].set_title("fuzzy memberships (red tumour, blue ventricles)")
+        ax[i, 1].set_title("FCM memberships: tumour red, ventricles blue", fontsize=9)
         im = ax[i, 2].imshow(display_slice(r.diff_map, 2), cmap="magma", interpolation="nearest")
-        ax[i, 2].set_title(f"|u_meshfree - u_FE| [mm], max {np.nanmax(r.diff_map):.2f}")
+        ax[i, 2].set_title(f"|u_meshfree - u_FE| [mm] (max {np.nanmax(r.diff_map):.2f}, {r.spec.depth} mm load)", fontsize=9)
         fig.colorbar(im, ax=ax[i, 2], fraction=0.046)
         for a in ax[i]:
             a.set_axis_off()
