@@ -107,3 +107,17 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     _, r = ci_verify
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["verify", "--case", "case9"], "--case 'case9': choose from case1, case2, case3"),
+    (["verify", "--h-max", "0"], "--h-max 0.0: must be > 0 mm"),
+    (["verify", "--fe-levels", "0"], "--fe-levels 0: must be >= 1"),
+])
+def test_verify_bad_options_exit_2_with_one_error_line(argv, message, tmp_path, capsys):
+    from app.cli import main
+
+    assert main(argv + ["--out", str(tmp_path / "v")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {message}"]
+    assert not (tmp_path / "v").exists()
