@@ -39,7 +39,8 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
     rows = np.repeat(np.arange(B), np.diff(sys.bptr))
     approx = np.zeros((B, sys.dim))
     np.add.at(approx, rows, sys.bphi[:, None] * u[sys.bidx])
-    lam = sys.ainv @ (ramp * sys.ubar - approx)
+    res = ramp * sys.ubar - approx
+    lam = np.stack([sys.ainv[a] @ res[:, a] for a in range(sys.dim)], axis=1)
     corr = np.zeros_like(u)
     np.add.at(corr, sys.bidx, sys.bphi[:, None] * lam[rows])
     return u + corr / sys.mass[:, None]

@@ -108,7 +108,7 @@ class TLEDSolver:
         self.nptr, self.gradT, self.qT = field(i32, N + 1), field(r, (nnz, d)), field(i32, nnz)
         self.mass, self.free = field(r, N), field(i32, N)
         self.bptr, self.bidx, self.bphi = field(i32, self.n_b + 1), field(i32, len(s.bidx)), field(r, len(s.bphi))
-        self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (self.n_b, self.n_b))
+        self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
         self.res, self.lam = field(r, (self.n_b, d)), field(r, (self.n_b, d))
         self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
         self.X, self.knode, self.koff = field(r, (N, d)), field(i32, self.n_k), field(r, self.n_k)
@@ -130,7 +130,7 @@ class TLEDSolver:
         for name in ("ptr", "idx", "grad", "w", "mu", "kappa", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
                      "cnode", "cptr", "cb", "cphi", "X", "knode", "koff", "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
-        self._load(self.ainv, s.ainv if self.n_b else np.zeros((1, 1)))
+        self._load(self.ainv, s.ainv if self.n_b else np.zeros((d, 1, 1)))
         self.reset()
 
     def _load(self, f, a):
@@ -237,7 +237,7 @@ class TLEDSolver:
                 for a in ti.static(range(d)):
                     acc = 0.0
                     for e in range(n_b):
-                        acc += ainv[b, e] * res[e, a]
+                        acc += ainv[a, b, e] * res[e, a]
                     lam[b, a] = acc
             ti.loop_config(serialize=self.serial_surface)
             for i in range(n_c):

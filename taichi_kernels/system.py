@@ -43,7 +43,7 @@ class System:
     bidx: np.ndarray  # (nnzB,) int32
     bphi: np.ndarray  # (nnzB,) shape function values
     ubar: np.ndarray  # (B, d) mm, final enforced displacement
-    ainv: np.ndarray  # (B, B), (Phi_B M^-1 Phi_B^T)^-1
+    ainv: np.ndarray  # (d, B, B), per component: (Phi_B M^-1 Phi_B^T)^-1 on the rows that prescribe it, 0 elsewhere
     cnode: np.ndarray  # (K,) int32, nodes touched by the EBC correction
     cptr: np.ndarray  # (K+1,) int32
     cb: np.ndarray  # (nnzC,) int32, row b of Phi_B
@@ -69,7 +69,9 @@ def fictitious_density_scale(dt_points: np.ndarray, dt: float, safety: float) ->
     return (dt * safety / dt_points) ** 2
 
 
-def build_system(model, mass_scaling: bool = True, safety: float = 1.1) -> System:
+def build_system(model, mass_scaling: bool = True, safety: float = 1.1, components: np.ndarray | None = None) -> System:
+    """The solver's arrays for ``model``. ``components`` (N, d) bool, optional: which displacement components
+    of each loaded node are prescribed (default: all); the others stay free (rollers, symmetry planes)."""
     d = model.dim
     sf = model.sf
     N = model.n_nodes
@@ -85,12 +87,15 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1) -> Syste
     bnode = np.flatnonzero(loaded).astype(np.int32)
     Phi = model.node_sf.matrix(N).tocsr()[bnode]
     Phi.sort_indices()
+    comp = np.ones((len(bnode), d), bool) if components is None else np.asarray(components, bool)[bnode]
+    ainv = np.zeros((d, len(bnode), len(bnode)))
     if len(bnode):
         Minv = 1.0 / mass
         A = (Phi.multiply(Minv[None, :]) @ Phi.T).toarray()
-        ainv = np.linalg.inv(A)
-    else:
-        ainv = np.zeros((0, 0))
+        for a in range(d):  # the projection of component a acts only through the rows that prescribe it
+            r = np.flatnonzero(comp[:, a])
+            if len(r):
+                ainv[a][np.ix_(r, r)] = np.linalg.inv(A[np.ix_(r, r)])
     PhiT = Phi.T.tocsr()
     PhiT.sort_indices()
     touched = np.flatnonzero(np.diff(PhiT.indptr) > 0).astype(np.int32)

@@ -24,12 +24,14 @@ def test_stress_is_the_derivative_of_the_energy():
                 np.testing.assert_allclose(P[:, a, b], dU, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("shape", [(9, 7, 0), (6, 5, 4)])
-def test_taichi_step_matches_numpy_reference(taichi_f64, shape):
+@pytest.mark.parametrize("shape, partial", [((9, 7, 0), False), ((6, 5, 4), False), ((9, 7, 0), True), ((6, 5, 4), True)])
+def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial):
+    """One step, kernel against NumPy; ``partial``: loaded nodes prescribe only some components (rollers)."""
     from taichi_kernels.solver import TLEDSolver
 
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(0, 1): [0.5] + [0.0] * (len(shape) - (shape[2] == 0) - 1)}))
-    s = build_system(m)
+    comp = np.random.default_rng(3).random(m.nodes.shape) < 0.6 if partial else None
+    s = build_system(m, components=comp)
     rng = np.random.default_rng(5)
     u_prev = 0.05 * rng.standard_normal(m.nodes.shape)
     u = u_prev + 0.01 * rng.standard_normal(m.nodes.shape)

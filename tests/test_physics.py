@@ -35,6 +35,54 @@ def test_confined_compression_reproduces_the_exact_linear_field(taichi_f64):
     np.testing.assert_allclose(np.median(S[inner, 1, 1]), S_exact[1, 1], rtol=0.02)
 
 
+@pytest.mark.xfail(strict=True, reason="known defect: mean error 0.57 mm; the interior stays unstrained (median F = I to 1e-4) "
+                   "while the nodal parameters along the roller faces zig-zag by ~1.5 mm, also with 1 mm cells (issue 3)")
+def test_uniaxial_compression_on_frictionless_rollers_matches_the_closed_form(taichi_f64):
+    """Plane strain, rollers on the bottom (u_y = 0) and on the left face (u_x = 0, a symmetry plane), top
+    face pushed down 5 % (u_y only), right face free: the homogeneous solution F = diag(lambda_x, 0.95) with
+    lambda_x from P_xx = 0. The approximated displacement is that affine field, and S_yy and the lateral
+    stretch at the interior integration points are the closed-form neo-Hookean values."""
+    from dataclasses import replace
+
+    from scipy.optimize import brentq
+
+    from preprocessing.boundary import Loading
+    from taichi_kernels.neohookean import first_piola_kirchhoff
+    from taichi_kernels.solver import TLEDSolver
+
+    m = block_model(shape=(12, 10, 0), spacing=2.0, nu=0.45, contact=False)
+    lo, hi = m.nodes.min(axis=0), m.nodes.max(axis=0)
+    H = hi[1] - lo[1]
+    delta = 0.05 * H
+    X = m.nodes
+    bottom, top = m.surface & (np.abs(X[:, 1] - lo[1]) < 1e-9), m.surface & (np.abs(X[:, 1] - hi[1]) < 1e-9)
+    left = m.surface & (np.abs(X[:, 0] - lo[0]) < 1e-9)
+    loaded = bottom | top | left
+    prescribed = np.zeros_like(X)
+    prescribed[top, 1] = -delta
+    comp = np.zeros((m.n_nodes, 2), bool)
+    comp[bottom | top, 1] = True  # rollers: only the normal component is prescribed
+    comp[left, 0] = True
+    m = replace(m, loading=Loading(loaded=loaded, prescribed=prescribed, contact=np.zeros(m.n_nodes, bool)))
+    s = build_system(m, components=comp)
+    run = relax(TLEDSolver(s, 20000), 1e-4, 50, 20000, ramp_steps=100)
+    assert run.converged
+    lam_y = 1.0 - delta / H
+    mu, kappa = m.mu[:1], m.kappa[:1]
+    lam_x = brentq(lambda lx: first_piola_kirchhoff(np.diag([lx, lam_y])[None], mu, kappa)[0, 0, 0], 0.9, 1.2)
+    exact = np.stack([(lam_x - 1.0) * (X[:, 0] - lo[0]), (lam_y - 1.0) * (X[:, 1] - lo[1])], axis=1)
+    u = m.node_sf.interpolate(run.nodal)
+    err = np.linalg.norm(u - exact, axis=1)
+    assert err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
+    F = deformation_gradients(s, run.nodal)
+    inner = -m.domain.signed_distance(m.points) > 4.0
+    np.testing.assert_allclose(np.median(F[inner, 0, 0]), lam_x, atol=1e-3)
+    S_exact = second_piola_kirchhoff(np.diag([lam_x, lam_y])[None], mu, kappa)[0]
+    S = second_piola_kirchhoff(F, m.mu, m.kappa)
+    np.testing.assert_allclose(np.median(S[inner, 1, 1]), S_exact[1, 1], rtol=0.02)
+    assert abs(np.median(S[inner, 0, 0])) <= 0.02 * abs(S_exact[1, 1])  # traction-free right face: S_xx ~ 0
+
+
 def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(taichi_f64):
     """Paper materials (parenchyma 3000/0.49, ventricles 10/0.1, tumour 6000/0.49) on a blurred phantom,
     craniotomy loading, rigid skull: converged in <= 2000 steps, contact nodes stay inside the skull."""
