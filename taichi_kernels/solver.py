@@ -307,9 +307,21 @@ class TLEDSolver:
         """(N, d): the internal forces f(u^n) of the last step."""
         return self.f.to_numpy()[(self.step_index - 1) % 2][: self.sys.n_nodes].astype(np.float64)
 
+    @ti.kernel
+    def _history_slice(self, start: ti.i32, mc: ti.types.ndarray(), jm: ti.types.ndarray()):
+        ti.loop_config(serialize=True)
+        for i in range(mc.shape[0]):
+            mc[i] = self.hist[start + i]
+            jm[i] = self.jmin[start + i]
+
     def history(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
-        """max |du| per step [mm] and min J per step for steps start..stop-1."""
-        return self.hist.to_numpy()[start:stop].astype(np.float64), self.jmin.to_numpy()[start:stop].astype(np.float64)
+        """max |du| per step [mm] and min J per step for steps start..stop-1 (copies only that slice: the
+        loop asks every few steps, and the history field is max_steps long)."""
+        n = max(int(stop) - int(start), 0)
+        mc, jm = np.zeros(n, self.np_real), np.zeros(n, self.np_real)
+        if n:
+            self._history_slice(int(start), mc, jm)
+        return mc.astype(np.float64), jm.astype(np.float64)
 
     def failure(self) -> tuple[int, int]:
         """(integration point with J <= 0, node with a non-finite value), -1 where none."""

@@ -35,8 +35,9 @@ def test_confined_compression_reproduces_the_exact_linear_field(taichi_f64):
     np.testing.assert_allclose(np.median(S[inner, 1, 1]), S_exact[1, 1], rtol=0.02)
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: mean error 0.57 mm; the interior stays unstrained (median F = I to 1e-4) "
-                   "while the nodal parameters along the roller faces zig-zag by ~1.5 mm, also with 1 mm cells (issue 3)")
+@pytest.mark.xfail(strict=True, reason="known defect: mean error 0.57 mm; with one Gauss point per cell the interior stays unstrained "
+                   "(median F = I to 1e-4) while the nodal parameters along the roller faces zig-zag by ~1.5 mm; 2 points "
+                   "per cell: 0.06 mm (issue 3, README)")
 def test_uniaxial_compression_on_frictionless_rollers_matches_the_closed_form(taichi_f64):
     """Plane strain, rollers on the bottom (u_y = 0) and on the left face (u_x = 0, a symmetry plane), top
     face pushed down 5 % (u_y only), right face free: the homogeneous solution F = diag(lambda_x, 0.95) with
