@@ -9,7 +9,6 @@ studies.csv, figure9.png, figure10.png and recording.rrd.
 """
 from __future__ import annotations
 
-import csv
 import os
 import time
 from dataclasses import dataclass, field
