@@ -58,11 +58,11 @@ def cmd_sweep(args):
 
 
 def cmd_verify(args):
-    try:
-        import matplotlib  # noqa: F401
-        import skfem  # noqa: F401
-    except ImportError as exc:
-        raise InputError(f"mtled verify needs the 'verify' extra ({exc.name} is missing): pip install 'fuzzy-mtled[verify]'") from None
+    from importlib.util import find_spec
+
+    for module in ("skfem", "matplotlib"):
+        if find_spec(module) is None:
+            raise InputError(f"mtled verify needs the 'verify' extra ({module} is missing): pip install 'fuzzy-mtled[verify]'")
     from .verification import run_verify
     from .verification.cases import CASES
 
