@@ -9,6 +9,9 @@ import numpy as np
 from taichi_kernels import relaxation as dr
 
 
+RAYLEIGH_WINDOW = 4  # lowest-eigenvalue estimates averaged (geometric mean) for the damping
+
+
 class SolveFailed(RuntimeError):
     """The solve diverged or did not converge; ``result`` keeps the diagnostics so far."""
 
@@ -54,6 +57,7 @@ def relax(
     alpha, beta = dr.damping_coefficients(dr.optimal_damping(lam_min), dt)
     rho = dr.convergence_rate(alpha, beta, lam_min)
     rhos = np.zeros(max_steps)
+    recent = []  # the last lowest-eigenvalue estimates
     done = 0  # steps already reported
     run = 0  # consecutive steps below tolerance
     t0 = time.perf_counter()
@@ -75,7 +79,10 @@ def relax(
         if n % adapt_every == 0 and n >= 2:
             lam = dr.rayleigh_lowest(*solver.rayleigh_sums(), lam_max)
             if lam is not None:
-                lam_min = lam
+                # the geometric mean of the last RAYLEIGH_WINDOW estimates: near equilibrium with contact, single
+                # estimates cycle by ~2x (period 4 here), and each change of the damping kicks the solution
+                recent = (recent + [lam])[-RAYLEIGH_WINDOW:]
+                lam_min = float(np.exp(np.mean(np.log(recent))))
                 alpha, beta = dr.damping_coefficients(dr.optimal_damping(lam_min), dt)
                 rho = dr.convergence_rate(alpha, beta, lam_min)
         if n % check_every == 0 or n == max_steps:

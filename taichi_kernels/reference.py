@@ -47,22 +47,25 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
 
 
 def project_contact(sys: System, u: np.ndarray, iterations: int = 2) -> np.ndarray:
-    """Frictionless rigid skull: move penetrating contact nodes back along the skull normal, the multilinear
-    interpolant of the distance field's central-difference gradient (continuous across cells)."""
+    """Frictionless rigid skull on approximated positions (see system.py): Gauss-Seidel over the contact
+    nodes, each moved back along the skull normal (the multilinear interpolant of the distance field's
+    central-difference gradient, continuous across cells) through its own parameter."""
     if len(sys.knode) == 0:
         return u
     grid = sys.sdf.reshape(tuple(sys.sdf_shape))
     grads = np.gradient(grid, *sys.sdf_spacing)
     u = u.copy()
-    k = sys.knode
-    for _ in range(iterations):
-        x = sys.X[k] + u[k]
-        c = ((x - sys.sdf_origin) / sys.sdf_spacing).T
-        g = ndimage.map_coordinates(grid, c, order=1, mode="nearest") - sys.koff
-        n = np.stack([ndimage.map_coordinates(gr, c, order=1, mode="nearest") for gr in grads], axis=1)
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-        pen = g > 0
-        u[k[pen]] -= g[pen, None] * n[pen]
+    for i, j in enumerate(sys.knode):
+        cols = sys.kidx[sys.kptr[i]:sys.kptr[i + 1]]
+        x = sys.X[j] + sys.kphi[sys.kptr[i]:sys.kptr[i + 1]] @ u[cols]
+        for _ in range(iterations):
+            c = ((x - sys.sdf_origin) / sys.sdf_spacing)[:, None]
+            g = ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[i]
+            if g > 0:
+                n = np.array([ndimage.map_coordinates(gr, c, order=1, mode="nearest")[0] for gr in grads])
+                n /= max(np.linalg.norm(n), 1e-30)
+                u[j] -= g * n / sys.kdiag[i]
+                x = x - g * n
     return u
 
 

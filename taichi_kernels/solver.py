@@ -112,6 +112,8 @@ class TLEDSolver:
         self.res, self.lam = field(r, (self.n_b, d)), field(r, (self.n_b, d))
         self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
         self.X, self.knode, self.koff = field(r, (N, d)), field(i32, self.n_k), field(r, self.n_k)
+        self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
+        self.kdiag = field(r, self.n_k)
         self.sdfg, self.sdf_shape = field(r, (len(s.sdf), d + 1)), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
         # state
@@ -128,7 +130,8 @@ class TLEDSolver:
         self._load(self.sdfg, np.stack([grid.ravel()] + [g.ravel() for g in grads], axis=1))
         self._load(self.qT, rows[s.npair])
         for name in ("ptr", "idx", "grad", "w", "mu", "kappa", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
-                     "cnode", "cptr", "cb", "cphi", "X", "knode", "koff", "sdf_shape", "sdf_origin", "sdf_spacing"):
+                     "cnode", "cptr", "cb", "cphi", "X", "knode", "koff", "kptr", "kidx", "kphi", "kdiag",
+                     "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
         self._load(self.ainv, s.ainv if self.n_b else np.zeros((d, 1, 1)))
         self.reset()
@@ -247,20 +250,25 @@ class TLEDSolver:
                     for k in range(cptr[i], cptr[i + 1]):
                         acc += cphi[k] * lam[cb[k], a]
                     u[o, j, a] += acc / mass[j]
-            # frictionless rigid skull: project penetrating contact nodes along the distance gradient
-            ti.loop_config(serialize=self.serial_surface)
+            # frictionless rigid skull on approximated positions, Gauss-Seidel over the contact nodes (always
+            # serial: each node must see the corrections of the nodes before it)
+            ti.loop_config(serialize=True)
             for i in range(n_k):
                 j = self.knode[i]
                 x = ti.Vector([0.0] * d)
                 for a in ti.static(range(d)):
-                    x[a] = self.X[j, a] + u[o, j, a]
+                    x[a] = self.X[j, a]
+                for k in range(self.kptr[i], self.kptr[i + 1]):
+                    for a in ti.static(range(d)):
+                        x[a] += self.kphi[k] * u[o, self.kidx[k], a]
                 for _ in range(2):
                     val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                     gap = val - self.koff[i]
                     if gap > 0.0:
-                        x -= gap * g / ti.max(g.norm(), 1e-30)
-                for a in ti.static(range(d)):
-                    u[o, j, a] = x[a] - self.X[j, a]
+                        dx = gap * g / ti.max(g.norm(), 1e-30)
+                        x -= dx
+                        for a in ti.static(range(d)):
+                            u[o, j, a] -= dx[a] / self.kdiag[i]
         ti.loop_config(serialize=self.serial_volume)
         for j in range(ti.static(self.sys.n_nodes)):
             m = 0.0

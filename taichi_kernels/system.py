@@ -11,7 +11,10 @@
   nodal parameters are projected onto that constraint in the metric of M,
   u <- u + M^-1 Phi_B^T (Phi_B M^-1 Phi_B^T)^-1 (ubar - Phi_B u). At a fixed point M^-1 f lies in the
   range of M^-1 Phi_B^T, i.e. the constrained equilibrium (Lagrange multipliers = reactions).
-* **Contact**: contact nodes, the skull's signed distance field and each node's initial offset.
+* **Contact** on approximated positions: contact node j must keep x_j = X_j + sum_k Phi_jk u_k inside the
+  skull (signed distance <= its initial offset). A penetrating node is moved back along the skull normal
+  by changing its own parameter, u_j -= gap n / Phi_jj, one node after the other (Gauss-Seidel, so a node
+  sees its neighbours' corrections); repeated PROJECTION_SWEEPS times per step with the essential BCs.
 """
 from __future__ import annotations
 
@@ -51,6 +54,10 @@ class System:
     # contact
     knode: np.ndarray  # (Kc,) int32, contact nodes
     koff: np.ndarray  # (Kc,) mm, allowed signed distance (initial value, >= 0)
+    kptr: np.ndarray  # (Kc+1,) int32, CSR of the contact nodes' rows of Phi (approximated positions)
+    kidx: np.ndarray  # (nnzK,) int32
+    kphi: np.ndarray  # (nnzK,) Phi_jk
+    kdiag: np.ndarray  # (Kc,) Phi_jj, the node's weight on its own parameter
     sdf: np.ndarray  # (n_sdf,) mm, flattened (C order) signed distance grid
     sdf_shape: np.ndarray  # (d,) int32
     sdf_origin: np.ndarray  # (d,) mm
@@ -104,6 +111,9 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     dom = model.domain
     X = model.nodes
     koff = np.maximum(dom.skull_distance(X[contact]), 0.0) if len(contact) else np.zeros(0)
+    PhiK = model.node_sf.matrix(N).tocsr()[contact]
+    PhiK.sort_indices()
+    kdiag = np.asarray(PhiK[np.arange(len(contact)), contact]).ravel() if len(contact) else np.zeros(0)
     return System(
         dim=d,
         n_nodes=N,
@@ -130,6 +140,10 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         cphi=sub.data.astype(np.float64),
         knode=contact,
         koff=koff,
+        kptr=PhiK.indptr.astype(np.int32),
+        kidx=PhiK.indices.astype(np.int32),
+        kphi=PhiK.data.astype(np.float64),
+        kdiag=kdiag,
         sdf=dom.skull.ravel().astype(np.float64),
         sdf_shape=np.array(dom.skull.shape, np.int32),
         sdf_origin=dom.sdf_origin,

@@ -95,8 +95,9 @@ def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(t
     run = relax(TLEDSolver(s, 5000), 0.01, 50, 2000)
     assert run.converged and run.steps <= 2000
     k = s.knode
-    gap = m.domain.skull_distance(m.nodes[k] + run.nodal[k]) - s.koff
-    assert gap.max() <= 1e-3
+    approx = m.node_sf.interpolate(run.nodal)  # contact holds the approximated positions, not the parameters
+    gap = m.domain.skull_distance(m.nodes[k] + approx[k]) - s.koff
+    assert gap.max() <= 1e-3, gap.max()
     # the loaded surface moved inward by the prescribed amount (approximated displacement)
     u = m.node_sf.interpolate(run.nodal)
     np.testing.assert_allclose(u[s.bnode], s.ubar, atol=1e-6)
@@ -126,7 +127,7 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
     run = relax(TLEDSolver(s, 20000), 1e-3, 50, 20000, ramp_steps=100)
     assert run.converged and run.steps <= 2000
     k = s.knode
-    xk = m.nodes[k] + run.nodal[k]
+    xk = m.nodes[k] + m.node_sf.interpolate(run.nodal)[k]
     gap = m.domain.skull_distance(xk) - s.koff
     assert gap.max() <= 1e-3, gap.max()
     # reaction = -internal force at the contact nodes that the wall holds (gap ~ 0, force pushing outwards)
