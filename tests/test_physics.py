@@ -9,7 +9,7 @@ from taichi_kernels.system import build_system
 from tests.models import block_model, face_loading
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: mean error 0.22 mm (bottom layer sags, boundary nodal parameters zig-zag); contact acts on MLS nodal parameters, see issue 3 note")
+@pytest.mark.xfail(strict=True, reason="known defect: mean error 0.21 mm (boundary nodal parameters zig-zag, the mode the rollers test shows), see README")
 def test_confined_compression_reproduces_the_exact_linear_field(taichi_f64):
     """A block in rigid frictionless walls compressed 5% from the top: u = (0, -delta (y - y0) / H)."""
     from taichi_kernels.solver import TLEDSolver

@@ -87,7 +87,7 @@ def ci_verify(tmp_path_factory):
 def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby): the mesh-free model
     converges within 2000 steps; the FE model holds every contact node on the skull; the differences
-    stay at the level measured when this test was written (0.19 mm average, 1.08 mm maximum)."""
+    stay at the level measured when this test was written (0.18 mm average, 1.07 mm maximum)."""
     out, r = ci_verify
     assert r.run.converged and r.run.steps <= 2000
     assert r.fe_solution.max_penetration <= 1e-3
@@ -101,9 +101,9 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     assert float(row["mean_difference_mm"]) == pytest.approx(r.diff.mean(), abs=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.19 mm average / 1.08 mm maximum against the paper's 0.05 / 0.6 mm; "
-                   "contact on MLS nodal parameters lets the approximated surface cross the skull, and the 10 Pa "
-                   "ventricles are not resolved (README, Verification)")
+@pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.18 mm average / 1.07 mm maximum against the paper's 0.05 / 0.6 mm; "
+                   "the approximated surface can cross the skull between contact nodes, and the 10 Pa ventricles "
+                   "are not resolved (README, Verification)")
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     _, r = ci_verify
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6
