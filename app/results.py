@@ -13,6 +13,28 @@ def _tmp(path):
     return os.path.join(os.path.dirname(path) or ".", "." + os.path.basename(path) + ".partial")
 
 
+def write_csv(path: str, rows: list) -> None:
+    """Rows (dicts with the same keys) as a CSV table with a header, written atomically; nothing if empty."""
+    import csv
+
+    if not rows:
+        return
+    tmp = _tmp(path)
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def write_text(path: str, text: str) -> None:
+    """A text file, written atomically."""
+    tmp = _tmp(path)
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
 def write_results(path: str, case_text: str, model, run, node_displacement, field, warped) -> None:
     """Write result.h5; ``run`` is an app.solve.Relaxation."""
     tmp = _tmp(path)

@@ -1,7 +1,6 @@
 """``mtled sweep``: every combination of ``--vary`` values, one CSV row and one recording entry per run."""
 from __future__ import annotations
 
-import csv
 import itertools
 import os
 
@@ -11,6 +10,7 @@ from preprocessing import InputError
 
 from .case import load_case, parse_value
 from .recording import Recorder
+from .results import write_csv
 from .run import run_case
 
 
@@ -38,7 +38,6 @@ def run_sweep(case_path: str, vary, out_dir: str, overrides=(), progress=True):
     rec = None
     rows = []
     first = None
-    tmp_csv = os.path.join(out_dir, ".sweep.csv.partial")
     for i, (combo, case, text) in enumerate(resolved):
         run_id = f"run{i:03d}"
         if rec is None:
@@ -63,10 +62,6 @@ def run_sweep(case_path: str, vary, out_dir: str, overrides=(), progress=True):
               f"max difference from run000 {diff.max():.3f} mm")
     stream.flush()
     stream.disconnect()
-    with open(tmp_csv, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp_csv, os.path.join(out_dir, "sweep.csv"))
+    write_csv(os.path.join(out_dir, "sweep.csv"), rows)
     print(f"wrote {os.path.join(out_dir, 'sweep.csv')} and {os.path.join(out_dir, 'recording.rrd')}")
     return rows

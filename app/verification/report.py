@@ -1,12 +1,11 @@
 """Outputs of `mtled verify`: Markdown and CSV tables, PNG figures (matplotlib) and a rerun recording."""
 from __future__ import annotations
 
-import csv
 import os
 
 import numpy as np
 
-from ..results import _tmp
+from ..results import write_csv, write_text
 
 TABLE2_COLUMNS = ["case", "fe_nodes", "fe_elements", "meshfree_nodes", "integration_points", "max_loading_mm", "steps",
                   "converged", "mean_difference_mm", "max_difference_mm", "area_mean_difference_mm"]
@@ -34,24 +33,6 @@ def table1_rows(results) -> list:
     return rows
 
 
-def _atomic_text(path: str, text: str):
-    tmp = _tmp(path)
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def _csv(path, rows):
-    if not rows:
-        return
-    tmp = _tmp(path)
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
-
-
 def markdown(rows, columns=None) -> str:
     if not rows:
         return ""
@@ -63,9 +44,9 @@ def markdown(rows, columns=None) -> str:
 
 def write_reports(out: str, results, study_rows) -> str:
     t1, t2 = table1_rows(results), table2_rows(results)
-    _csv(os.path.join(out, "table1.csv"), t1)
-    _csv(os.path.join(out, "table2.csv"), t2)
-    _csv(os.path.join(out, "studies.csv"), study_rows)
+    write_csv(os.path.join(out, "table1.csv"), t1)
+    write_csv(os.path.join(out, "table2.csv"), t2)
+    write_csv(os.path.join(out, "studies.csv"), study_rows)
     fe_err = [f"- {r.spec.name}: coarsest FE level against the finest, at its nodes: average {r.fe_coarse_error[0]:.4f} mm, "
               f"maximum {r.fe_coarse_error[1]:.4f} mm" for r in results if r.fe_coarse_error]
     text = (
@@ -75,7 +56,7 @@ def write_reports(out: str, results, study_rows) -> str:
         + "\n## Table II analogue: differences at every FE node\n\n" + markdown(t2, TABLE2_COLUMNS)
         + ("\n## Studies (first case, against its finest FE solution)\n\n" + markdown(study_rows) if study_rows else "")
     )
-    _atomic_text(os.path.join(out, "verify.md"), text)
+    write_text(os.path.join(out, "verify.md"), text)
     figures(out, results)
     recording(out, results)
     print(text)
@@ -138,13 +119,9 @@ def recording(out: str, results):
             rec.send_columns(f"{p}/convergence/max_displacement_change", indexes=[rr.TimeColumn("step", sequence=np.arange(1, len(mc) + 1))],
                              columns=rr.Scalars.columns(scalars=mc))
             rec.set_time("step", sequence=len(mc))
-            sol, fem = r.fe_solution, r.fe
-            edges = fem.mesh.p.T[fem.mesh.facets.T]
+            edges = r.fe.mesh.p.T[r.fe.mesh.facets.T]
             rec.log(f"{p}/fe/mesh", rr.LineStrips2D(edges, radii=0.05))
-            m = r.truth.mask
-            fe_mag = np.full(m.shape, np.nan)
-            fe_mag[m] = np.linalg.norm(fem.interpolate(sol, r.truth.origin + np.argwhere(m) * r.truth.spacing), axis=1)
-            for name, img in (("fe/displacement_magnitude", fe_mag), ("meshfree/displacement_magnitude",
+            for name, img in (("fe/displacement_magnitude", np.linalg.norm(r.fe_field, axis=-1)), ("meshfree/displacement_magnitude",
                               np.linalg.norm(r.run.field, axis=-1)), ("difference", r.diff_map)):
                 rec.log(f"{p}/{name}", rr.DepthImage(np.nan_to_num(display_slice(img, 2)).astype(np.float32), meter=1.0, colormap="turbo"))
     finally:
