@@ -92,17 +92,22 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     nptr = np.concatenate([[0], np.cumsum(np.bincount(sf.indices, minlength=N))]).astype(np.int32)
     loaded = model.loading.loaded
     bnode = np.flatnonzero(loaded).astype(np.int32)
-    Phi = model.node_sf.matrix(N).tocsr()[bnode]
+    node_phi = model.node_sf.matrix(N).tocsr()  # shape functions at the nodes: EBC rows and contact rows
+    Phi = node_phi[bnode]
     Phi.sort_indices()
     comp = np.ones((len(bnode), d), bool) if components is None else np.asarray(components, bool)[bnode]
     ainv = np.zeros((d, len(bnode), len(bnode)))
     if len(bnode):
         Minv = 1.0 / mass
         A = (Phi.multiply(Minv[None, :]) @ Phi.T).toarray()
+        inverses = {}  # components prescribed on the same rows (all of them, by default) share one inverse
         for a in range(d):  # the projection of component a acts only through the rows that prescribe it
             r = np.flatnonzero(comp[:, a])
             if len(r):
-                ainv[a][np.ix_(r, r)] = np.linalg.inv(A[np.ix_(r, r)])
+                key = r.tobytes()
+                if key not in inverses:
+                    inverses[key] = np.linalg.inv(A[np.ix_(r, r)])
+                ainv[a][np.ix_(r, r)] = inverses[key]
     PhiT = Phi.T.tocsr()
     PhiT.sort_indices()
     touched = np.flatnonzero(np.diff(PhiT.indptr) > 0).astype(np.int32)
@@ -111,7 +116,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     dom = model.domain
     X = model.nodes
     koff = np.maximum(dom.skull_distance(X[contact]), 0.0) if len(contact) else np.zeros(0)
-    PhiK = model.node_sf.matrix(N).tocsr()[contact]
+    PhiK = node_phi[contact]
     PhiK.sort_indices()
     kdiag = np.asarray(PhiK[np.arange(len(contact)), contact]).ravel() if len(contact) else np.zeros(0)
     return System(

@@ -36,7 +36,8 @@ class CaseResult:
     fe: object = None  # the finest FEModel
     fe_solution: object = None
     diff: np.ndarray = None  # (n_fe_nodes,) mm, |u_meshfree - u_fe| at every FE node
-    diff_map: np.ndarray = None  # (nx, ny) mm, the same at voxel centres, NaN outside
+    fe_field: np.ndarray = None  # (nx, ny, 2) mm, the FE displacement at voxel centres, NaN outside
+    diff_map: np.ndarray = None  # (nx, ny) mm, |u_meshfree - u_FE| at voxel centres, NaN outside
     area_mean: float = None  # mm, mean of diff_map over the voxels (area-weighted)
     fe_coarse_error: tuple = None  # (mean, max) mm, coarsest FE level against the finest, at its nodes
 
@@ -113,8 +114,10 @@ def compare(res: CaseResult):
     m = res.truth.mask
     vox = res.truth.origin + np.argwhere(m) * res.truth.spacing
     dmap = np.full(m.shape, np.nan)
-    dmap[m] = np.linalg.norm(res.run.field[m] - res.fe.interpolate(sol, vox), axis=1)
-    res.diff_map = dmap
+    fe_field = np.full(m.shape + (2,), np.nan)
+    fe_field[m] = res.fe.interpolate(sol, vox)
+    dmap[m] = np.linalg.norm(res.run.field[m] - fe_field[m], axis=1)
+    res.fe_field, res.diff_map = fe_field, dmap
     res.area_mean = float(np.nanmean(dmap))  # area-weighted: the FE nodes crowd at interfaces
 
 
