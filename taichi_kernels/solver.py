@@ -4,7 +4,12 @@ model in Taichi fields (nodes, integration points, CSR supports and the precompu
 Fields rather than ndarray arguments: a kernel launch with ~30 ndarray arguments costs ~0.6 ms of Python
 overhead in Taichi 1.7 (measured here), more than the whole 2D step; field kernels launch in ~30 us. The
 price is one compilation per model (kernels are instantiated per instance); Taichi's offline cache makes
-that cheap for a model seen before. Floating-point precision follows ``ti.init(default_fp=...)``.
+that cheap for a model seen before.
+
+Precision: the model, strains, stresses and forces follow ``ti.init(default_fp=...)``; the displacement
+state (three N x d slots), the essential-BC residuals and the contact positions are always float64. Near
+convergence one step changes u by ~1e-6 of its size, below float32's resolution: a float32 state stalled
+and the termination test (eq. 9) fired early, 1 % of the peak away from the float64 result.
 
 Step = two launches:
   1. ``_forces_update``: per integration point, F = I + sum_j u_j (x) grad phi_j, S (ABAQUS
@@ -25,17 +30,27 @@ SERIAL_PAIRS = 60_000  # CPU: below this many support pairs a serial loop beats 
 
 
 @ti.func
-def _neo_hookean_pk2(F, mu, kappa, d: ti.template()):
-    """S = mu J^-2/3 (I - I1/3 C^-1) + kappa J (J - 1) C^-1 (eq. 13); returns (S, J)."""
-    C = F.transpose() @ F
-    J = F.determinant()
-    I1 = C.trace()
+def _neo_hookean_pk2(H, mu, kappa, d: ti.template()):
+    """S = mu J^-2/3 (I - I1/3 C^-1) + kappa J (J - 1) C^-1 (eq. 13) from the displacement gradient H = F - I;
+    returns (S, J).
+
+    Written in terms of H so that nothing of order one cancels: C - I = H + H^T + H^T H, J - 1 from the
+    minors of H, and I - I1/3 C^-1 = C^-1 dev(C - I). The textbook form loses the strain's digits against
+    the identity, which in float32 (~1e-7) is most of the force resolution near equilibrium."""
+    E2 = H + H.transpose() + H.transpose() @ H  # C - I = 2 E (Green-Lagrange)
+    Jm1 = H.trace()
     if ti.static(d == 2):
-        I1 += 1.0  # plane strain: F33 = 1
-    Cinv = C.inverse()
-    Jp = ti.max(J, 1e-12)
-    Jm23 = ti.pow(Jp, -2.0 / 3.0)
-    S = mu * Jm23 * (ti.Matrix.identity(float, d) - I1 / 3.0 * Cinv) + kappa * J * (J - 1.0) * Cinv
+        Jm1 += H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+    else:
+        Jm1 += (H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0] + H[0, 0] * H[2, 2] - H[0, 2] * H[2, 0]
+                + H[1, 1] * H[2, 2] - H[1, 2] * H[2, 1] + H.determinant())
+    J = 1.0 + Jm1
+    Id = ti.Matrix.identity(float, d)
+    Cinv = (Id + E2).inverse()
+    # plane strain: I1 = tr C + 1 (F33 = 1), so C - I1/3 I = E2 - tr(E2)/3 I in 2D as in 3D
+    dev = E2 - E2.trace() / 3.0 * Id
+    Jm23 = ti.pow(ti.max(J, 1e-12), -2.0 / 3.0)
+    S = mu * Jm23 * (Cinv @ dev) + kappa * J * Jm1 * Cinv
     return S, J
 
 
@@ -109,7 +124,7 @@ class TLEDSolver:
         self.mass, self.free = field(r, N), field(i32, N)
         self.bptr, self.bidx, self.bphi = field(i32, self.n_b + 1), field(i32, len(s.bidx)), field(r, len(s.bphi))
         self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
-        self.res, self.lam = field(r, (self.n_b, d)), field(r, (self.n_b, d))
+        self.res, self.lam = field(ti.f64, (self.n_b, d)), field(ti.f64, (self.n_b, d))
         self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
         self.X, self.knode, self.koff = field(r, (N, d)), field(i32, self.n_k), field(r, self.n_k)
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
@@ -117,9 +132,10 @@ class TLEDSolver:
         self.sdfg, self.sdf_shape = field(r, (len(s.sdf), d + 1)), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
         # state
-        self.u = field(r, (3, N, d))  # slots: see _slots
+        # the state is float64 in both precisions (mixed precision, see the module docstring)
+        self.u = field(ti.f64, (3, N, d))  # slots: see _slots
         self.f = field(r, (2, N, d))  # f(u^n) in slot step % 2
-        self.hist, self.jmin = field(r, self.max_steps), field(r, self.max_steps)
+        self.hist, self.jmin = field(ti.f64, self.max_steps), field(r, self.max_steps)
         self.bad = field(i32, 2)
         self.ray = field(r, 2)
         self._tree = fb.finalize()
@@ -170,7 +186,7 @@ class TLEDSolver:
         a = self.u.to_numpy()
         p, c, _ = self._slots(self.step_index)
         a[p], a[c] = u_prev, u
-        self.u.from_numpy(a.astype(self.np_real))
+        self.u.from_numpy(a.astype(np.float64))
 
     def step(self, alpha: float, beta: float, ramp: float):
         """One relaxation step: u^{n+1} from u^n and u^{n-1}."""
@@ -189,14 +205,14 @@ class TLEDSolver:
         nptr, gradT, qT, mass, u, f = ti.static(self.nptr, self.gradT, self.qT, self.mass, self.u, self.f)
         ti.loop_config(serialize=self.serial_volume)
         for q in range(ti.static(self.sys.n_points)):
-            F = ti.Matrix.identity(float, d)
+            H = ti.Matrix.zero(float, d, d)  # grad u, kept apart from I (see _neo_hookean_pk2)
             for k in range(ptr[q], ptr[q + 1]):
                 j = idx[k]
                 for a in ti.static(range(d)):
                     for b in ti.static(range(d)):
-                        F[a, b] += u[c, j, a] * grad[k, b]
-            S, J = _neo_hookean_pk2(F, mu[q], kappa[q], d)
-            P = F @ S
+                        H[a, b] += ti.cast(u[c, j, a], float) * grad[k, b]
+            S, J = _neo_hookean_pk2(H, mu[q], kappa[q], d)
+            P = S + H @ S  # F S
             ti.atomic_min(self.jmin[step], J)
             if J <= 0.0:
                 ti.atomic_max(self.bad[0], q + 1)
@@ -214,7 +230,7 @@ class TLEDSolver:
                         fj[a] -= wP[q, a, b] * gradT[k, b]
             for a in ti.static(range(d)):
                 f[fs, j, a] = fj[a]
-                u[o, j, a] = u[c, j, a] + alpha * (u[c, j, a] - u[p, j, a]) + beta * fj[a] / mass[j]
+                u[o, j, a] = u[c, j, a] + ti.cast(alpha, ti.f64) * (u[c, j, a] - u[p, j, a]) + ti.cast(beta * fj[a] / mass[j], ti.f64)
 
     @ti.kernel
     def _constraints(self, step: ti.i32, c: ti.i32, o: ti.i32, ramp: float):
@@ -231,14 +247,14 @@ class TLEDSolver:
             ti.loop_config(serialize=self.serial_surface)
             for b in range(n_b):
                 for a in ti.static(range(d)):
-                    acc = ramp * ubar[b, a]
+                    acc = ti.cast(ramp * ubar[b, a], ti.f64)
                     for k in range(bptr[b], bptr[b + 1]):
                         acc -= bphi[k] * u[o, bidx[k], a]
                     res[b, a] = acc
             ti.loop_config(serialize=self.serial_surface)
             for b in range(n_b):
                 for a in ti.static(range(d)):
-                    acc = 0.0
+                    acc = ti.cast(0.0, ti.f64)
                     for e in range(n_b):
                         acc += ainv[a, b, e] * res[e, a]
                     lam[b, a] = acc
@@ -246,7 +262,7 @@ class TLEDSolver:
             for i in range(n_c):
                 j = cnode[i]
                 for a in ti.static(range(d)):
-                    acc = 0.0
+                    acc = ti.cast(0.0, ti.f64)
                     for k in range(cptr[i], cptr[i + 1]):
                         acc += cphi[k] * lam[cb[k], a]
                     u[o, j, a] += acc / mass[j]
@@ -255,7 +271,7 @@ class TLEDSolver:
             ti.loop_config(serialize=True)
             for i in range(n_k):
                 j = self.knode[i]
-                x = ti.Vector([0.0] * d)
+                x = ti.Vector([0.0] * d, dt=ti.f64)
                 for a in ti.static(range(d)):
                     x[a] = self.X[j, a]
                 for k in range(self.kptr[i], self.kptr[i + 1]):
@@ -265,13 +281,13 @@ class TLEDSolver:
                     val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                     gap = val - self.koff[i]
                     if gap > 0.0:
-                        dx = gap * g / ti.max(g.norm(), 1e-30)
+                        dx = ti.cast(gap * g / ti.max(g.norm(), 1e-30), ti.f64)
                         x -= dx
                         for a in ti.static(range(d)):
                             u[o, j, a] -= dx[a] / self.kdiag[i]
         ti.loop_config(serialize=self.serial_volume)
         for j in range(ti.static(self.sys.n_nodes)):
-            m = 0.0
+            m = ti.cast(0.0, ti.f64)
             for a in ti.static(range(d)):
                 v = u[o, j, a]
                 if not (v == v) or ti.abs(v) > 1e30:
@@ -284,8 +300,8 @@ class TLEDSolver:
         """Serial (reproducible) sums du.df and du.M du over free nodes."""
         d = ti.static(self.d)
         u, f, mass = ti.static(self.u, self.f, self.mass)
-        num = 0.0
-        den = 0.0
+        num = ti.cast(0.0, ti.f64)
+        den = ti.cast(0.0, ti.f64)
         ti.loop_config(serialize=True)
         for j in range(ti.static(self.sys.n_nodes)):
             if self.free[j] != 0:
@@ -326,7 +342,7 @@ class TLEDSolver:
         """max |du| per step [mm] and min J per step for steps start..stop-1 (copies only that slice: the
         loop asks every few steps, and the history field is max_steps long)."""
         n = max(int(stop) - int(start), 0)
-        mc, jm = np.zeros(n, self.np_real), np.zeros(n, self.np_real)
+        mc, jm = np.zeros(n, np.float64), np.zeros(n, self.np_real)
         if n:
             self._history_slice(int(start), mc, jm)
         return mc.astype(np.float64), jm.astype(np.float64)

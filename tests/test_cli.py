@@ -171,3 +171,21 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64):
     np.testing.assert_allclose(np.asarray(disp.dataobj), np.nan_to_num(field).astype(np.float32))
     np.testing.assert_allclose(np.linalg.norm(u[loaded], axis=1).max(), 2.0, rtol=1e-6)  # approximated = enforced
     assert np.nanmax(np.linalg.norm(field, axis=-1)) <= 2.0 * 1.05
+
+
+def test_float32_agrees_with_float64_within_1e_3_of_the_peak(tmp_path):
+    """The demo case in float32 (forces in float32, state in float64) against float64, both at the default
+    tolerance: the approximated nodal displacements differ by <= 1e-3 of the peak (issue 3)."""
+    from app.cli import demo_case_path
+
+    disp = {}
+    for fp in ("f64", "f32"):
+        out = tmp_path / fp
+        r = mtled("run", demo_case_path(), "--out", str(out), "--quiet", "--set", f'solver.precision="{fp}"')
+        assert r.returncode == 0, r.stderr
+        with h5py.File(out / "result.h5") as h:
+            assert h.attrs["converged"]
+            disp[fp] = h["/nodes/displacement"][()]
+    peak = np.linalg.norm(disp["f64"], axis=1).max()
+    diff = np.linalg.norm(disp["f32"] - disp["f64"], axis=1).max()
+    assert peak > 5.0 and diff <= 1e-3 * peak, (diff, peak)
