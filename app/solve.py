@@ -54,7 +54,7 @@ def relax(
     sys = solver.sys
     dt, lam_max = sys.dt, sys.lam_max
     lam_min = 1e-4 * lam_max
-    alpha, beta = dr.damping_coefficients(dr.optimal_damping(lam_min), dt)
+    alpha, beta = dr.fixed_beta_coefficients(lam_min, dt)
     rho = dr.convergence_rate(alpha, beta, lam_min)
     rhos = np.zeros(max_steps)
     recent = []  # the last lowest-eigenvalue estimates
@@ -83,7 +83,7 @@ def relax(
                 # estimates cycle by ~2x (period 4 here), and each change of the damping kicks the solution
                 recent = (recent + [lam])[-RAYLEIGH_WINDOW:]
                 lam_min = float(np.exp(np.mean(np.log(recent))))
-                alpha, beta = dr.damping_coefficients(dr.optimal_damping(lam_min), dt)
+                alpha, beta = dr.fixed_beta_coefficients(lam_min, dt)
                 rho = dr.convergence_rate(alpha, beta, lam_min)
         if n % check_every == 0 or n == max_steps:
             mc, jm = solver.history(done, n)

@@ -90,3 +90,20 @@ def surface_displacements(nodes, surface, points, vectors, match_distance: float
     prescribed = np.zeros_like(nodes)
     prescribed[sidx[hit]] = u
     return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded)
+
+
+def contact_points(domain, x: np.ndarray, surface: np.ndarray, contact: np.ndarray) -> np.ndarray:
+    """(K, d) mm: the boundary-face centres (the domain's surface voxel faces) whose nearest surface node
+    (``x`` (N, d) mm, ``surface`` (N,) bool) is a contact node (``contact`` (N,) bool). The skull holds the
+    approximated position of every one of them, not only of the contact nodes: between nodes a node
+    spacing apart the approximated surface would otherwise bulge through the skull."""
+    from scipy.spatial import cKDTree
+
+    from .domain import boundary_faces
+
+    surf = np.flatnonzero(surface)
+    if not np.any(contact) or len(surf) == 0:
+        return np.zeros((0, domain.dim))
+    faces, _ = boundary_faces(domain)
+    _, near = cKDTree(x[surf]).query(faces)
+    return faces[np.asarray(contact)[surf[near]]]

@@ -123,21 +123,36 @@ def _pairs(points, nodes, radii, tree):
     return i[order], j[order], dist[order]
 
 
-def _chunk(points, nodes, radii, tree, domain, gradients, min_supports):
+def _keep_points(points, i, j, keep):
+    """Drop the points where ``keep`` is False, renumbering the pairs (i, j) of the others."""
+    new = np.cumsum(keep) - 1
+    sel = keep[i]
+    return points[keep], new[i[sel]], j[sel]
+
+
+def _chunk(points, nodes, radii, tree, domain, gradients, min_supports, strict=True):
     d = points.shape[1]
     m = d + 1
+    kept = np.arange(len(points))
+    if len(points) == 0:
+        return np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0), (np.zeros((0, d)) if gradients else None), kept
     i, j, _ = _pairs(points, nodes, radii, tree)
     if domain is not None and len(i):
         ok = visible(domain, points[i], nodes[j])
         i, j = i[ok], j[ok]
     counts = np.bincount(i, minlength=len(points))
     few = counts < max(min_supports, m)
-    if few.any():
+    if few.any() and strict:
         p = points[np.flatnonzero(few)[0]]
         raise InputError(
             f"point at {np.round(p, 3).tolist()} mm has {counts[few][0]} supporting nodes (needs >= {max(min_supports, m)}): "
             "decrease node_spacing or increase dilatation"
         )
+    if few.any():
+        points, i, j = _keep_points(points, i, j, ~few)
+        kept, counts = kept[~few], counts[~few]
+        if len(points) == 0:
+            return _chunk(points, nodes, radii, tree, domain, gradients, min_supports)[:4] + (kept,)
     indptr = np.concatenate([[0], np.cumsum(counts)])
     diff = nodes[j] - points[i]  # x_j - x, (nnz, d)
     dist = np.linalg.norm(diff, axis=1)
@@ -149,18 +164,21 @@ def _chunk(points, nodes, radii, tree, domain, gradients, min_supports):
     A = np.add.reduceat(w[:, None, None] * outer, indptr[:-1], axis=0)  # (P, m, m)
     ev = np.linalg.eigvalsh(A)
     bad = ev[:, 0] < RCOND_MIN * ev[:, -1]
-    if bad.any():
+    if bad.any() and strict:
         p = points[np.flatnonzero(bad)[0]]
         raise InputError(
             f"point at {np.round(p, 3).tolist()} mm: singular MLS moment matrix (supports nearly collinear/coplanar): "
             "decrease node_spacing or increase dilatation"
         )
+    if bad.any():
+        sub = _chunk(points[~bad], nodes, radii, tree, domain, gradients, min_supports, strict=True)
+        return sub[:4] + (kept[~bad],)
     Ainv = np.linalg.inv(A)
     gamma = Ainv[:, :, 0]  # A^-1 e1, (P, m)
     gi = gamma[i]
     phi = np.einsum("nm,nm->n", gi, pj) * w
     if not gradients:
-        return indptr, j, phi, None
+        return indptr, j, phi, None, kept
     # dw/dx (derivative w.r.t. the evaluation point): dw/dr * dr/dx, dr/dx = (x - x_j) / (|x - x_j| R_j)
     with np.errstate(invalid="ignore", divide="ignore"):
         dwdx = np.where(dist[:, None] > 0, (dwdr / (dist * R))[:, None] * (-diff), 0.0)  # (nnz, d)
@@ -169,7 +187,7 @@ def _chunk(points, nodes, radii, tree, domain, gradients, min_supports):
     dp[:, np.arange(d), np.arange(1, m)] = 1.0 / h[indptr[:-1]][:, None]
     dgamma = np.einsum("pab,pkb->pka", Ainv, dp - np.einsum("pkab,pb->pka", dA, gamma))  # (P, d, m)
     grad = np.einsum("nkm,nm->nk", dgamma[i], pj) * w[:, None] + np.einsum("nm,nm->n", gi, pj)[:, None] * dwdx
-    return indptr, j, phi, grad
+    return indptr, j, phi, grad, kept
 
 
 def shape_functions(
@@ -180,11 +198,14 @@ def shape_functions(
     gradients: bool = True,
     min_supports: int = 0,
     chunk_pairs: int = 400_000,
-) -> ShapeFunctions:
+    drop_singular: bool = False,
+):
     """MLS shape functions of ``nodes`` (N, d) with radii (N,) at ``points`` (P, d), all mm.
 
     ``domain`` switches on the visibility criterion. A point with fewer than d + 1 (or ``min_supports``)
-    visible supports, or a singular moment matrix, is an :class:`InputError` naming its position.
+    visible supports, or a singular moment matrix, is an :class:`InputError` naming its position; with
+    ``drop_singular`` such points are left out instead and the result is ``(ShapeFunctions, kept)``,
+    ``kept`` the (P',) int64 indices of the points it holds.
     """
     points = np.atleast_2d(np.asarray(points, dtype=np.float64))
     nodes = np.asarray(nodes, dtype=np.float64)
@@ -195,12 +216,14 @@ def shape_functions(
     per_point = max(1.0, density * (np.pi if nodes.shape[1] == 2 else 4.19) * float(np.mean(radii)) ** nodes.shape[1])
     step = max(1, int(chunk_pairs / per_point))
     parts = [
-        _chunk(points[s : s + step], nodes, radii, tree, domain, gradients, min_supports)
+        _chunk(points[s : s + step], nodes, radii, tree, domain, gradients, min_supports, strict=not drop_singular)
         for s in range(0, len(points), step)
     ]
+    kept = np.concatenate([p[4] + s for p, s in zip(parts, range(0, len(points), step))]).astype(np.int64)
     offsets = np.cumsum([0] + [p[0][-1] for p in parts])
     indptr = np.concatenate([[0]] + [p[0][1:] + o for p, o in zip(parts, offsets[:-1])]).astype(np.int64)
     indices = np.concatenate([p[1] for p in parts]).astype(np.int64)
     phi = np.concatenate([p[2] for p in parts])
     grad = np.concatenate([p[3] for p in parts]) if gradients else None
-    return ShapeFunctions(indptr=indptr, indices=indices, phi=phi, grad=grad)
+    sf = ShapeFunctions(indptr=indptr, indices=indices, phi=phi, grad=grad)
+    return (sf, kept) if drop_singular else sf

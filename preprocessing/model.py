@@ -43,6 +43,8 @@ class Model:
     loading: boundary.Loading
     domain: Domain  # the voxel-union domain and its signed distance field (the rigid skull)
     classification: Classification | None = field(default=None)
+    contact_points: np.ndarray | None = field(default=None)  # (K, d) float64 mm, boundary-face centres held by the skull
+    contact_sf: mls.ShapeFunctions | None = field(default=None)  # at contact_points, values only
 
     @property
     def n_nodes(self) -> int:
@@ -158,6 +160,11 @@ def build_model(
         raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
     if not contact:
         ld = boundary.Loading(ld.loaded, ld.prescribed, np.zeros_like(ld.contact))
+    kx = boundary.contact_points(domain, cloud.positions, cloud.surface, ld.contact)
+    csf = None
+    if len(kx):  # at a convex staircase corner too few nodes are visible: that face is left to its neighbours
+        csf, kept = mls.shape_functions(kx, cloud.positions, radii, domain=vis, gradients=False, drop_singular=True)
+        kx = kx[kept]
     return Model(
         dim=d,
         nodes=cloud.positions,
@@ -179,4 +186,6 @@ def build_model(
         loading=ld,
         domain=domain,
         classification=classification,
+        contact_points=kx,
+        contact_sf=csf,
     )

@@ -48,25 +48,48 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
 
 def project_contact(sys: System, u: np.ndarray, iterations: int = 2) -> np.ndarray:
     """Frictionless rigid skull on approximated positions (see system.py): Gauss-Seidel over the contact
-    nodes, each moved back along the skull normal (the multilinear interpolant of the distance field's
-    central-difference gradient, continuous across cells) through its own parameter."""
-    if len(sys.knode) == 0:
+    points, each moved back along the skull normal (the multilinear interpolant of the distance field's
+    central-difference gradient, continuous across cells) by the mass-metric projection."""
+    if len(sys.kx) == 0:
         return u
     grid = sys.sdf.reshape(tuple(sys.sdf_shape))
     grads = np.gradient(grid, *sys.sdf_spacing)
     u = u.copy()
-    for i, j in enumerate(sys.knode):
-        cols = sys.kidx[sys.kptr[i]:sys.kptr[i + 1]]
-        x = sys.X[j] + sys.kphi[sys.kptr[i]:sys.kptr[i + 1]] @ u[cols]
+    for i in range(len(sys.kx)):
+        sl = slice(sys.kptr[i], sys.kptr[i + 1])
+        cols = sys.kidx[sl]
+        x = sys.kx[i] + sys.kphi[sl] @ u[cols]
         for _ in range(iterations):
             c = ((x - sys.sdf_origin) / sys.sdf_spacing)[:, None]
             g = ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[i]
             if g > 0:
                 n = np.array([ndimage.map_coordinates(gr, c, order=1, mode="nearest")[0] for gr in grads])
                 n /= max(np.linalg.norm(n), 1e-30)
-                u[j] -= g * n / sys.kdiag[i]
+                u[cols] -= g * sys.kcoef[sl, None] * n[None, :]
                 x = x - g * n
     return u
+
+
+def contact_positions(sys: System, u: np.ndarray) -> np.ndarray:
+    """(K, d) mm: approximated deformed positions of the contact points, X_p + sum_k Phi_pk u_k."""
+    rows = np.repeat(np.arange(len(sys.kx)), np.diff(sys.kptr))
+    x = sys.kx.copy()
+    np.add.at(x, rows, sys.kphi[:, None] * u[sys.kidx])
+    return x
+
+
+def contact_gaps(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(gap (K,) mm, normal (K, d)) at the contact points' approximated positions: signed distance beyond
+    the allowed level (<= 0 where the skull holds) and the unit skull normal, both as the kernel samples
+    them (multilinear distance; multilinear interpolant of the central-difference gradient)."""
+    d = sys.dim
+    if len(sys.kx) == 0:
+        return np.zeros(0), np.zeros((0, d))
+    grid = sys.sdf.reshape(tuple(sys.sdf_shape))
+    c = ((contact_positions(sys, u) - sys.sdf_origin) / sys.sdf_spacing).T
+    gap = ndimage.map_coordinates(grid, c, order=1, mode="nearest") - sys.koff
+    n = np.stack([ndimage.map_coordinates(g, c, order=1, mode="nearest") for g in np.gradient(grid, *sys.sdf_spacing)], 1)
+    return gap, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
 def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: float):

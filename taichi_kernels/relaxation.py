@@ -18,6 +18,22 @@ def damping_coefficients(c: float, dt: float) -> tuple[float, float]:
     return (2.0 - c * dt) / (2.0 + c * dt), 2.0 * dt * dt / (2.0 + c * dt)
 
 
+def fixed_beta_coefficients(lambda_min: float, dt: float, max_c_dt: float = 0.4) -> tuple[float, float]:
+    """(alpha, beta) of eqs. 5-7 with beta held at dt^2 and the damping carried by alpha alone.
+
+    Eqs. 6-7 tie beta to the damping c; there the time step is itself fictitious, and for any c there is a
+    step dt' with beta = 2 dt'^2 / (2 + c dt') = dt^2. Critical damping of the lowest mode then gives
+    alpha = (1 - dt sqrt(lambda_min))^2, the same rate rho = sqrt(alpha) as eqs. 6-7. Holding beta fixed
+    keeps the predictor's force term beta M^-1 f constant when the damping is adapted, so a constrained
+    equilibrium (reactions at loaded and contact nodes, f != 0 there) stays a fixed point of predictor plus
+    projection; with beta changing, every adaptation kicked it. c dt' is capped at ``max_c_dt``: the scheme
+    is stable for lambda dt^2 < 8 / (2 + c dt'), and lambda_max dt^2 = (2 / 1.1)^2 = 3.3."""
+    s = min(dt * math.sqrt(max(lambda_min, 0.0)), 1.0)
+    smax = 1.0 - math.sqrt((2.0 - max_c_dt) / (2.0 + max_c_dt))  # sqrt(alpha) >= that of c dt' = max_c_dt
+    s = min(s, smax)
+    return (1.0 - s) ** 2, dt * dt
+
+
 def optimal_damping(lambda_min: float) -> float:
     """Critical damping of the lowest mode, c = 2 sqrt(lambda_min) [1/s]; lambda_min in 1/s^2."""
     return 2.0 * math.sqrt(max(lambda_min, 0.0))

@@ -104,7 +104,7 @@ class TLEDSolver:
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
         self.max_steps = int(max_steps)
-        self.n_b, self.n_c, self.n_k = len(s.bnode), len(s.cnode), len(s.knode)
+        self.n_b, self.n_c, self.n_k = len(s.bnode), len(s.cnode), len(s.kx)
         N, Q, nnz = s.n_nodes, s.n_points, len(s.idx)
         fb = ti.FieldsBuilder()
         i32 = ti.i32
@@ -126,9 +126,9 @@ class TLEDSolver:
         self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
         self.res, self.lam = field(ti.f64, (self.n_b, d)), field(ti.f64, (self.n_b, d))
         self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
-        self.X, self.knode, self.koff = field(r, (N, d)), field(i32, self.n_k), field(r, self.n_k)
+        self.X, self.koff = field(r, (N, d)), field(r, self.n_k)
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
-        self.kdiag = field(r, self.n_k)
+        self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
         self.sdfg, self.sdf_shape = field(r, (len(s.sdf), d + 1)), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
         # state
@@ -146,7 +146,7 @@ class TLEDSolver:
         self._load(self.sdfg, np.stack([grid.ravel()] + [g.ravel() for g in grads], axis=1))
         self._load(self.qT, rows[s.npair])
         for name in ("ptr", "idx", "grad", "w", "mu", "kappa", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
-                     "cnode", "cptr", "cb", "cphi", "X", "knode", "koff", "kptr", "kidx", "kphi", "kdiag",
+                     "cnode", "cptr", "cb", "cphi", "X", "kx", "koff", "kptr", "kidx", "kphi", "kcoef",
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
         self._load(self.ainv, s.ainv if self.n_b else np.zeros((d, 1, 1)))
@@ -266,14 +266,13 @@ class TLEDSolver:
                     for k in range(cptr[i], cptr[i + 1]):
                         acc += cphi[k] * lam[cb[k], a]
                     u[o, j, a] += acc / mass[j]
-            # frictionless rigid skull on approximated positions, Gauss-Seidel over the contact nodes (always
-            # serial: each node must see the corrections of the nodes before it)
+            # frictionless rigid skull on approximated positions, Gauss-Seidel over the contact points (always
+            # serial: each point must see the corrections of the points before it)
             ti.loop_config(serialize=True)
             for i in range(n_k):
-                j = self.knode[i]
                 x = ti.Vector([0.0] * d, dt=ti.f64)
                 for a in ti.static(range(d)):
-                    x[a] = self.X[j, a]
+                    x[a] = self.kx[i, a]
                 for k in range(self.kptr[i], self.kptr[i + 1]):
                     for a in ti.static(range(d)):
                         x[a] += self.kphi[k] * u[o, self.kidx[k], a]
@@ -283,8 +282,9 @@ class TLEDSolver:
                     if gap > 0.0:
                         dx = ti.cast(gap * g / ti.max(g.norm(), 1e-30), ti.f64)
                         x -= dx
-                        for a in ti.static(range(d)):
-                            u[o, j, a] -= dx[a] / self.kdiag[i]
+                        for k in range(self.kptr[i], self.kptr[i + 1]):
+                            for a in ti.static(range(d)):
+                                u[o, self.kidx[k], a] -= dx[a] * self.kcoef[k]
         ti.loop_config(serialize=self.serial_volume)
         for j in range(ti.static(self.sys.n_nodes)):
             m = ti.cast(0.0, ti.f64)

@@ -11,10 +11,13 @@
   nodal parameters are projected onto that constraint in the metric of M,
   u <- u + M^-1 Phi_B^T (Phi_B M^-1 Phi_B^T)^-1 (ubar - Phi_B u). At a fixed point M^-1 f lies in the
   range of M^-1 Phi_B^T, i.e. the constrained equilibrium (Lagrange multipliers = reactions).
-* **Contact** on approximated positions: contact node j must keep x_j = X_j + sum_k Phi_jk u_k inside the
-  skull (signed distance <= its initial offset). A penetrating node is moved back along the skull normal
-  by changing its own parameter, u_j -= gap n / Phi_jj, one node after the other (Gauss-Seidel, so a node
-  sees its neighbours' corrections); repeated PROJECTION_SWEEPS times per step with the essential BCs.
+* **Contact** on approximated positions: every contact point p (the centres of the boundary voxel faces
+  next to contact nodes) must keep x_p = X_p + sum_k Phi_pk u_k inside the skull (signed distance <= its
+  initial offset). A penetrating point is moved back along the skull normal by the mass-metric projection
+  onto its constraint (see ``contact_rows``), one point after the other (Gauss-Seidel, i.e. Kaczmarz, so a
+  point sees its neighbours' corrections); repeated PROJECTION_SWEEPS times per step with the essential
+  BCs. Holding the faces, not only the nodes a node spacing apart, keeps the approximated surface from
+  bulging through the skull between nodes.
 """
 from __future__ import annotations
 
@@ -52,12 +55,13 @@ class System:
     cb: np.ndarray  # (nnzC,) int32, row b of Phi_B
     cphi: np.ndarray  # (nnzC,) Phi_bj
     # contact
-    knode: np.ndarray  # (Kc,) int32, contact nodes
-    koff: np.ndarray  # (Kc,) mm, allowed signed distance (initial value, >= 0)
-    kptr: np.ndarray  # (Kc+1,) int32, CSR of the contact nodes' rows of Phi (approximated positions)
+    knode: np.ndarray  # (Kn,) int32, contact nodes
+    kx: np.ndarray  # (Kc, d) mm, reference positions of the contact points (contact nodes, or boundary faces)
+    koff: np.ndarray  # (Kc,) mm, allowed signed distance of each contact point (initial value, >= 0)
+    kptr: np.ndarray  # (Kc+1,) int32, CSR of the contact points' rows of Phi (approximated positions)
     kidx: np.ndarray  # (nnzK,) int32
-    kphi: np.ndarray  # (nnzK,) Phi_jk
-    kdiag: np.ndarray  # (Kc,) Phi_jj, the node's weight on its own parameter
+    kphi: np.ndarray  # (nnzK,) Phi_pk
+    kcoef: np.ndarray  # (nnzK,) mm/mm, share of a unit correction of point p taken by parameter k (sum_k Phi_pk c_pk = 1)
     sdf: np.ndarray  # (n_sdf,) mm, flattened (C order) signed distance grid
     sdf_shape: np.ndarray  # (d,) int32
     sdf_origin: np.ndarray  # (d,) mm
@@ -74,6 +78,28 @@ def fictitious_density_scale(dt_points: np.ndarray, dt: float, safety: float) ->
     """(Q,) factor s_q on rho so that point q's critical step becomes dt * safety: (dt safety / dt_q)^2
     (the critical step scales with sqrt(rho))."""
     return (dt * safety / dt_points) ** 2
+
+
+def contact_rows(model, mass, node_phi, contact):
+    """Contact points (K, d) mm, their rows of Phi (CSR) and each entry's share of a correction.
+
+    The points are the model's contact points (boundary-face centres; the contact nodes for a model that
+    has none). A correction of point p's approximated position is spread over its supporting parameters in
+    the mass metric, c_pk = (Phi_pk / m_k) / sum_l Phi_pl^2 / m_l: the smallest change of kinetic energy
+    that moves the point (an impulse through the shape functions). Then the reactions are Phi_K^T n lambda,
+    the Lagrange multipliers of the constraint on approximated positions, and a constrained equilibrium is a
+    fixed point of predictor and projection. (Correcting each node through its own parameter alone, as
+    before, was not: its fixed points moved with the damping.)"""
+    csf = getattr(model, "contact_sf", None)
+    if csf is not None:
+        Phi, kx = csf.matrix(model.n_nodes).tocsr(), model.contact_points
+    else:
+        Phi, kx = node_phi[contact], model.nodes[contact]
+    Phi.sort_indices()
+    rows = np.repeat(np.arange(Phi.shape[0]), np.diff(Phi.indptr))
+    wk = Phi.data / mass[Phi.indices]
+    norm = np.bincount(rows, weights=Phi.data * wk, minlength=Phi.shape[0])
+    return kx, Phi, wk / norm[rows]
 
 
 def build_system(model, mass_scaling: bool = True, safety: float = 1.1, components: np.ndarray | None = None) -> System:
@@ -113,12 +139,9 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     touched = np.flatnonzero(np.diff(PhiT.indptr) > 0).astype(np.int32)
     sub = PhiT[touched]
     contact = np.flatnonzero(model.loading.contact).astype(np.int32)
-    dom = model.domain
+    kx, PhiK, kcoef = contact_rows(model, mass, node_phi, contact)
+    koff = np.maximum(model.domain.skull_distance(kx), 0.0) if len(kx) else np.zeros(0)
     X = model.nodes
-    koff = np.maximum(dom.skull_distance(X[contact]), 0.0) if len(contact) else np.zeros(0)
-    PhiK = node_phi[contact]
-    PhiK.sort_indices()
-    kdiag = np.asarray(PhiK[np.arange(len(contact)), contact]).ravel() if len(contact) else np.zeros(0)
     return System(
         dim=d,
         n_nodes=N,
@@ -147,12 +170,13 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         koff=koff,
         kptr=PhiK.indptr.astype(np.int32),
         kidx=PhiK.indices.astype(np.int32),
+        kx=kx,
         kphi=PhiK.data.astype(np.float64),
-        kdiag=kdiag,
-        sdf=dom.skull.ravel().astype(np.float64),
-        sdf_shape=np.array(dom.skull.shape, np.int32),
-        sdf_origin=dom.sdf_origin,
-        sdf_spacing=dom.spacing,
+        kcoef=kcoef,
+        sdf=model.domain.skull.ravel().astype(np.float64),
+        sdf_shape=np.array(model.domain.skull.shape, np.int32),
+        sdf_origin=model.domain.sdf_origin,
+        sdf_spacing=model.domain.spacing,
         dt=dt,
         lam_max=(2.0 / (dt * safety)) ** 2,
     )

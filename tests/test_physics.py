@@ -4,7 +4,7 @@ import pytest
 
 from app.solve import relax
 from taichi_kernels.neohookean import second_piola_kirchhoff
-from taichi_kernels.reference import deformation_gradients, internal_forces
+from taichi_kernels.reference import contact_gaps, contact_positions, deformation_gradients, internal_forces
 from taichi_kernels.system import build_system
 from tests.models import block_model, face_loading
 
@@ -94,10 +94,8 @@ def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(t
     s = build_system(m)
     run = relax(TLEDSolver(s, 5000), 0.01, 50, 2000)
     assert run.converged and run.steps <= 2000
-    k = s.knode
-    approx = m.node_sf.interpolate(run.nodal)  # contact holds the approximated positions, not the parameters
-    gap = m.domain.skull_distance(m.nodes[k] + approx[k]) - s.koff
-    assert gap.max() <= 1e-3, gap.max()
+    gap, _ = contact_gaps(s, run.nodal)  # contact holds approximated positions (boundary faces), not parameters
+    assert len(gap) > s.knode.size and gap.max() <= 1e-3, gap.max()
     # the loaded surface moved inward by the prescribed amount (approximated displacement)
     u = m.node_sf.interpolate(run.nodal)
     np.testing.assert_allclose(u[s.bnode], s.ubar, atol=1e-6)
@@ -105,10 +103,13 @@ def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(t
 
 def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration(taichi_f64):
     """A disc segment (flat top, circular bottom = the rigid wall) whose top is pushed down and sideways:
-    at equilibrium no contact node is outside the wall (<= 1e-3 mm) and the wall's reaction on the pressed
-    nodes is normal to it (tangential part <= 1 % of the normal part). Converges in a few hundred steps:
-    the skull normal is the interpolated gradient grid, continuous across cells (a per-cell normal made the
-    sliding nodes chatter, and this test never converged)."""
+    at equilibrium no contact point (boundary face) is outside the wall (<= 1e-3 mm), the reactions are
+    normal to the wall (the internal forces are balanced by multipliers along the wall normals at the
+    contact points plus the loaded nodes' reactions), and the block slid along the wall. Converges in a few
+    hundred steps (damping changes kicked the constrained equilibrium before beta was held fixed)."""
+    from scipy.optimize import lsq_linear
+    from scipy.sparse import csr_matrix
+
     from preprocessing import build_model
     from preprocessing.image import Image
     from taichi_kernels.solver import TLEDSolver
@@ -125,21 +126,33 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
     m = build_model(im, mask, uniform_classification(mask), [3000.0], [0.45], 1000.0, 2.0, 2.0, 1, 2.0, True, loading=load)
     s = build_system(m)
     run = relax(TLEDSolver(s, 20000), 1e-3, 50, 20000, ramp_steps=100)
-    assert run.converged and run.steps <= 2000
-    k = s.knode
-    xk = m.nodes[k] + m.node_sf.interpolate(run.nodal)[k]
-    gap = m.domain.skull_distance(xk) - s.koff
+    assert run.converged and run.steps <= 1000, run.steps
+    gap, nrm = contact_gaps(s, run.nodal)
     assert gap.max() <= 1e-3, gap.max()
-    # reaction = -internal force at the contact nodes that the wall holds (gap ~ 0, force pushing outwards)
+    # frictionless: the internal forces, pushing outwards, are balanced by the wall's pressure inwards:
+    # f = Phi_B^T mu + Phi_K^T (n lambda), lambda >= 0 at the points the wall holds. Fitting the multipliers
+    # (mu free, lambda >= 0) to f, normal-only multipliers leave <= 2 % of |f| (1.4 % measured).
     f, _ = internal_forces(s, run.nodal)
-    nrm = m.domain.outward_normal(xk)
-    fn = np.einsum("ij,ij->i", f[k], nrm)
-    # nodes in the loaded nodes' supports also carry part of the enforced displacement's reaction: not the wall's
-    pressed = (gap > -1e-6) & (fn > 0.05 * fn.max()) & ~np.isin(k, s.cnode)
-    assert pressed.sum() >= 5
-    ft = np.linalg.norm(f[k][pressed] - fn[pressed, None] * nrm[pressed], axis=1)
-    assert ft.max() <= 0.01 * fn[pressed].max(), (ft.max(), fn[pressed].max())
-    # and the block really slid: the pressed nodes moved along the wall, not just into it
-    u = m.node_sf.interpolate(run.nodal)[k][pressed]
-    ut = np.linalg.norm(u - np.einsum("ij,ij->i", u, nrm[pressed])[:, None] * nrm[pressed], axis=1)
+    N, d = s.n_nodes, s.dim
+    xk = contact_positions(s, run.nodal)
+    held = np.flatnonzero(gap > -0.05)  # the Gauss-Seidel sweep leaves held points up to ~0.03 mm inside
+    assert len(held) >= 5
+    PhiK = csr_matrix((s.kphi, s.kidx, s.kptr), shape=(len(s.kx), N))[held]
+    PhiB = csr_matrix((s.bphi, s.bidx, s.bptr), shape=(len(s.bnode), N))
+    cols = [PhiK.T.multiply(nrm[held, a]).toarray() for a in range(d)]  # (N, held) per component
+    Kn = np.concatenate(cols, axis=0)  # (N d, held): component-major stacking of Phi_K^T n
+    Bm = np.kron(np.eye(d), PhiB.T.toarray())  # (N d, B d)
+    A = np.concatenate([Bm, Kn], axis=1)
+    rhs = f.T.ravel()
+    lb = np.concatenate([np.full(Bm.shape[1], -np.inf), np.zeros(len(held))])
+    fit = lsq_linear(A, rhs, bounds=(lb, np.inf))
+    assert np.linalg.norm(A @ fit.x - rhs) <= 0.02 * np.linalg.norm(rhs)
+    # the same fit with tangential multipliers only fails: the wall's reaction is not tangential
+    tang = np.stack([-nrm[held, 1], nrm[held, 0]], axis=1)
+    Kt = np.concatenate([PhiK.T.multiply(tang[:, a]).toarray() for a in range(d)], axis=0)
+    fit_t = lsq_linear(np.concatenate([Bm, Kt], axis=1), rhs)
+    assert np.linalg.norm(np.concatenate([Bm, Kt], axis=1) @ fit_t.x - rhs) >= 0.2 * np.linalg.norm(rhs)
+    # and the block really slid: the held points moved along the wall, not just into it
+    u = xk[held] - s.kx[held]
+    ut = np.linalg.norm(u - np.einsum("ij,ij->i", u, nrm[held])[:, None] * nrm[held], axis=1)
     assert ut.mean() > 0.2, ut.mean()
