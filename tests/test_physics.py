@@ -6,43 +6,61 @@ from app.solve import relax
 from taichi_kernels.neohookean import second_piola_kirchhoff
 from taichi_kernels.reference import contact_gaps, contact_positions, deformation_gradients, internal_forces
 from taichi_kernels.system import build_system
-from tests.models import block_model, face_loading
+from tests.models import block_model
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: mean error 0.21 mm (boundary nodal parameters zig-zag, the mode the rollers test shows), see README")
-def test_confined_compression_reproduces_the_exact_linear_field(taichi_f64):
-    """A block in rigid frictionless walls compressed 5% from the top: u = (0, -delta (y - y0) / H)."""
+LEVELS = (2.0, 1.0, 0.5)  # mm: node spacing = cell size, halved twice
+
+
+def _confined(h, gauss):
+    """Block 24 x 20 mm (voxels h / 2) in rigid frictionless walls, top face pushed down 5 %: approximated
+    displacement error against u = (0, -delta (y - y0) / H) at the nodes, and the model/system/run."""
     from taichi_kernels.solver import TLEDSolver
 
-    kw = {"shape": (12, 10, 0), "spacing": 2.0}
+    kw = {"shape": (int(round(48 / h)), int(round(40 / h)), 0), "spacing": h / 2, "node_spacing": h, "cell_size": h,
+          "gauss_per_cell": gauss}
     base = block_model(**kw)
     y0, y1 = base.nodes[:, 1].min(), base.nodes[:, 1].max()
     delta = 0.05 * (y1 - y0)
-    m = block_model(**kw, loading=face_loading(kw, {(1, 1): [0.0, -delta]}))
+    Xs = base.nodes[base.surface]
+    # the loaded face includes its corners: the walls' surface nodes in the top voxel row move with it
+    top = Xs[:, 1] >= y1 - 0.51 * h / 2
+    vec = np.stack([np.zeros(top.sum()), -delta * (Xs[top, 1] - y0) / (y1 - y0)], axis=1)
+    m = block_model(**kw, loading={"type": "surface-displacements", "points": Xs[top], "vectors": vec, "match_distance": 1e-6})
     s = build_system(m)
     run = relax(TLEDSolver(s, 20000), 1e-4, 50, 20000, ramp_steps=100)
     assert run.converged
-    u = m.node_sf.interpolate(run.nodal)
     exact = np.stack([np.zeros(len(m.nodes)), -delta * (m.nodes[:, 1] - y0) / (y1 - y0)], axis=1)
-    err = np.linalg.norm(u - exact, axis=1)
-    assert err.mean() <= 0.01, err.mean()
-    # stress: uniform F = diag(1, 1 - 0.05) gives the closed-form S_yy at the integration points
+    err = np.linalg.norm(m.node_sf.interpolate(run.nodal) - exact, axis=1)
+    return err, m, s, run, delta / (y1 - y0)
+
+
+def test_confined_compression_converges_to_the_exact_linear_field(taichi_f64):
+    """A block in rigid frictionless walls compressed 5 % from the top: u = (0, -delta (y - y0) / H). With
+    two Gauss points per cell the mean error falls at second order as node spacing and cell size halve
+    (2, 1, 0.5 mm: 0.042, 0.015, 0.006 mm measured) and is <= 0.01 mm at 0.5 mm; the walls let the block
+    slide freely (a frictional wall would hold the sides and bend the field). S_yy is the closed form
+    within 2 %."""
+    errs = []
+    for h in LEVELS:
+        err, m, s, run, strain = _confined(h, 2)
+        errs.append(err.mean())
+    errs = np.array(errs)
+    order = np.log2(errs[:-1] / errs[1:])
+    assert np.all(order >= 1.3), (errs, order)
+    assert errs[-1] <= 0.01, errs
     F = deformation_gradients(s, run.nodal)
-    lam = 1.0 - delta / (y1 - y0)
-    S_exact = second_piola_kirchhoff(np.diag([1.0, lam])[None], m.mu[:1], m.kappa[:1])[0]
+    S_exact = second_piola_kirchhoff(np.diag([1.0, 1.0 - strain])[None], m.mu[:1], m.kappa[:1])[0]
     S = second_piola_kirchhoff(F, m.mu, m.kappa)
-    inner = -m.domain.signed_distance(m.points) > 4.0
+    inner = -m.domain.signed_distance(m.points) > 2.0
+    # nu = 0.49: S_yy is mostly pressure, kappa (J - 1), so a 1e-4 volume error is 1.5 % of it (measured)
     np.testing.assert_allclose(np.median(S[inner, 1, 1]), S_exact[1, 1], rtol=0.02)
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: mean error 0.57 mm; with one Gauss point per cell the interior stays unstrained "
-                   "(median F = I to 1e-4) while the nodal parameters along the roller faces zig-zag by ~1.5 mm; 2 points "
-                   "per cell: 0.06 mm (issue 3, README)")
-def test_uniaxial_compression_on_frictionless_rollers_matches_the_closed_form(taichi_f64):
-    """Plane strain, rollers on the bottom (u_y = 0) and on the left face (u_x = 0, a symmetry plane), top
-    face pushed down 5 % (u_y only), right face free: the homogeneous solution F = diag(lambda_x, 0.95) with
-    lambda_x from P_xx = 0. The approximated displacement is that affine field, and S_yy and the lateral
-    stretch at the interior integration points are the closed-form neo-Hookean values."""
+def _rollers(h, gauss):
+    """Plane strain 24 x 20 mm, rollers on the bottom (u_y = 0) and on the left face (u_x = 0, a symmetry
+    plane), top face pushed down 5 % (u_y only), right face free: errors against the homogeneous solution
+    F = diag(lambda_x, 0.95), lambda_x from P_xx = 0; and F, S at the interior points with the closed form."""
     from dataclasses import replace
 
     from scipy.optimize import brentq
@@ -51,20 +69,20 @@ def test_uniaxial_compression_on_frictionless_rollers_matches_the_closed_form(ta
     from taichi_kernels.neohookean import first_piola_kirchhoff
     from taichi_kernels.solver import TLEDSolver
 
-    m = block_model(shape=(12, 10, 0), spacing=2.0, nu=0.45, contact=False)
+    m = block_model(shape=(int(round(24 / h)), int(round(20 / h)), 0), spacing=h, node_spacing=h, cell_size=h, nu=0.45,
+                    contact=False, gauss_per_cell=gauss)
     lo, hi = m.nodes.min(axis=0), m.nodes.max(axis=0)
     H = hi[1] - lo[1]
     delta = 0.05 * H
     X = m.nodes
     bottom, top = m.surface & (np.abs(X[:, 1] - lo[1]) < 1e-9), m.surface & (np.abs(X[:, 1] - hi[1]) < 1e-9)
     left = m.surface & (np.abs(X[:, 0] - lo[0]) < 1e-9)
-    loaded = bottom | top | left
     prescribed = np.zeros_like(X)
     prescribed[top, 1] = -delta
     comp = np.zeros((m.n_nodes, 2), bool)
     comp[bottom | top, 1] = True  # rollers: only the normal component is prescribed
     comp[left, 0] = True
-    m = replace(m, loading=Loading(loaded=loaded, prescribed=prescribed, contact=np.zeros(m.n_nodes, bool)))
+    m = replace(m, loading=Loading(loaded=bottom | top | left, prescribed=prescribed, contact=np.zeros(m.n_nodes, bool)))
     s = build_system(m, components=comp)
     run = relax(TLEDSolver(s, 20000), 1e-4, 50, 20000, ramp_steps=100)
     assert run.converged
@@ -72,16 +90,39 @@ def test_uniaxial_compression_on_frictionless_rollers_matches_the_closed_form(ta
     mu, kappa = m.mu[:1], m.kappa[:1]
     lam_x = brentq(lambda lx: first_piola_kirchhoff(np.diag([lx, lam_y])[None], mu, kappa)[0, 0, 0], 0.9, 1.2)
     exact = np.stack([(lam_x - 1.0) * (X[:, 0] - lo[0]), (lam_y - 1.0) * (X[:, 1] - lo[1])], axis=1)
-    u = m.node_sf.interpolate(run.nodal)
-    err = np.linalg.norm(u - exact, axis=1)
-    assert err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
+    err = np.linalg.norm(m.node_sf.interpolate(run.nodal) - exact, axis=1)
     F = deformation_gradients(s, run.nodal)
-    inner = -m.domain.signed_distance(m.points) > 4.0
-    np.testing.assert_allclose(np.median(F[inner, 0, 0]), lam_x, atol=1e-3)
+    inner = -m.domain.signed_distance(m.points) > 2.0
     S_exact = second_piola_kirchhoff(np.diag([lam_x, lam_y])[None], mu, kappa)[0]
-    S = second_piola_kirchhoff(F, m.mu, m.kappa)
-    np.testing.assert_allclose(np.median(S[inner, 1, 1]), S_exact[1, 1], rtol=0.02)
-    assert abs(np.median(S[inner, 0, 0])) <= 0.02 * abs(S_exact[1, 1])  # traction-free right face: S_xx ~ 0
+    S = second_piola_kirchhoff(F[inner], m.mu[inner], m.kappa[inner])
+    return err, np.median(F[inner], axis=0), np.median(S, axis=0), lam_x, S_exact
+
+
+def test_uniaxial_compression_on_frictionless_rollers_converges_to_the_closed_form(taichi_f64):
+    """Homogeneous plane-strain compression on rollers with two Gauss points per cell: the mean error of
+    the approximated displacement falls at second order (2, 1, 0.5 mm: 0.062, 0.017, 0.004 mm measured;
+    the maximum, at the corners, at first order), and at 0.5 mm the interior lateral stretch, S_yy and the
+    traction-free S_xx are the closed-form neo-Hookean values."""
+    errs = []
+    for h in LEVELS:
+        err, F, S, lam_x, S_exact = _rollers(h, 2)
+        errs.append((err.mean(), err.max()))
+    errs = np.array(errs)
+    order = np.log2(errs[:-1, 0] / errs[1:, 0])
+    assert np.all(order >= 1.7), (errs, order)
+    assert errs[-1, 0] <= 0.01 and errs[-1, 1] <= 0.15, errs
+    assert np.all(errs[1:, 1] < errs[:-1, 1]), errs
+    np.testing.assert_allclose(F[0, 0], lam_x, atol=2e-4)
+    np.testing.assert_allclose(S[1, 1], S_exact[1, 1], rtol=0.01)
+    assert abs(S[0, 0]) <= 0.01 * abs(S_exact[1, 1])
+
+
+@pytest.mark.xfail(strict=True, reason="known defect (README): with one Gauss point per cell (the DESIGN default) "
+                   "the block has a spurious boundary mode, about as many integration points as nodes; the error "
+                   "does not fall with refinement (0.57 mm at 2 mm, 0.55 mm at 1 mm) and the interior stays unstrained")
+def test_rollers_with_one_gauss_point_per_cell(taichi_f64):
+    err, F, S, lam_x, S_exact = _rollers(1.0, 1)
+    assert err.mean() <= 0.02 and abs(F[0, 0] - lam_x) <= 1e-3, (err.mean(), F[0, 0], lam_x)
 
 
 def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(taichi_f64):
