@@ -8,7 +8,7 @@ import numpy as np
 from scipy import ndimage
 
 from .neohookean import first_piola_kirchhoff
-from .system import PROJECTION_SWEEPS, System
+from .system import CONTACT_MARGIN, PROJECTION_SWEEPS, System
 
 
 def deformation_gradients(sys: System, u: np.ndarray) -> np.ndarray:
@@ -46,16 +46,19 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
     return u + corr / sys.mass[:, None]
 
 
-def project_contact(sys: System, u: np.ndarray, iterations: int = 2) -> np.ndarray:
+def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, iterations: int = 2) -> np.ndarray:
     """Frictionless rigid skull on approximated positions (see system.py): Gauss-Seidel over the contact
     points, each moved back along the skull normal (the multilinear interpolant of the distance field's
-    central-difference gradient, continuous across cells) by the mass-metric projection."""
+    central-difference gradient, continuous across cells) by the mass-metric projection. Only the points
+    flagged in ``near`` (K,) bool are swept (default: all)."""
     if len(sys.kx) == 0:
         return u
     grid = sys.sdf.reshape(tuple(sys.sdf_shape))
     grads = np.gradient(grid, *sys.sdf_spacing)
     u = u.copy()
     for i in range(len(sys.kx)):
+        if near is not None and not near[i]:
+            continue
         sl = slice(sys.kptr[i], sys.kptr[i + 1])
         cols = sys.kidx[sl]
         x = sys.kx[i] + sys.kphi[sl] @ u[cols]
@@ -96,6 +99,10 @@ def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: flo
     """One damped explicit step (eq. 5) with essential BCs and contact. Returns (u_new, f, J, max|du|)."""
     f, J = internal_forces(sys, u)
     u_new = u + alpha * (u - u_prev) + beta * f / sys.mass[:, None]
-    for _ in range(PROJECTION_SWEEPS):  # alternating projections, as the kernel
-        u_new = project_contact(sys, impose_essential(sys, u_new, ramp))
+    near = None
+    for sweep in range(PROJECTION_SWEEPS):  # alternating projections, as the kernel
+        u_new = impose_essential(sys, u_new, ramp)
+        if sweep == 0:
+            near = contact_gaps(sys, u_new)[0] > -CONTACT_MARGIN
+        u_new = project_contact(sys, u_new, near)
     return u_new, f, J, float(np.abs(u_new - u).max())

@@ -24,7 +24,7 @@ The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotat
 import numpy as np
 import taichi as ti
 
-from .system import PROJECTION_SWEEPS, System
+from .system import CONTACT_MARGIN, PROJECTION_SWEEPS, System
 
 SERIAL_PAIRS = 60_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores)
 
@@ -100,6 +100,7 @@ class TLEDSolver:
         on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
         self.serial_surface = bool(on_cpu)
         self.serial_volume = bool(on_cpu and len(s.idx) < serial_pairs)
+        self.serial_contact_scan = bool(on_cpu and len(s.kidx) < serial_pairs)
         r = ti.f64 if precision == "f64" else ti.f32
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
@@ -129,6 +130,7 @@ class TLEDSolver:
         self.X, self.koff = field(r, (N, d)), field(r, self.n_k)
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
+        self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
         self.sdfg, self.sdf_shape = field(r, (len(s.sdf), d + 1)), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
         # state
@@ -267,9 +269,23 @@ class TLEDSolver:
                         acc += cphi[k] * lam[cb[k], a]
                     u[o, j, a] += acc / mass[j]
             # frictionless rigid skull on approximated positions, Gauss-Seidel over the contact points (always
-            # serial: each point must see the corrections of the points before it)
+            # serial: each point must see the corrections of the points before it). The first sweep of a step
+            # finds, in parallel, the points within CONTACT_MARGIN of the skull; only those are swept.
+            if ti.static(_sweep == 0):
+                ti.loop_config(serialize=self.serial_contact_scan)
+                for i in range(n_k):
+                    x = ti.Vector([0.0] * d, dt=ti.f64)
+                    for a in ti.static(range(d)):
+                        x[a] = self.kx[i, a]
+                    for k in range(self.kptr[i], self.kptr[i + 1]):
+                        for a in ti.static(range(d)):
+                            x[a] += self.kphi[k] * u[o, self.kidx[k], a]
+                    val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                    self.knear[i] = 1 if val - self.koff[i] > -CONTACT_MARGIN else 0
             ti.loop_config(serialize=True)
             for i in range(n_k):
+                if self.knear[i] == 0:
+                    continue
                 x = ti.Vector([0.0] * d, dt=ti.f64)
                 for a in ti.static(range(d)):
                     x[a] = self.kx[i, a]

@@ -26,6 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 PROJECTION_SWEEPS = 3  # alternations of the essential-BC and contact projections per step (kernel and reference)
+# mm: a step sweeps only the contact points this close to the skull after its first essential-BC projection;
+# one step moves a point by well under this (a point it misses is caught by the next step's scan)
+CONTACT_MARGIN = 0.05
 
 
 @dataclass(frozen=True)
