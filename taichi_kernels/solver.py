@@ -295,12 +295,13 @@ class TLEDSolver:
                 for _ in range(2):
                     val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                     gap = val - self.koff[i]
-                    if gap > 0.0:
-                        dx = ti.cast(gap * g / ti.max(g.norm(), 1e-30), ti.f64)
-                        x -= dx
-                        for k in range(self.kptr[i], self.kptr[i + 1]):
-                            for a in ti.static(range(d)):
-                                u[o, self.kidx[k], a] -= dx[a] * self.kcoef[k]
+                    if gap <= 0.0:
+                        break  # inside: the second look would see the same position
+                    dx = ti.cast(gap * g / ti.max(g.norm(), 1e-30), ti.f64)
+                    x -= dx
+                    for k in range(self.kptr[i], self.kptr[i + 1]):
+                        for a in ti.static(range(d)):
+                            u[o, self.kidx[k], a] -= dx[a] * self.kcoef[k]
         ti.loop_config(serialize=self.serial_volume)
         for j in range(ti.static(self.sys.n_nodes)):
             m = ti.cast(0.0, ti.f64)
