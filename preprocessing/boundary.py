@@ -97,8 +97,6 @@ def contact_points(domain, x: np.ndarray, surface: np.ndarray, contact: np.ndarr
     (``x`` (N, d) mm, ``surface`` (N,) bool) is a contact node (``contact`` (N,) bool). The skull holds the
     approximated position of every one of them, not only of the contact nodes: between nodes a node
     spacing apart the approximated surface would otherwise bulge through the skull."""
-    from scipy.spatial import cKDTree
-
     from .domain import boundary_faces
 
     surf = np.flatnonzero(surface)

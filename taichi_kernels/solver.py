@@ -234,6 +234,18 @@ class TLEDSolver:
                 f[fs, j, a] = fj[a]
                 u[o, j, a] = u[c, j, a] + ti.cast(alpha, ti.f64) * (u[c, j, a] - u[p, j, a]) + ti.cast(beta * fj[a] / mass[j], ti.f64)
 
+    @ti.func
+    def _contact_position(self, i, o):
+        """Approximated position X_p + sum_k Phi_pk u_k of contact point i in state slot o (float64)."""
+        d = ti.static(self.d)
+        x = ti.Vector([0.0] * d, dt=ti.f64)
+        for a in ti.static(range(d)):
+            x[a] = self.kx[i, a]
+        for k in range(self.kptr[i], self.kptr[i + 1]):
+            for a in ti.static(range(d)):
+                x[a] += self.kphi[k] * self.u[o, self.kidx[k], a]
+        return x
+
     @ti.kernel
     def _constraints(self, step: ti.i32, c: ti.i32, o: ti.i32, ramp: float):
         d = ti.static(self.d)
@@ -274,24 +286,14 @@ class TLEDSolver:
             if ti.static(_sweep == 0):
                 ti.loop_config(serialize=self.serial_contact_scan)
                 for i in range(n_k):
-                    x = ti.Vector([0.0] * d, dt=ti.f64)
-                    for a in ti.static(range(d)):
-                        x[a] = self.kx[i, a]
-                    for k in range(self.kptr[i], self.kptr[i + 1]):
-                        for a in ti.static(range(d)):
-                            x[a] += self.kphi[k] * u[o, self.kidx[k], a]
+                    x = self._contact_position(i, o)
                     val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                     self.knear[i] = 1 if val - self.koff[i] > -CONTACT_MARGIN else 0
             ti.loop_config(serialize=True)
             for i in range(n_k):
                 if self.knear[i] == 0:
                     continue
-                x = ti.Vector([0.0] * d, dt=ti.f64)
-                for a in ti.static(range(d)):
-                    x[a] = self.kx[i, a]
-                for k in range(self.kptr[i], self.kptr[i + 1]):
-                    for a in ti.static(range(d)):
-                        x[a] += self.kphi[k] * u[o, self.kidx[k], a]
+                x = self._contact_position(i, o)
                 for _ in range(2):
                     val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                     gap = val - self.koff[i]

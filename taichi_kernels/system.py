@@ -144,11 +144,10 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     contact = np.flatnonzero(model.loading.contact).astype(np.int32)
     kx, PhiK, kcoef = contact_rows(model, mass, node_phi, contact)
     koff = np.maximum(model.domain.skull_distance(kx), 0.0) if len(kx) else np.zeros(0)
-    X = model.nodes
     return System(
         dim=d,
         n_nodes=N,
-        X=X,
+        X=model.nodes,
         mass=mass,
         ptr=sf.indptr.astype(np.int32),
         idx=sf.indices.astype(np.int32),
