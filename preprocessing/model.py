@@ -10,6 +10,12 @@ from .domain import Domain, make_domain
 from .errors import InputError
 from .image import Image
 
+# Fewer integration points per node than this leaves the quadrature rank-poor: nodal patterns that strain no
+# integration point cost almost no energy, so dynamic relaxation barely damps them (measured on the demo: 11 370
+# steps to 1e-5 mm at 1.0 points per node, 1 533 at 2.2; in 3D at 1.45 the nodal parameters drift for 20 000
+# steps). The paper's models have 1.2-1.4 (Table II).
+MIN_POINTS_PER_NODE = 1.5
+
 
 @dataclass(frozen=True)
 class Classification:
@@ -53,6 +59,14 @@ class Model:
     @property
     def n_points(self) -> int:
         return len(self.points)
+
+    def quadrature_warning(self) -> str | None:
+        """A one-line warning when the model has fewer than MIN_POINTS_PER_NODE integration points per node."""
+        ratio = self.n_points / max(self.n_nodes, 1)
+        if ratio >= MIN_POINTS_PER_NODE:
+            return None
+        return (f"{self.n_points} integration points for {self.n_nodes} nodes ({ratio:.2f} per node, fewer than "
+                f"{MIN_POINTS_PER_NODE}): spurious low-energy modes slow the relaxation; use a smaller cell_size")
 
     def summary(self) -> dict:
         return {

@@ -20,7 +20,7 @@ init = [0.5, 0.1, 0.9]
 
 [discretisation]
 node_spacing = 4.0
-cell_size = 4.0
+cell_size = 3.0
 
 [loading]
 type = "craniotomy"
@@ -125,7 +125,7 @@ init = [0.5, 0.1, 0.9]
 
 [discretisation]
 node_spacing = 4.0
-cell_size = 4.0
+cell_size = 3.0
 
 [loading]
 type = "craniotomy"

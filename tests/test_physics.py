@@ -197,3 +197,31 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
     u = xk[held] - s.kx[held]
     ut = np.linalg.norm(u - np.einsum("ij,ij->i", u, nrm[held])[:, None] * nrm[held], axis=1)
     assert ut.mean() > 0.2, ut.mean()
+
+
+def _demo_relax(tolerance, overrides=()):
+    from app.case import load_case
+    from app.cli import demo_case_path
+    from app.pipeline import prepare
+    from taichi_kernels.solver import TLEDSolver
+
+    case, _ = load_case(demo_case_path(), list(overrides))
+    m = prepare(case).model
+    run = relax(TLEDSolver(build_system(m), 20000), tolerance, 50, 20000)
+    assert run.converged
+    return m, run
+
+
+def test_two_integration_points_per_node_relax_fast_and_eq9_holds(taichi_f64):
+    """The demo at its cell size (2.2 integration points per node) relaxes to 1e-5 mm in 1 533 steps, and its
+    default-tolerance result lies within the tolerance of that (eq. 9 is honest). At one point per node (cell
+    size = node spacing) the quadrature leaves near-zero-energy nodal patterns: 11 370 steps to 1e-5 mm."""
+    m, tight = _demo_relax(1e-5)
+    assert m.quadrature_warning() is None and m.n_points > 2 * m.n_nodes
+    assert tight.steps <= 2500, tight.steps
+    _, loose = _demo_relax(0.01)
+    err = np.linalg.norm(m.node_sf.interpolate(loose.nodal) - m.node_sf.interpolate(tight.nodal), axis=1)
+    assert err.max() <= 0.01, err.max()  # measured 0.0058 mm
+    sparse, slow = _demo_relax(1e-5, ["discretisation.cell_size=3.0"])
+    assert sparse.quadrature_warning() is not None
+    assert slow.steps >= 3 * tight.steps, (slow.steps, tight.steps)

@@ -189,8 +189,10 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
 
     record("default", "fuzzy materials", res.run)
     grid = [  # (study, overrides per value); resolution refines nodes and cells together, as the paper does
-        ("resolution", {v: [f"discretisation.node_spacing={v}", f"discretisation.cell_size={v}"] for v in ("4.0", "3.0", "2.0", "1.5")}),
-        ("cell_size", {v: [f"discretisation.cell_size={v}"] for v in ("2.0", "1.5")}),
+        # nodes and cells refined together at the default ratio, cell = 2/3 node spacing
+        ("resolution", {v: [f"discretisation.node_spacing={v}", f"discretisation.cell_size={float(v) * 2 / 3:.4f}"]
+                        for v in ("4.0", "3.0", "2.0", "1.5")}),
+        ("cell_size", {v: [f"discretisation.cell_size={v}"] for v in ("3.0", "1.5")}),  # 3.0: one point per node
         ("dilatation", {v: [f"discretisation.dilatation={v}"] for v in ("1.6", "2.5")}),
         ("gauss_per_cell", {v: [f"discretisation.gauss_per_cell={v}"] for v in ("2", "3")}),
     ]

@@ -131,6 +131,10 @@ ventricles = {{ E = 10.0, nu = 0.1 }}
 tumour     = {{ E = 6000.0, nu = 0.49 }}
 density = 1000.0
 
+[discretisation]
+node_spacing = 3.0
+cell_size = 2.0   # about two integration points per node (see DESIGN defaults and README, Discretisation)
+
 [loading]
 type = "craniotomy"
 centre = [{c[0]:.3f}, {c[1]:.3f}]
