@@ -26,7 +26,8 @@ import taichi as ti
 
 from .system import CONTACT_MARGIN, PROJECTION_SWEEPS, System
 
-SERIAL_PAIRS = 60_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores)
+SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores: the
+# 2D demo at 61 k pairs 0.59 ms serial against 1.14 ms parallel, 107 k 1.40 against 1.81, 236 k 2.23 against 2.25)
 
 
 @ti.func

@@ -87,12 +87,13 @@ def ci_verify(tmp_path_factory):
 def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby): the mesh-free model
     converges within 2000 steps; the FE model holds every contact node on the skull; the differences
-    stay at the level measured when this test was written (0.114 mm average, 0.96 mm maximum, 800 steps;
-    0.18 / 1.07 mm and 1950 steps before contact held the boundary faces)."""
+    stay at the level measured when this test was written (0.110 mm average, 0.70 mm maximum, 750 steps;
+    0.114 / 0.96 mm and 800 steps at one integration point per node; 0.18 / 1.07 mm and 1950 steps before
+    contact held the boundary faces)."""
     out, r = ci_verify
-    assert r.run.converged and r.run.steps <= 1200, r.run.steps
+    assert r.run.converged and r.run.steps <= 1000, r.run.steps
     assert r.fe_solution.max_penetration <= 1e-3
-    assert r.diff.mean() <= 0.15 and r.diff.max() <= 1.1, (r.diff.mean(), r.diff.max())
+    assert r.diff.mean() <= 0.13 and r.diff.max() <= 0.85, (r.diff.mean(), r.diff.max())
     # the peak enforced displacement reaches both models
     assert np.linalg.norm(r.fe_solution.displacement, axis=1).max() == pytest.approx(r.spec.depth, rel=1e-9)
     for name in ("verify.md", "table1.csv", "table2.csv", "figure9.png", "figure10.png", "recording.rrd"):
@@ -102,9 +103,9 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     assert float(row["mean_difference_mm"]) == pytest.approx(r.diff.mean(), abs=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.11 mm average / 0.96 mm maximum against the paper's 0.05 / 0.6 mm; "
+@pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.11 mm average / 0.70 mm maximum against the paper's 0.05 / 0.6 mm; "
                    "the 10 Pa ventricles next to the craniotomy are not resolved: given parenchyma properties in both "
-                   "models the difference is 0.054 / 0.59 mm (README, Verification)")
+                   "models the difference is 0.052 / 0.60 mm (README, Verification)")
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     _, r = ci_verify
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6
