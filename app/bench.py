@@ -27,7 +27,7 @@ CASES = (
     ("2d-demo", ("app", "data/demo.toml")),
     ("3d-mni", ("examples", "mni3d.toml")),
 )
-SCALING_SPACINGS = (10.0, 8.0, 6.0, 5.0, 4.0)  # mm, 3D MNI node spacing = cell size: ~16x in integration points
+SCALING_SPACINGS = (10.0, 8.0, 6.0, 5.0, 4.0)  # mm, 3D MNI node spacing (cell size in the case's ratio): ~13x in integration points
 
 
 def _case_path(where):
@@ -98,8 +98,11 @@ def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3, 
     preprocess_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     solver = TLEDSolver(system, sol["max_steps"], sol["precision"])
-    solver.step(0.99, 0.5 * system.dt**2, 0.0)  # first launches: compile (or load from the offline cache)
-    solver.rayleigh_sums()
+    solver.step(0.99, 0.5 * system.dt**2, 0.0)  # first launches: compile (or load from the offline cache) every
+    solver.rayleigh_sums()  # kernel the loop calls, the copies out (to_numpy) included: ~0.5 s of the demo's
+    solver.history(0, 1)  # solve when left to the first relaxation
+    solver.failure()
+    solver.displacement()
     _sync()
     first_s = time.perf_counter() - t1
     step_s = _median_step(solver, timed_steps)
@@ -136,13 +139,15 @@ def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3, 
 
 
 def scaling(case: dict, spacings=SCALING_SPACINGS, timed_steps: int = 20) -> list[dict]:
-    """Median step time of the 3D case at several node spacings (cell size = node spacing)."""
+    """Median step time of the 3D case at several node spacings, cell size in the case's own ratio to it."""
     from taichi_kernels.solver import TLEDSolver
     from taichi_kernels.system import build_system
 
+    dis = case["discretisation"]
+    ratio = dis["cell_size"] / dis["node_spacing"]
     rows = []
     for h in spacings:
-        c = dict(case, discretisation=dict(case["discretisation"], node_spacing=h, cell_size=h))
+        c = dict(case, discretisation=dict(dis, node_spacing=h, cell_size=ratio * h))
         system = build_system(prepare(c).model)
         solver = TLEDSolver(system, timed_steps + 2, c["solver"]["precision"])
         solver.step(0.99, 0.5 * system.dt**2, 1.0)
