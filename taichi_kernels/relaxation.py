@@ -29,14 +29,9 @@ def fixed_beta_coefficients(lambda_min: float, dt: float, max_c_dt: float = 0.4)
     projection; with beta changing, every adaptation kicked it. c dt' is capped at ``max_c_dt``: the scheme
     is stable for lambda dt^2 < 8 / (2 + c dt'), and lambda_max dt^2 = (2 / 1.1)^2 = 3.3."""
     s = min(dt * math.sqrt(max(lambda_min, 0.0)), 1.0)
-    smax = 1.0 - math.sqrt((2.0 - max_c_dt) / (2.0 + max_c_dt))  # sqrt(alpha) >= that of c dt' = max_c_dt
+    smax = 1.0 - math.sqrt(damping_coefficients(max_c_dt, 1.0)[0])  # sqrt(alpha) >= eq. 6's at c dt' = max_c_dt
     s = min(s, smax)
     return (1.0 - s) ** 2, dt * dt
-
-
-def optimal_damping(lambda_min: float) -> float:
-    """Critical damping of the lowest mode, c = 2 sqrt(lambda_min) [1/s]; lambda_min in 1/s^2."""
-    return 2.0 * math.sqrt(max(lambda_min, 0.0))
 
 
 def convergence_rate(alpha: float, beta: float, lam: float) -> float:

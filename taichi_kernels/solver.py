@@ -128,7 +128,7 @@ class TLEDSolver:
         self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
         self.res, self.lam = field(ti.f64, (self.n_b, d)), field(ti.f64, (self.n_b, d))
         self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
-        self.X, self.koff = field(r, (N, d)), field(r, self.n_k)
+        self.koff = field(r, self.n_k)
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
         self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
@@ -149,7 +149,7 @@ class TLEDSolver:
         self._load(self.sdfg, np.stack([grid.ravel()] + [g.ravel() for g in grads], axis=1))
         self._load(self.qT, rows[s.npair])
         for name in ("ptr", "idx", "grad", "w", "mu", "kappa", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
-                     "cnode", "cptr", "cb", "cphi", "X", "kx", "koff", "kptr", "kidx", "kphi", "kcoef",
+                     "cnode", "cptr", "cb", "cphi", "kx", "koff", "kptr", "kidx", "kphi", "kcoef",
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
         self._load(self.ainv, s.ainv if self.n_b else np.zeros((d, 1, 1)))

@@ -188,9 +188,10 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
         log(f"  study {study} = {value}: {run.nodes} nodes, {run.steps} steps, average {d.mean():.4f} mm, maximum {d.max():.4f} mm")
 
     record("default", "fuzzy materials", res.run)
-    grid = [  # (study, overrides per value); resolution refines nodes and cells together, as the paper does
-        # nodes and cells refined together at the default ratio, cell = 2/3 node spacing
-        ("resolution", {v: [f"discretisation.node_spacing={v}", f"discretisation.cell_size={float(v) * 2 / 3:.4f}"]
+    case, text = load_case(path, [])
+    ratio = case["discretisation"]["cell_size"] / case["discretisation"]["node_spacing"]
+    grid = [  # (study, overrides per value); resolution refines nodes and cells together at the case's ratio
+        ("resolution", {v: [f"discretisation.node_spacing={v}", f"discretisation.cell_size={float(v) * ratio:.4f}"]
                         for v in ("4.0", "3.0", "2.0", "1.5")}),
         ("cell_size", {v: [f"discretisation.cell_size={v}"] for v in ("3.0", "1.5")}),  # 3.0: one point per node
         ("dilatation", {v: [f"discretisation.dilatation={v}"] for v in ("1.6", "2.5")}),
@@ -207,7 +208,6 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
             record(study, v, run)
     # fuzzy against hard materials: the same discretisation with one-hot memberships from the true labels
     onehot = np.stack([res.truth.labels == k for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]).astype(np.float64)
-    case, text = load_case(path, [])
     record("materials", "hard (true labels)", run_case(case, text, "", progress=False, write=False, memberships=onehot))
     # the soft inclusions: ventricles given parenchyma properties in *both* models (coarsest FE mesh)
     E, nu = E_LABEL.copy(), NU_LABEL.copy()
