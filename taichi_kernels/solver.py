@@ -255,7 +255,7 @@ class TLEDSolver:
         cnode, cptr, cb, cphi = ti.static(self.cnode, self.cptr, self.cb, self.cphi)
         n_b, n_c, n_k = ti.static(self.n_b, self.n_c, self.n_k)
         # The EBC projection moves contact nodes in the loaded nodes' supports and the contact projection
-        # moves them back; alternating the two projections a few times per step lets a loaded block slide
+        # moves them back; alternating the two projections twice per step lets a loaded block slide
         # along the skull (a single pass leaves a slowly decaying fight between them: see the curved-wall test).
         for _sweep in ti.static(range(PROJECTION_SWEEPS)):
             # essential BCs: residual of the approximated displacement at loaded nodes

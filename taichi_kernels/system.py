@@ -25,7 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PROJECTION_SWEEPS = 3  # alternations of the essential-BC and contact projections per step (kernel and reference)
+# alternations of the essential-BC and contact projections per step (kernel and reference). Two, not three:
+# the third cost 1.5 ms of the 3D step's 10.7 ms of constraints, and dropping it moved the converged
+# approximated displacement by at most 1.4e-4 mm (demo) and 1.8e-3 mm (3D MNI, tolerance 0.01 mm), with
+# the same step counts (850, 775); one alone leaves the curved-wall test's slow fight
+PROJECTION_SWEEPS = 2
 # mm: a step sweeps only the contact points this close to the skull after its first essential-BC projection;
 # one step moves a point by well under this (a point it misses is caught by the next step's scan)
 CONTACT_MARGIN = 0.05
