@@ -133,7 +133,7 @@ density = 1000.0
 
 [discretisation]
 node_spacing = 3.0
-cell_size = 2.0   # about two integration points per node (see DESIGN defaults and README, Discretisation)
+cell_size = 2.0   # about two integration points per node (README, Known limitations)
 
 [loading]
 type = "craniotomy"
