@@ -140,6 +140,16 @@ def _recorded_steps(path):
     return sorted(s for c in chunks for s in c.to_record_batch().column("step").to_pylist())
 
 
+def _recorded_steps_so_far(path):
+    """Steps in a recording another process is still writing: its last frame may be half-written, which the
+    reader rejects ("payload exceeds file size"); that is "not yet", not a defect. The finished file is read
+    strictly by `_recorded_steps`."""
+    try:
+        return _recorded_steps(path)
+    except RuntimeError:
+        return []
+
+
 def test_non_convergence_is_exit_1_with_diagnostics_and_no_result(tmp_path, capsys, taichi_f64):
     case = _setup(tmp_path, [("max_steps = 4000", "max_steps = 60\nramp_steps = 20")])
     out = tmp_path / "out"
@@ -175,7 +185,7 @@ def test_a_run_killed_mid_solve_leaves_no_result_and_a_readable_recording(tmp_pa
     try:
         deadline = time.time() + 120
         while time.time() < deadline and p.poll() is None:
-            if rec.exists() and not (out / "result.h5").exists() and len(_recorded_steps(rec)) >= 25:
+            if rec.exists() and not (out / "result.h5").exists() and len(_recorded_steps_so_far(rec)) >= 25:
                 break  # solving: old outputs cleaned, convergence being streamed
             time.sleep(0.2)
         assert p.poll() is None, "the run ended before it could be interrupted"
