@@ -54,6 +54,12 @@ class ShapeFunctions:
         out = np.add.reduceat(vals, self.indptr[:-1], axis=0) if len(vals) else np.zeros((0, vals.shape[1]))
         return out.reshape((self.n_points,) + nodal.shape[1:])
 
+    def gradient(self, nodal: np.ndarray) -> np.ndarray:
+        """grad u^h at the points, (P, k, d), from nodal parameters (N, k): sum_j u_j (x) grad phi_j (needs
+        ``grad``). For a displacement, F = I + gradient(u)."""
+        outer = np.asarray(nodal)[self.indices][:, :, None] * self.grad[:, None, :]
+        return np.add.reduceat(outer, self.indptr[:-1], axis=0)
+
     def matrix(self, n_nodes: int):
         """The (P, N) scipy CSR matrix of shape function values."""
         from scipy.sparse import csr_matrix

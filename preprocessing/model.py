@@ -10,11 +10,13 @@ from .domain import Domain, make_domain
 from .errors import InputError
 from .image import Image
 
-# Fewer integration points per node than this leaves the quadrature rank-poor: nodal patterns that strain no
-# integration point cost almost no energy, so dynamic relaxation barely damps them (measured on the demo: 11 370
-# steps to 1e-5 mm at 1.0 points per node, 1 533 at 2.2; in 3D at 1.45 the nodal parameters drift for 20 000
-# steps). The paper's models have 1.2-1.4 (Table II).
-MIN_POINTS_PER_NODE = 1.5
+# Fewer integration points per node than this (by dimension) leaves the quadrature rank-poor: nodal patterns
+# that strain no integration point cost almost no energy, so dynamic relaxation barely damps them. Measured in
+# 2D on the demo: 11 370 steps to 1e-5 mm at 1.0 points per node, 1 533 at 2.2. In 3D (MNI case) a nodal
+# checkerboard costs half as much relative to dt as in 2D: at 1.45 the nodal parameters drift for 20 000
+# steps, at 2.2 the default tolerance takes 2585 steps, at 3.8 775 (README, Known limitations). The paper's
+# (2D) models have 1.2-1.4 (Table II).
+MIN_POINTS_PER_NODE = {2: 1.5, 3: 3.0}
 
 
 @dataclass(frozen=True)
@@ -61,12 +63,13 @@ class Model:
         return len(self.points)
 
     def quadrature_warning(self) -> str | None:
-        """A one-line warning when the model has fewer than MIN_POINTS_PER_NODE integration points per node."""
+        """A one-line warning when the model has fewer than MIN_POINTS_PER_NODE[dim] integration points per node."""
         ratio = self.n_points / max(self.n_nodes, 1)
-        if ratio >= MIN_POINTS_PER_NODE:
+        least = MIN_POINTS_PER_NODE[self.dim]
+        if ratio >= least:
             return None
         return (f"{self.n_points} integration points for {self.n_nodes} nodes ({ratio:.2f} per node, fewer than "
-                f"{MIN_POINTS_PER_NODE}): spurious low-energy modes slow the relaxation; use a smaller cell_size")
+                f"{least} in {self.dim}D): spurious low-energy modes slow the relaxation; use a smaller cell_size")
 
     def summary(self) -> dict:
         return {

@@ -139,9 +139,10 @@ max_steps = 6000
 """
 
 
-def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64):
+def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     """A small 3D ellipsoid brain (2 mm voxels, shifted origin): converges, the approximated peak equals the
-    enforced depth, and the NIfTI outputs carry the input affine and the same field as result.h5."""
+    enforced depth, and the NIfTI outputs carry the input affine and the same field as result.h5. Its cell of
+    3/4 of the node spacing gives ~2.2 points per node, enough in 2D but not in 3D: the run warns."""
     import nibabel as nib
 
     from app.cli import main
@@ -159,6 +160,8 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64):
     (tmp_path / "case.toml").write_text(CASE3D.format(cx=top[0], cy=top[1], cz=top[2]))
     out = tmp_path / "out"
     assert main(["run", str(tmp_path / "case.toml"), "--out", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warning: ") and "fewer than 3.0 in 3D" in err[0], err
     disp = nib.load(str(out / "displacement.nii.gz"))
     warped = nib.load(str(out / "warped.nii.gz"))
     np.testing.assert_allclose(disp.affine, affine)

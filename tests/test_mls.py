@@ -31,9 +31,9 @@ def test_partition_of_unity_and_linear_reproduction(d, n):
     gsum = np.zeros((len(pts), d))
     np.add.at(gsum, rows, sf.grad)
     np.testing.assert_allclose(gsum, 0.0, atol=1e-10)
-    G = np.zeros((len(pts), d, d))
-    np.add.at(G, rows, nodes[sf.indices][:, :, None] * sf.grad[:, None, :])
-    np.testing.assert_allclose(G, np.broadcast_to(np.eye(d), G.shape), atol=1e-10)
+    np.testing.assert_allclose(sf.gradient(nodes), np.broadcast_to(np.eye(d), (len(pts), d, d)), rtol=0, atol=1e-10)
+    A = rng.standard_normal((d, d))  # an affine displacement has the constant gradient A everywhere
+    np.testing.assert_allclose(sf.gradient(nodes @ A.T + 0.3), np.broadcast_to(A, (len(pts), d, d)), rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("d,n", [(2, 16), (3, 8)])

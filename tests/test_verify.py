@@ -70,6 +70,7 @@ def test_fe_patch_test_reproduces_a_homogeneous_finite_deformation():
     np.testing.assert_allclose(sol.displacement, sol.nodes @ (F - np.eye(2)).T, atol=1e-9)
     mu, kappa = 3000.0 / (2 * 1.49), 3000.0 / (3 * (1 - 0.98))
     np.testing.assert_allclose(sol.strain_energy, neo_hookean_energy(F, mu, kappa) * 60.0, rtol=1e-9)
+    np.testing.assert_allclose(fem.area_change(sol, 2), [0.0, (np.linalg.det(F) - 1.0) * 60.0], rtol=1e-9, atol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -103,9 +104,27 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     assert float(row["mean_difference_mm"]) == pytest.approx(r.diff.mean(), abs=1e-4)
 
 
+def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
+    """The craniotomy pushes the same area into both models (the skull holds the rest of the surface), and
+    with nu = 0.49 tissue the FE model's 10 Pa ventricles take most of it. The mesh-free ventricles take
+    less (0.70 of the FE model's when this test was written): that is the known gap of issue 5."""
+    from app.verification.cases import VENTRICLES
+
+    out, r = ci_verify
+    fe, mf = r.area_change["fe"], r.area_change["meshfree"]
+    assert fe.sum() < -100.0  # mm^2: 5.75 mm deep over a 25 mm radius pushes in about 150 mm^2
+    np.testing.assert_allclose(mf.sum(), fe.sum(), rtol=0.05)
+    assert fe[VENTRICLES] / fe.sum() > 0.7
+    assert 0.5 < mf[VENTRICLES] / fe[VENTRICLES] < 0.8, (mf, fe)
+    with open(os.path.join(out, "budget.csv")) as f:
+        row = next(csv.DictReader(f))
+    assert float(row["fe_ventricles_mm2"]) == pytest.approx(fe[VENTRICLES], abs=0.05)
+
+
 @pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.11 mm average / 0.70 mm maximum against the paper's 0.05 / 0.6 mm; "
-                   "the 10 Pa ventricles next to the craniotomy are not resolved: given parenchyma properties in both "
-                   "models the difference is 0.052 / 0.60 mm (README, Verification)")
+                   "the 10 Pa ventricles next to the craniotomy collapse less in the mesh-free model (area budget: 0.70 of "
+                   "the FE model's area change), limited by the 3 mm nodes and by the classification of the blurred image; "
+                   "given parenchyma properties in both models the difference is 0.052 / 0.60 mm (README, Verification)")
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     _, r = ci_verify
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6

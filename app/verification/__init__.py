@@ -4,7 +4,7 @@ of the same case (paper §5: Tables I and II, Figures 9 and 10), plus the studie
 Per case (``cases.CASES``): render the image from known labels, run the mesh-free model through the normal
 pipeline (``run_case``, so DIR/<case>/ holds the usual result.h5 and recording.rrd), solve the FE model on
 the true labels with h-refinement until the strain energy changes by < 1 % (Table I), and compare the two
-displacements at every FE node (Table II). Writes DIR/verify.md (all tables), table1.csv, table2.csv,
+displacements at every FE node (Table II). Writes DIR/verify.md (all tables), table1.csv, table2.csv, budget.csv,
 studies.csv, figure9.png, figure10.png and recording.rrd.
 """
 from __future__ import annotations
@@ -17,6 +17,7 @@ import numpy as np
 
 from preprocessing import InputError, fcm
 from preprocessing.boundary import craniotomy_profile, loading_normals
+from preprocessing.materials import memberships_at_points
 from preprocessing.mls import shape_functions
 
 from . import cases as vc
@@ -25,6 +26,7 @@ from .fe import FEModel, SplineField, TriMesh, conforming_mesh
 J_PER_M = 1e-6  # Pa mm^2 per mm of thickness -> J per metre of thickness (the unit of the paper's Table I)
 E_LABEL = np.array([0.0, 3000.0, 10.0, 6000.0])  # Pa, by label (outside, parenchyma, ventricles, tumour)
 NU_LABEL = np.array([0.3, 0.49, 0.1, 0.49])
+SHARP_PSF_MM = 0.5  # mm, the image-blur study's point-spread function (the cases use vc.PSF_SIGMA_MM)
 
 
 @dataclass
@@ -40,6 +42,7 @@ class CaseResult:
     diff_map: np.ndarray = None  # (nx, ny) mm, |u_meshfree - u_FE| at voxel centres, NaN outside
     area_mean: float = None  # mm, mean of diff_map over the voxels (area-weighted)
     fe_coarse_error: tuple = None  # (mean, max) mm, coarsest FE level against the finest, at its nodes
+    area_change: dict = None  # {"fe", "meshfree"}: (4,) mm^2 per label (outside, parenchyma, ventricles, tumour), see area_budget
 
 
 def meshfree_at(run, x: np.ndarray) -> np.ndarray:
@@ -56,6 +59,25 @@ def meshfree_at(run, x: np.ndarray) -> np.ndarray:
         if sel.any():
             u[sel] = shape_functions(x[sel], m.nodes, m.radii, domain=dom, gradients=False).interpolate(run.nodal)
     return u
+
+
+def meshfree_area_change(run, truth: vc.Truth) -> np.ndarray:
+    """(4,) mm^2 per true label: sum_q w_q (J_q - 1) over the integration points lying in that label's voxels
+    (the voxel that contains the point, as for the materials), J_q = det(I + grad u^h) at the point."""
+    m = run.model
+    F = np.eye(m.dim) + m.sf.gradient(run.nodal)
+    onehot = (truth.labels[truth.mask][:, None] == np.arange(4)[None, :]).astype(np.float64)
+    label = np.argmax(memberships_at_points(m.domain, onehot, m.points), axis=1)
+    return np.bincount(label, weights=m.weights * (np.linalg.det(F) - 1.0), minlength=4)
+
+
+def area_budget(res: CaseResult, run=None) -> dict:
+    """Where the area that the craniotomy pushes in goes, in both models: integral of J - 1 per true label
+    [mm^2 per mm of thickness]. Parenchyma and tumour are nearly incompressible (nu = 0.49) and the skull
+    holds the rest of the surface, so the soft ventricles should take most of it; a model whose ventricles
+    cannot collapse as far compresses the parenchyma instead, and its displacements differ around them.
+    ``run``: a mesh-free run other than the case's own (a study), on the same domain."""
+    return {"fe": res.fe.area_change(res.fe_solution, 4), "meshfree": meshfree_area_change(run or res.run, res.truth)}
 
 
 def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL) -> FEModel:
@@ -119,13 +141,14 @@ def compare(res: CaseResult):
     dmap[m] = np.linalg.norm(res.run.field[m] - fe_field[m], axis=1)
     res.fe_field, res.diff_map = fe_field, dmap
     res.area_mean = float(np.nanmean(dmap))  # area-weighted: the FE nodes crowd at interfaces
+    res.area_change = area_budget(res)
 
 
-def prepare_case(spec: vc.CaseSpec, case_dir: str):
+def prepare_case(spec: vc.CaseSpec, case_dir: str, psf_sigma_mm: float = vc.PSF_SIGMA_MM):
     """Write DIR/<case>/{image,mask,labels}.nii.gz and case.toml; return (truth, case path)."""
     from ..results import write_nifti
 
-    truth = vc.make_truth(spec)
+    truth = vc.make_truth(spec, psf_sigma_mm=psf_sigma_mm)
     os.makedirs(case_dir, exist_ok=True)
     write_nifti(os.path.join(case_dir, "image.nii.gz"), truth.image, truth.affine)
     write_nifti(os.path.join(case_dir, "mask.nii.gz"), truth.mask.astype(np.float32), truth.affine)
@@ -181,11 +204,17 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     sol = res.fe_solution
     rows = []
 
-    def record(study, value, run):
-        d = np.linalg.norm(meshfree_at(run, sol.nodes) - sol.displacement, axis=1)
+    def record(study, value, run, fe=None):
+        fe_sol = sol if fe is None else fe[1]
+        d = np.linalg.norm(meshfree_at(run, fe_sol.nodes) - fe_sol.displacement, axis=1)
+        # the share of the FE ventricles' area loss that the mesh-free ventricles take (area_budget)
+        fe_dA = (res.fe if fe is None else fe[0]).area_change(fe_sol, 4)[vc.VENTRICLES]
+        share = meshfree_area_change(run, res.truth)[vc.VENTRICLES] / fe_dA
         rows.append(dict(study=study, value=value, nodes=run.nodes, integration_points=run.integration_points, steps=run.steps,
-                         mean_mm=round(float(d.mean()), 4), max_mm=round(float(d.max()), 4)))
-        log(f"  study {study} = {value}: {run.nodes} nodes, {run.steps} steps, average {d.mean():.4f} mm, maximum {d.max():.4f} mm")
+                         mean_mm=round(float(d.mean()), 4), max_mm=round(float(d.max()), 4),
+                         ventricle_area_change_vs_fe=round(float(share), 3)))
+        log(f"  study {study} = {value}: {run.nodes} nodes, {run.steps} steps, average {d.mean():.4f} mm, maximum {d.max():.4f} mm, "
+            f"ventricle area change {share:.2f} x the FE model's")
 
     record("default", "fuzzy materials", res.run)
     case, text = load_case(path, [])
@@ -202,23 +231,30 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
             try:
                 run = run_meshfree(path, "", overrides, write=False)
             except (SolveFailed, InputError) as exc:  # a discretisation the method cannot take is a result too
-                rows.append(dict(study=study, value=v, nodes="", integration_points="", steps="", mean_mm="failed", max_mm=str(exc)))
+                rows.append(dict(study=study, value=v, nodes="", integration_points="", steps="", mean_mm="failed", max_mm=str(exc),
+                                 ventricle_area_change_vs_fe=""))
                 log(f"  study {study} = {v}: {exc}")
                 continue
             record(study, v, run)
+    record("fuzziness", "1.5", run_meshfree(path, "", ["classes.fuzziness=1.5"], write=False))
     # fuzzy against hard materials: the same discretisation with one-hot memberships from the true labels
     onehot = np.stack([res.truth.labels == k for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]).astype(np.float64)
     record("materials", "hard (true labels)", run_case(case, text, "", progress=False, write=False, memberships=onehot))
+    # the same refined: with the classification's effect removed the difference falls with the node spacing
+    for h in ("2.0", "1.5"):
+        case_h, text_h = load_case(path, grid[0][1][h])
+        record("materials", f"hard (true labels), node spacing {h} mm",
+               run_case(case_h, text_h, "", progress=False, write=False, memberships=onehot))
+    fine = grid[0][1]["1.5"]
+    # the image's blur (partial volumes at the narrow ventricles' walls) against the classification
+    _, sharp = prepare_case(res.spec, os.path.join(out, f"{res.spec.name}-psf{SHARP_PSF_MM:g}"), psf_sigma_mm=SHARP_PSF_MM)
+    for label, overrides in (("", []), (", node spacing 1.5 mm", fine)):
+        record("image blur", f"PSF sigma {SHARP_PSF_MM:g} mm{label}", run_meshfree(sharp, "", overrides, write=False))
     # the soft inclusions: ventricles given parenchyma properties in *both* models (coarsest FE mesh)
     E, nu = E_LABEL.copy(), NU_LABEL.copy()
     E[vc.VENTRICLES], nu[vc.VENTRICLES] = E[vc.PARENCHYMA], nu[vc.PARENCHYMA]
     stiff = run_meshfree(path, "", ["materials.ventricles.E=3000.0", "materials.ventricles.nu=0.49"], write=False)
     h = res.fe_levels[0][0]
     fem = fe_model(conforming_mesh(res.truth.labels, res.truth.spacing, res.truth.origin, h), stiff, res.spec, E=E, nu=nu)
-    sol_v = fem.solve()
-    d = np.linalg.norm(meshfree_at(stiff, sol_v.nodes) - sol_v.displacement, axis=1)
-    rows.append(dict(study="ventricles", value="parenchyma properties in both models", nodes=stiff.nodes,
-                     integration_points=stiff.integration_points, steps=stiff.steps, mean_mm=round(float(d.mean()), 4),
-                     max_mm=round(float(d.max()), 4)))
-    log(f"  study ventricles as parenchyma (both models): average {d.mean():.4f} mm, maximum {d.max():.4f} mm")
+    record("ventricles", "parenchyma properties in both models", stiff, fe=(fem, fem.solve()))
     return rows

@@ -22,6 +22,7 @@ PARENCHYMA, VENTRICLES, TUMOUR = 1, 2, 3
 LABEL_NAMES = {PARENCHYMA: "parenchyma", VENTRICLES: "ventricles", TUMOUR: "tumour"}
 # rendered intensity per label (arbitrary units, T1-like with contrast)
 INTENSITY = {PARENCHYMA: 550.0, VENTRICLES: 120.0, TUMOUR: 1000.0}
+PSF_SIGMA_MM = 1.0  # mm, the rendered image's Gaussian point-spread function
 
 
 @dataclass(frozen=True)
@@ -83,7 +84,7 @@ def anatomy(csf_fraction: float = 0.3, min_voxels: int = 30, band: int = 4):
     return mask, ventricles, affine
 
 
-def make_truth(spec: CaseSpec, psf_sigma_mm: float = 1.0, noise: float = 0.03, seed: int = 0) -> Truth:
+def make_truth(spec: CaseSpec, psf_sigma_mm: float = PSF_SIGMA_MM, noise: float = 0.03, seed: int = 0) -> Truth:
     """True labels and the rendered image for ``spec``. ``noise`` is the Rician noise level as a fraction
     of the parenchyma intensity; the blur is a Gaussian PSF of ``psf_sigma_mm``."""
     mask, ventricles, affine = anatomy()

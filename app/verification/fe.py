@@ -197,6 +197,7 @@ class FEModel:
         self.basis = Basis(self.mesh, ElementVector(elem), intorder=4)
         self.scalar_basis = Basis(self.mesh, elem, intorder=4)
         self._dphi = np.stack([phi[0].grad for phi in self.scalar_basis.basis])  # (n_local, 2, elements, points)
+        self.label = mesh.label  # (elements,) int, the true label of each triangle
         Eq = np.asarray(E, float)[mesh.label]
         nuq = np.asarray(nu, float)[mesh.label]
         nq = self.basis.X.shape[1]
@@ -237,6 +238,15 @@ class FEModel:
         if np.any(J <= 0):
             return np.inf
         return float(np.sum(neo_hookean_energy(F, self.mu, self.kappa) * self.basis.dx))
+
+    def area_change(self, sol: FESolution, n_labels: int) -> np.ndarray:
+        """(n_labels,) mm^2 (per mm of thickness): the integral of J - 1 over each label's triangles, the area
+        each tissue gains (negative: loses) in the deformed state."""
+        u = np.zeros(self.ndof)
+        u[self.node_dofs] = sol.displacement
+        F = self._F(u)
+        dA = ((F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0] - 1.0) * self.basis.dx).sum(axis=1)
+        return np.bincount(self.label, weights=dA, minlength=n_labels)
 
     def gap(self, u):
         """(g, grad g, Hess g) of every contact node at displacement u; g > 0 penetrates the skull."""

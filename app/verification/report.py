@@ -24,6 +24,22 @@ def table2_rows(results) -> list:
     return rows
 
 
+def budget_rows(results) -> list:
+    """The area budget (``area_budget``): integral of J - 1 [mm^2] per tissue in each model."""
+    from .cases import PARENCHYMA, TUMOUR, VENTRICLES
+
+    rows = []
+    for r in results:
+        row = dict(case=r.spec.name)
+        for model in ("fe", "meshfree"):
+            dA = r.area_change[model]
+            row[f"{model}_total_mm2"] = round(float(dA.sum()), 1)
+            for k, name in ((VENTRICLES, "ventricles"), (PARENCHYMA, "parenchyma"), (TUMOUR, "tumour")):
+                row[f"{model}_{name}_mm2"] = round(float(dA[k]), 1)
+        rows.append(row)
+    return rows
+
+
 def table1_rows(results) -> list:
     rows = []
     for r in results:
@@ -43,9 +59,10 @@ def markdown(rows, columns=None) -> str:
 
 
 def write_reports(out: str, results, study_rows) -> str:
-    t1, t2 = table1_rows(results), table2_rows(results)
+    t1, t2, budget = table1_rows(results), table2_rows(results), budget_rows(results)
     write_csv(os.path.join(out, "table1.csv"), t1)
     write_csv(os.path.join(out, "table2.csv"), t2)
+    write_csv(os.path.join(out, "budget.csv"), budget)
     write_csv(os.path.join(out, "studies.csv"), study_rows)
     fe_err = [f"- {r.spec.name}: coarsest FE level against the finest, at its nodes: average {r.fe_coarse_error[0]:.4f} mm, "
               f"maximum {r.fe_coarse_error[1]:.4f} mm" for r in results if r.fe_coarse_error]
@@ -54,6 +71,9 @@ def write_reports(out: str, results, study_rows) -> str:
         "## Table I analogue: FE h-refinement (quadratic triangles)\n\n" + markdown(t1)
         + ("\n" + "\n".join(fe_err) + "\n" if fe_err else "")
         + "\n## Table II analogue: differences at every FE node\n\n" + markdown(t2, TABLE2_COLUMNS)
+        + "\n## Area budget: integral of J - 1 per tissue [mm^2 per mm of thickness]\n\n"
+        "The area the craniotomy pushes in must be taken by the soft ventricles (parenchyma and tumour have nu = 0.49); "
+        "where the mesh-free ventricles take less, the parenchyma around them is compressed instead.\n\n" + markdown(budget)
         + ("\n## Studies (first case, against its finest FE solution)\n\n" + markdown(study_rows) if study_rows else "")
     )
     write_text(os.path.join(out, "verify.md"), text)
