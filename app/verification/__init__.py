@@ -71,13 +71,12 @@ def meshfree_area_change(run, truth: vc.Truth) -> np.ndarray:
     return np.bincount(label, weights=m.weights * (np.linalg.det(F) - 1.0), minlength=4)
 
 
-def area_budget(res: CaseResult, run=None) -> dict:
+def area_budget(res: CaseResult) -> dict:
     """Where the area that the craniotomy pushes in goes, in both models: integral of J - 1 per true label
     [mm^2 per mm of thickness]. Parenchyma and tumour are nearly incompressible (nu = 0.49) and the skull
     holds the rest of the surface, so the soft ventricles should take most of it; a model whose ventricles
-    cannot collapse as far compresses the parenchyma instead, and its displacements differ around them.
-    ``run``: a mesh-free run other than the case's own (a study), on the same domain."""
-    return {"fe": res.fe.area_change(res.fe_solution, 4), "meshfree": meshfree_area_change(run or res.run, res.truth)}
+    cannot collapse as far compresses the parenchyma instead, and its displacements differ around them."""
+    return {"fe": res.fe.area_change(res.fe_solution, 4), "meshfree": meshfree_area_change(res.run, res.truth)}
 
 
 def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL) -> FEModel:
@@ -208,7 +207,7 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
         fe_sol = sol if fe is None else fe[1]
         d = np.linalg.norm(meshfree_at(run, fe_sol.nodes) - fe_sol.displacement, axis=1)
         # the share of the FE ventricles' area loss that the mesh-free ventricles take (area_budget)
-        fe_dA = (res.fe if fe is None else fe[0]).area_change(fe_sol, 4)[vc.VENTRICLES]
+        fe_dA = (res.area_change["fe"] if fe is None else fe[0].area_change(fe_sol, 4))[vc.VENTRICLES]
         share = meshfree_area_change(run, res.truth)[vc.VENTRICLES] / fe_dA
         rows.append(dict(study=study, value=value, nodes=run.nodes, integration_points=run.integration_points, steps=run.steps,
                          mean_mm=round(float(d.mean()), 4), max_mm=round(float(d.max()), 4),
