@@ -174,7 +174,10 @@ def test_divergence_names_step_and_position(tmp_path, capsys, taichi_f64):
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_run_killed_mid_solve_leaves_no_result_and_a_readable_recording(tmp_path, sig):
-    case = _setup(tmp_path, [("max_steps = 4000", "max_steps = 1000000\ntolerance = 1e-12")])
+    # a run that cannot end by itself: converging needs a million consecutive steps below the tolerance, which
+    # the step limit leaves no room for (a tight tolerance did not do: the small case relaxes to max |du| = 0
+    # in 1650 steps, 0.75 s, and ended before the poll saw it)
+    case = _setup(tmp_path, [("max_steps = 4000", "max_steps = 1000000\nconsecutive = 1000000")])
     out = tmp_path / "out"
     out.mkdir()
     (out / "result.h5").write_text("a previous run's result")  # must not survive into the new run
