@@ -182,8 +182,10 @@ def test_a_run_killed_mid_solve_leaves_no_result_and_a_readable_recording(tmp_pa
     out.mkdir()
     (out / "result.h5").write_text("a previous run's result")  # must not survive into the new run
     env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="0")
+    # as a run in the foreground: a shell starts background jobs with SIGINT ignored, and Python then keeps
+    # ignoring it (no KeyboardInterrupt), so a test run from such a job would wait on a solver Ctrl-C cannot stop
     p = subprocess.Popen([sys.executable, "-m", "app", "run", str(case), "--out", str(out), "--quiet"],
-                         stderr=subprocess.PIPE, text=True, env=env)
+                         stderr=subprocess.PIPE, text=True, env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     rec = out / "recording.rrd"
     try:
         deadline = time.time() + 120
