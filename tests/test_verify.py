@@ -121,6 +121,34 @@ def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
     assert float(row["fe_ventricles_mm2"]) == pytest.approx(fe[VENTRICLES], abs=0.05)
 
 
+def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_verify):
+    """Classification removed (one-hot memberships from the true labels, as the FE model has): halving the
+    node spacing from 3 to 1.5 mm halves the difference (measured 0.124 -> 0.057 mm average, 0.87 -> 0.42 mm
+    maximum, against the coarsest FE mesh), and the mesh-free ventricles collapse nearly as far as the FE
+    ones (0.83 -> 0.93 of their area change). So the discretisation converges to the FE model; the fuzzy
+    model's remaining gap at 1.5 mm (0.12 mm) is the classification of the blurred image (README)."""
+    from app.case import load_case
+    from app.run import run_case
+    from app.verification import meshfree_area_change, meshfree_at
+    from app.verification.cases import PARENCHYMA, TUMOUR, VENTRICLES
+
+    out, r = ci_verify
+    onehot = np.stack([r.truth.labels == k for k in (VENTRICLES, PARENCHYMA, TUMOUR)]).astype(np.float64)
+    mean, top, share = [], [], []
+    for h in (3.0, 1.5):
+        case, text = load_case(os.path.join(out, r.spec.name, "case.toml"),
+                               [f"discretisation.node_spacing={h}", f"discretisation.cell_size={2 * h / 3:.4f}"])
+        run = run_case(case, text, "", progress=False, write=False, memberships=onehot)
+        assert run.converged and run.steps <= 2000, run.steps
+        d = np.linalg.norm(meshfree_at(run, r.fe_solution.nodes) - r.fe_solution.displacement, axis=1)
+        mean.append(d.mean())
+        top.append(d.max())
+        share.append(meshfree_area_change(run, r.truth)[VENTRICLES] / r.area_change["fe"][VENTRICLES])
+    assert mean[1] <= 0.6 * mean[0] and mean[1] <= 0.07, mean
+    assert top[1] <= 0.5, top
+    assert share[1] > share[0] and share[1] > 0.88, share
+
+
 @pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.11 mm average / 0.70 mm maximum against the paper's 0.05 / 0.6 mm; "
                    "the 10 Pa ventricles next to the craniotomy collapse less in the mesh-free model (area budget: 0.70 of "
                    "the FE model's area change), limited by the 3 mm nodes and by the classification of the blurred image; "
