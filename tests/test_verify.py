@@ -125,8 +125,8 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     """Classification removed (one-hot memberships from the true labels, as the FE model has): halving the
     node spacing from 3 to 1.5 mm halves the difference (measured 0.124 -> 0.057 mm average, 0.87 -> 0.42 mm
     maximum, against the coarsest FE mesh), and the mesh-free ventricles collapse nearly as far as the FE
-    ones (0.83 -> 0.93 of their area change). So the discretisation converges to the FE model; the fuzzy
-    model's remaining gap at 1.5 mm (0.12 mm) is the classification of the blurred image (README)."""
+    ones (0.83 -> 0.93 of their area change), while the fuzzy model's stays at 0.12 mm at 1.5 mm: the
+    classification of the blurred image (README; there also why this is not yet a clean convergence)."""
     from app.case import load_case
     from app.run import run_case
     from app.verification import meshfree_area_change, meshfree_at
