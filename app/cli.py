@@ -79,7 +79,8 @@ def cmd_verify(args):
         raise InputError(f"--fe-levels {args.fe_levels}: must be >= 1")
     out = args.out or os.path.join("out", "verify")
     run_verify(out, specs, h_max=args.h_max, max_levels=args.fe_levels, studies=not args.no_studies)
-    print(f"wrote {os.path.join(out, 'verify.md')}, table1.csv, table2.csv, budget.csv, studies.csv, figure9.png, figure10.png and recording.rrd")
+    studies = "" if args.no_studies else " studies.csv,"
+    print(f"wrote {os.path.join(out, 'verify.md')}, table1.csv, table2.csv, budget.csv,{studies} figure9.png, figure10.png and recording.rrd")
     return 0
 
 
