@@ -42,6 +42,8 @@ SCHEMA = {
         "dilatation": ((int, float), 2.0),
         "visibility": (bool, True),
         "material_sampling": (str, "nearest"),
+        "refine_classes": (list, []),  # classes whose neighbourhood gets nodes at half the spacing (off: empty)
+        "refine_band": ((int, float), 6.0),  # mm around them
     },
     "loading": {
         "type": (str, REQUIRED),
@@ -233,6 +235,11 @@ def _validate(case, path, names):
         raise InputError(f"{path}: [discretisation] gauss_per_cell = {dis['gauss_per_cell']}: must be 1..5")
     if dis["material_sampling"] not in ("nearest", "cell-average"):
         raise InputError(f"{path}: [discretisation] material_sampling = {dis['material_sampling']!r}: use 'nearest' or 'cell-average'")
+    for c in dis["refine_classes"]:
+        if c not in names:
+            raise InputError(f"{path}: [discretisation] refine_classes: {c!r} is not a class in {names}")
+    if not (math.isfinite(dis["refine_band"]) and dis["refine_band"] > 0):
+        raise InputError(f"{path}: [discretisation] refine_band = {dis['refine_band']}: must be > 0 mm")
     ld = case["loading"]
     if ld["type"] == "craniotomy":
         if ld.get("centre") is None:

@@ -114,6 +114,8 @@ def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
         dilatation=float(dis["dilatation"]),
         visibility=bool(dis["visibility"]),
         material_sampling=dis["material_sampling"],
+        refine=[names.index(c) for c in dis["refine_classes"]],
+        refine_band=float(dis["refine_band"]),
         loading=ld,
         contact=case["contact"]["skull"] == "rigid",
     )

@@ -87,6 +87,21 @@ class Model:
         }
 
 
+# a voxel belongs to the classes to refine around where their memberships sum to at least this
+REFINE_MEMBERSHIP = 0.5
+
+
+def refinement_region(classification: Classification, classes, band: float, mask: np.ndarray, spacing) -> np.ndarray:
+    """(*mask shape,) bool: the voxels within ``band`` [mm] of a voxel whose memberships of ``classes``
+    (indices) sum to >= REFINE_MEMBERSHIP. Only the node density follows it; materials stay fuzzy (eq. 12)."""
+    from scipy import ndimage
+
+    core = (classification.memberships[list(classes)].sum(axis=0) >= REFINE_MEMBERSHIP) & mask
+    if not core.any():
+        return np.zeros_like(mask)
+    return (ndimage.distance_transform_edt(~core, sampling=spacing) <= band) & mask
+
+
 def classify(image: Image, channels: list, mask: np.ndarray, names, init, m: float = 2.0, tol: float = 1e-6) -> Classification:
     """Fuzzy c-means on the voxels inside ``mask`` (one or several channels, normalised to [0, 1])."""
     stack = np.stack([image.data] + list(channels))
@@ -117,6 +132,8 @@ def build_model(
     dilatation: float = 2.0,
     visibility: bool = True,
     material_sampling: str = "nearest",
+    refine=(),
+    refine_band: float = 6.0,
     loading: dict | None = None,
     contact: bool = True,
     time_step_safety: float = 1.1,
@@ -124,7 +141,8 @@ def build_model(
     """Node cloud, integration grid, materials, MLS shape functions, mass, time step and loading.
 
     ``loading`` is ``{"type": "craniotomy", "centre", "radius", "depth"}`` or
-    ``{"type": "surface-displacements", "points", "vectors", "match_distance", "path"}``.
+    ``{"type": "surface-displacements", "points", "vectors", "match_distance", "path"}``. ``refine``: indices
+    of classes near which the nodes are at half the spacing (:func:`refinement_region`).
     """
     d = image.dim
     for key, val in (("node_spacing", node_spacing), ("cell_size", cell_size), ("dilatation", dilatation)):
@@ -136,7 +154,10 @@ def build_model(
     extent = np.ptp(domain.inside_voxels(), axis=0).min() + float(np.min(image.spacing))
     if node_spacing > extent / 2:
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm is too coarse for a domain {extent:.1f} mm across")
-    cloud = nodes.build_node_cloud(domain, node_spacing)
+    if len(refine):
+        cloud = nodes.refine_node_cloud(domain, node_spacing, refinement_region(classification, refine, refine_band, mask, image.spacing))
+    else:
+        cloud = nodes.build_node_cloud(domain, node_spacing)
     if len(cloud.positions) < 2 * (d + 1):
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm leaves only {len(cloud.positions)} nodes")
     ip = integration.build_integration(domain, cell_size, gauss_per_cell)

@@ -78,3 +78,30 @@ def build_node_cloud(domain: Domain, spacing: float) -> NodeCloud:
     normals = np.zeros_like(positions)
     normals[: len(surf)] = domain.outward_normal(surf)
     return NodeCloud(positions=positions, surface=surface, normals=normals)
+
+
+# fine interior nodes closer than this fraction of the coarse spacing to a kept coarse node are dropped, so the
+# two lattices do not crowd where they meet
+REFINE_MIN_GAP = 0.35
+
+
+def refine_node_cloud(domain: Domain, spacing: float, region: np.ndarray) -> NodeCloud:
+    """The cloud at ``spacing`` [mm] with its interior nodes replaced by those of the cloud at ``spacing / 2``
+    inside ``region`` (*mask shape,) bool, a set of voxels (e.g. near a soft tissue): MLS supports there shrink
+    with the local spacing, so the field can change over a shorter distance. The surface nodes stay those of
+    the coarse cloud (loading and contact sets keep their spacing)."""
+    coarse, fine = build_node_cloud(domain, spacing), build_node_cloud(domain, spacing / 2)
+
+    def inside(x):
+        idx = np.clip(np.floor((x - domain.origin) / domain.spacing + 0.5).astype(np.int64), 0, np.array(domain.mask.shape) - 1)
+        return region[tuple(idx.T)]
+
+    keep = coarse.surface | ~inside(coarse.positions)
+    add = fine.positions[~fine.surface & inside(fine.positions)]
+    if len(add) and keep.any():
+        gap, _ = cKDTree(coarse.positions[keep]).query(add)
+        add = add[gap >= REFINE_MIN_GAP * spacing]
+    positions = np.concatenate([coarse.positions[keep], add])
+    surface = np.concatenate([coarse.surface[keep], np.zeros(len(add), bool)])
+    normals = np.concatenate([coarse.normals[keep], np.zeros_like(add)])
+    return NodeCloud(positions=positions, surface=surface, normals=normals)

@@ -176,3 +176,37 @@ def test_craniotomy_direction_follows_the_surface_not_the_voxel_staircase():
 def test_spacing_too_coarse_is_an_error():
     with pytest.raises(InputError, match="node_spacing"):
         phantom_model(node_spacing=40.0)
+
+
+def test_refined_cloud_halves_the_spacing_near_a_class_and_still_reproduces_linear_fields():
+    """refine near a soft disc (memberships of class 1): interior nodes within the band are at half the
+    spacing, those far from it at the spacing; MLS on the graded cloud still reproduces an affine field
+    exactly (F = I + A at every integration point: the patch test), and the surface nodes are unchanged."""
+    from scipy.spatial import cKDTree
+
+    from preprocessing.image import Image
+    from preprocessing.model import Classification
+    from taichi_kernels import reference
+    from taichi_kernels.system import build_system
+
+    x, y = np.meshgrid(np.arange(70), np.arange(60), indexing="ij")
+    mask = ((x - 35) / 31.0) ** 2 + ((y - 30) / 26.0) ** 2 <= 1
+    disc = (x - 35) ** 2 + (y - 30) ** 2 <= 6**2
+    u1 = (disc & mask).astype(float)
+    cl = Classification(names=("tissue", "soft"), memberships=np.stack([mask - u1, u1]), centroids=np.zeros((2, 1)), iterations=0)
+    im = Image(mask.astype(float), np.ones(2), np.zeros(2), np.eye(3), "disc")
+    kw = dict(class_E=[3000.0, 10.0], class_nu=[0.49, 0.1], density=1000.0, node_spacing=4.0, cell_size=1.0)
+    plain = build_model(im, mask, cl, **kw)
+    fine = build_model(im, mask, cl, refine=[1], refine_band=5.0, **kw)
+    assert np.array_equal(fine.nodes[fine.surface], plain.nodes[plain.surface])
+    gap = cKDTree(fine.nodes).query(fine.nodes, k=2)[0][:, 1]
+    r = np.linalg.norm(fine.nodes - [35.0, 30.0], axis=1)
+    interior = ~fine.surface
+    near, far = interior & (r <= 8.0), interior & (r >= 18.0)
+    assert near.sum() >= 20 and far.sum() >= 20
+    np.testing.assert_allclose(np.median(gap[near]), 2.0, rtol=0.05)
+    np.testing.assert_allclose(np.median(gap[far]), 4.0, rtol=0.05)
+    assert gap.min() >= 0.35 * 4.0 - 1e-9  # the two lattices do not crowd where they meet
+    A = np.array([[0.02, -0.01], [0.015, 0.03]])
+    F = reference.deformation_gradients(build_system(fine), fine.nodes @ A.T)
+    np.testing.assert_allclose(F, np.broadcast_to(np.eye(2) + A, F.shape), rtol=0, atol=1e-10)

@@ -96,6 +96,10 @@ BAD_INPUTS = {
     "nu = 0.5": ([("[solver]", "[materials]\nparenchyma = { E = 3000.0, nu = 0.5 }\n\n[solver]")], {}, "nu = 0.5: must lie in (-1, 0.5)"),
     "spacing <= 0": ([("node_spacing = 4.0", "node_spacing = 0.0")], {}, "node_spacing = 0.0: must be > 0"),
     "spacing too coarse": ([("node_spacing = 4.0", "node_spacing = 60.0")], {}, "too coarse"),
+    "refine unknown class": ([("node_spacing = 4.0", 'node_spacing = 4.0\nrefine_classes = ["csf"]')], {},
+                             "refine_classes: 'csf' is not a class in"),
+    "refine band <= 0": ([("node_spacing = 4.0", 'node_spacing = 4.0\nrefine_classes = ["ventricles"]\nrefine_band = 0.0')], {},
+                         "refine_band = 0.0: must be > 0 mm"),
     "init vs classes": ([("init = [0.5, 0.1, 0.9]", "init = [0.5, 0.1]")], {}, "init"),
     "init vs channels": ([("init = [0.5, 0.1, 0.9]", "init = [[0.5, 0.1], [0.1, 0.2], [0.9, 0.3]]")], {}, "init"),
     # loading

@@ -88,9 +88,9 @@ def ci_verify(tmp_path_factory):
 def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby): the mesh-free model
     converges within 2000 steps; the FE model holds every contact node on the skull; the differences
-    stay at the level measured when this test was written (0.110 mm average, 0.70 mm maximum, 750 steps;
-    0.114 / 0.96 mm and 800 steps at one integration point per node; 0.18 / 1.07 mm and 1950 steps before
-    contact held the boundary faces)."""
+    stay at the level measured when this test was written (0.104 mm average, 0.70 mm maximum, 675 steps;
+    0.110 / 0.70 mm and 750 steps before the image stopped darkening the brain's rim; 0.18 / 1.07 mm and
+    1950 steps before contact held the boundary faces)."""
     out, r = ci_verify
     assert r.run.converged and r.run.steps <= 1000, r.run.steps
     assert r.fe_solution.max_penetration <= 1e-3
@@ -107,7 +107,7 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
 def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
     """The craniotomy pushes the same area into both models (the skull holds the rest of the surface), and
     with nu = 0.49 tissue the FE model's 10 Pa ventricles take most of it. The mesh-free ventricles take
-    less (0.70 of the FE model's when this test was written): that is the known gap of issue 5."""
+    less (0.78 of the FE model's when this test was written): that is the known gap of issue 5."""
     from app.verification.cases import VENTRICLES
 
     out, r = ci_verify
@@ -115,7 +115,7 @@ def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
     assert fe.sum() < -100.0  # mm^2: 5.75 mm deep over a 25 mm radius pushes in about 150 mm^2
     np.testing.assert_allclose(mf.sum(), fe.sum(), rtol=0.05)
     assert fe[VENTRICLES] / fe.sum() > 0.7
-    assert 0.5 < mf[VENTRICLES] / fe[VENTRICLES] < 0.8, (mf, fe)
+    assert 0.5 < mf[VENTRICLES] / fe[VENTRICLES] < 0.9, (mf, fe)
     with open(os.path.join(out, "budget.csv")) as f:
         row = next(csv.DictReader(f))
     assert float(row["fe_ventricles_mm2"]) == pytest.approx(fe[VENTRICLES], abs=0.05)
@@ -125,8 +125,8 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     """Classification removed (one-hot memberships from the true labels, as the FE model has): halving the
     node spacing from 3 to 1.5 mm halves the difference (measured 0.124 -> 0.057 mm average, 0.87 -> 0.42 mm
     maximum, against the coarsest FE mesh), and the mesh-free ventricles collapse nearly as far as the FE
-    ones (0.83 -> 0.93 of their area change), while the fuzzy model's stays at 0.12 mm at 1.5 mm: the
-    classification of the blurred image (README; there also why this is not yet a clean convergence)."""
+    ones (0.83 -> 0.93 of their area change). The fuzzy model refines alike (README; there also why this
+    is not yet a clean convergence)."""
     from app.case import load_case
     from app.run import run_case
     from app.verification import meshfree_area_change, meshfree_at
@@ -149,10 +149,10 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     assert share[1] > share[0] and share[1] > 0.88, share
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.11 mm average / 0.70 mm maximum against the paper's 0.05 / 0.6 mm; "
-                   "the 10 Pa ventricles next to the craniotomy collapse less in the mesh-free model (area budget: 0.70 of "
-                   "the FE model's area change), limited by the 3 mm nodes and by the classification of the blurred image; "
-                   "given parenchyma properties in both models the difference is 0.052 / 0.60 mm (README, Verification)")
+@pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.104 mm average / 0.70 mm maximum against the paper's 0.05 / 0.6 mm; "
+                   "the 10 Pa ventricles next to the craniotomy collapse less in the mesh-free model (area budget: 0.78 of "
+                   "the FE model's area change): the 3 mm nodes' supports span them; at 1.5 mm nodes the difference "
+                   "is 0.058 / 0.48 mm (README, Verification)")
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     _, r = ci_verify
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6

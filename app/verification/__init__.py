@@ -249,6 +249,11 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     _, sharp = prepare_case(res.spec, os.path.join(out, f"{res.spec.name}-psf{SHARP_PSF_MM:g}"), psf_sigma_mm=SHARP_PSF_MM)
     for label, overrides in (("", []), (", node spacing 1.5 mm", fine)):
         record("image blur", f"PSF sigma {SHARP_PSF_MM:g} mm{label}", run_meshfree(sharp, "", overrides, write=False))
+    # nodes at half the spacing near the ventricles only (their memberships), on a grid fine enough for them
+    cell = ["discretisation.cell_size=1.0"]
+    record("refinement", "none, cell 1 mm", run_meshfree(path, "", cell, write=False))
+    record("refinement", "nodes 1.5 mm within 6 mm of the ventricles, cell 1 mm",
+           run_meshfree(path, "", cell + ['discretisation.refine_classes=["ventricles"]'], write=False))
     # the soft inclusions: ventricles given parenchyma properties in *both* models (coarsest FE mesh)
     E, nu = E_LABEL.copy(), NU_LABEL.copy()
     E[vc.VENTRICLES], nu[vc.VENTRICLES] = E[vc.PARENCHYMA], nu[vc.PARENCHYMA]

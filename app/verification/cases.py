@@ -100,7 +100,13 @@ def make_truth(spec: CaseSpec, psf_sigma_mm: float = PSF_SIGMA_MM, noise: float 
     clean = np.zeros(mask.shape)
     for k, v in INTENSITY.items():
         clean[labels == k] = v
-    blurred = ndimage.gaussian_filter(clean, psf_sigma_mm / spacing)
+    # the PSF mixes the tissues inside the brain (normalised convolution over the mask): blurring the black
+    # outside in as well would darken a rim along the whole brain surface, which the classification reads as
+    # partly ventricle (soft), a layer the true labels and the FE model do not have (session 7: at 1.5 mm
+    # nodes it doubled the difference, 0.062 -> 0.124 mm)
+    s = psf_sigma_mm / spacing
+    inside = mask.astype(np.float64)
+    blurred = np.where(mask, ndimage.gaussian_filter(clean * inside, s) / np.maximum(ndimage.gaussian_filter(inside, s), 1e-12), 0.0)
     rng = np.random.default_rng(seed)
     s = noise * INTENSITY[PARENCHYMA]
     image = np.hypot(blurred + s * rng.standard_normal(mask.shape), s * rng.standard_normal(mask.shape))
