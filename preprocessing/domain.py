@@ -42,6 +42,12 @@ class Domain:
         """(n, d) float64 mm: centres of the voxels inside, C order."""
         return self.origin + np.argwhere(self.mask) * self.spacing
 
+    def voxel_index(self, x: np.ndarray) -> np.ndarray:
+        """(n, d) int64: the voxel whose box holds each point (n, d) mm (on a shared face, the higher index),
+        clipped to the grid."""
+        idx = np.floor((np.atleast_2d(x) - self.origin) / self.spacing + 0.5).astype(np.int64)
+        return np.clip(idx, 0, np.array(self.mask.shape) - 1)
+
     def contains(self, x: np.ndarray) -> np.ndarray:
         """(n,) bool: points (n, d) mm inside the voxel union (a point on a shared face counts as inside
         when either voxel is)."""

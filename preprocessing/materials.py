@@ -40,9 +40,7 @@ def memberships_at_points(domain, memberships_inside: np.ndarray, points, cells=
         return sums[cells] / cnt[cells][:, None]
     lookup = -np.ones(domain.mask.shape, np.int64)
     lookup[domain.mask] = np.arange(int(domain.mask.sum()))
-    idx = np.floor((points - domain.origin) / domain.spacing + 0.5).astype(np.int64)
-    idx = np.clip(idx, 0, np.array(domain.mask.shape) - 1)
-    k = lookup[tuple(idx.T)]
+    k = lookup[tuple(domain.voxel_index(points).T)]
     if np.any(k < 0):  # a point on a face shared with an outside voxel: use the nearest inside voxel
         from scipy.spatial import cKDTree
 

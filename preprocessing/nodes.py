@@ -92,12 +92,8 @@ def refine_node_cloud(domain: Domain, spacing: float, region: np.ndarray) -> Nod
     the coarse cloud (loading and contact sets keep their spacing)."""
     coarse, fine = build_node_cloud(domain, spacing), build_node_cloud(domain, spacing / 2)
 
-    def inside(x):
-        idx = np.clip(np.floor((x - domain.origin) / domain.spacing + 0.5).astype(np.int64), 0, np.array(domain.mask.shape) - 1)
-        return region[tuple(idx.T)]
-
-    keep = coarse.surface | ~inside(coarse.positions)
-    add = fine.positions[~fine.surface & inside(fine.positions)]
+    keep = coarse.surface | ~region[tuple(domain.voxel_index(coarse.positions).T)]
+    add = fine.positions[~fine.surface & region[tuple(domain.voxel_index(fine.positions).T)]]
     if len(add) and keep.any():
         gap, _ = cKDTree(coarse.positions[keep]).query(add)
         add = add[gap >= REFINE_MIN_GAP * spacing]
