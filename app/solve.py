@@ -1,6 +1,7 @@
 """The step loop: adaptive dynamic relaxation driven from the host, with the termination of eq. 9."""
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -10,6 +11,37 @@ from taichi_kernels import relaxation as dr
 
 
 RAYLEIGH_WINDOW = 4  # lowest-eigenvalue estimates averaged (geometric mean) for the damping
+# The windowed check (dr.window_error): windows of this fraction of the steps so far, at least
+# MIN_WINDOW steps, on states kept at most MAX_SNAPSHOTS per half run (their spacing doubles as the run grows).
+WINDOW_FRACTION = 0.25
+MIN_WINDOW = 100
+MAX_SNAPSHOTS = 32
+
+
+class Snapshots:
+    """Nodal states kept every ``spacing`` steps over the last half of the run, for :func:`dr.window_error`."""
+
+    def __init__(self, base: int):
+        self.base = self.spacing = base
+        self.states = {}
+
+    def add(self, n: int, u: np.ndarray):
+        while n / 2 / self.spacing > MAX_SNAPSHOTS:  # thin out: keep every other state
+            self.spacing *= 2
+            self.states = {k: v for k, v in self.states.items() if k % self.spacing == 0}
+        if n % self.spacing == 0:
+            self.states[n] = u
+        keep = n // 2 - 3 * self.spacing  # the oldest state a window of ~n/4 (rounded up) reaches
+        for k in [k for k in self.states if k < keep]:
+            del self.states[k]
+
+    def window_error(self, n: int) -> float:
+        """dr.window_error at step n over windows of ~WINDOW_FRACTION n steps; inf if the states are missing."""
+        w = max(MIN_WINDOW, int(round(WINDOW_FRACTION * n / self.spacing)) * self.spacing)
+        w = -(-w // self.spacing) * self.spacing
+        if any(k not in self.states for k in (n, n - w, n - 2 * w)):
+            return math.inf
+        return dr.window_error(self.states[n], self.states[n - w], self.states[n - 2 * w])
 
 
 class SolveFailed(RuntimeError):
@@ -31,6 +63,7 @@ class Relaxation:
     min_J: np.ndarray  # (steps,), smallest Jacobian over the integration points
     seconds: float  # wall time of the loop
     lambda_min: float  # final lowest-eigenvalue estimate [1/s^2]
+    window_error: float = math.nan  # mm, the windowed estimate (dr.window_error) at the last check
 
 
 def relax(
@@ -45,7 +78,8 @@ def relax(
     points=None,
 ) -> Relaxation:
     """Run dynamic relaxation until the estimated error stays below ``tolerance`` [mm] for
-    ``consecutive`` steps after the load ramp (eq. 9), or fail.
+    ``consecutive`` steps after the load ramp (eq. 9) and the windowed estimate over the last half of the
+    run (``dr.window_error``, checked every ``check_every`` steps) is below it too, or fail.
 
     ``progress(step, max_change, estimated_error)`` is called every ``check_every`` steps with the new
     history slices, for progress bars and live recordings. ``points`` (Q, d) mm, the integration points,
@@ -64,12 +98,14 @@ def relax(
     converged = False
     n = 0
     solver.reset()
+    snaps = Snapshots(check_every)
+    werr = math.nan
 
     def snapshot(steps):
         mc, jm = solver.history(0, steps)
         return Relaxation(
             converged, steps, solver.displacement(), mc, dr.estimated_error(mc, rhos[:steps]), rhos[:steps].copy(), jm,
-            time.perf_counter() - t0, lam_min,
+            time.perf_counter() - t0, lam_min, werr,
         )
 
     while n < max_steps:
@@ -101,9 +137,10 @@ def relax(
             for k in range(len(est)):
                 step_k = done + k
                 run = run + 1 if (step_k >= ramp_steps and est[k] < tolerance) else 0
-                if run >= consecutive:
-                    converged = True
-                    break
+            snaps.add(n, solver.displacement())
+            if run >= consecutive:  # eq. 9 holds: does the state still creep over the last half of the run?
+                werr = snaps.window_error(n)
+                converged = werr < tolerance
             if progress is not None:
                 progress(done, mc, est)
             done = n
@@ -112,7 +149,8 @@ def relax(
     res = snapshot(n)
     if not converged:
         raise SolveFailed(
-            f"did not converge within max_steps = {max_steps} (estimated error {res.estimated_error[-1]:.3g} mm > tolerance {tolerance} mm)",
+            f"did not converge within max_steps = {max_steps} (estimated error {res.estimated_error[-1]:.3g} mm"
+            + (f", windowed estimate {werr:.3g} mm" if math.isfinite(werr) else "") + f" > tolerance {tolerance} mm)",
             res,
         )
     return res

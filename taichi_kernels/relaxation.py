@@ -51,6 +51,24 @@ def estimated_error(max_change: np.ndarray, rho: np.ndarray) -> np.ndarray:
     return rho / (1.0 - rho) * np.asarray(max_change)
 
 
+def window_error(u_now: np.ndarray, u_mid: np.ndarray, u_old: np.ndarray, rho_cap: float = 0.999) -> float:
+    """Estimated max absolute error [mm] of ``u_now`` from three states W steps apart (u_old, u_mid, u_now):
+    r = |u_now - u_mid|_2 / |u_mid - u_old|_2 is the observed contraction over W steps, and the error is
+    r/(1 - r) max|u_now - u_mid| (eq. 9 applied to the W-step map, Aitken's estimate for a linearly
+    converging iteration). r is capped at ``rho_cap`` (no decay seen: the estimate is 999 window changes).
+
+    Why next to eq. 9: eq. 9 takes rho from the Rayleigh quotient of the last increment, which the fastest
+    moving modes dominate. A slow global mode (the brain sliding along the frictionless skull) that the
+    damping over-damps then creeps on at a rate eq. 9 does not see: at 1 mm nodes eq. 9 stopped a run
+    with 0.37 mm error at tolerance 0.01 mm. Over a window of a quarter of the run the creep dominates the
+    change, so its rate is observed directly."""
+    a = np.asarray(u_now) - np.asarray(u_mid)
+    b = np.asarray(u_mid) - np.asarray(u_old)
+    den = float(np.sum(b * b))
+    r = rho_cap if den <= 0.0 else min(math.sqrt(float(np.sum(a * a)) / den), rho_cap)
+    return r / (1.0 - r) * float(np.abs(a).max(initial=0.0))
+
+
 def rayleigh_lowest(du_dot_df: float, du_m_du: float, lam_max: float) -> float | None:
     """Estimate of lambda_min = -du.df / du.M du [1/s^2] (K du ~ -df); None when not meaningful."""
     if not (du_m_du > 0.0) or not math.isfinite(du_dot_df):

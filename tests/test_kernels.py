@@ -135,3 +135,37 @@ def test_exact_essential_bcs_beat_naive_nodal_imposition(taichi_f64):
     exact_err = np.abs(m.node_sf.interpolate(exact)[s.bnode] - s.ubar).max()
     assert naive_err > 0.05
     assert exact_err < 1e-12
+
+
+def test_window_error_is_exact_for_one_geometric_mode_and_sees_a_slow_mode_that_eq9_misses():
+    """dr.window_error on u_n = u* + sum_m rho_m^n e_m (a linearly converging iteration, mm)."""
+    from taichi_kernels import relaxation as dr
+
+    rng = np.random.default_rng(3)
+    u_star, e_fast, e_slow = rng.normal(size=(3, 40, 2))
+    one = lambda n: u_star + 0.9**n * e_fast  # noqa: E731
+    W = 20
+    true = np.abs(one(100) - u_star).max()
+    np.testing.assert_allclose(dr.window_error(one(100), one(100 - W), one(100 - 2 * W)), true, rtol=1e-6)
+    # a fast mode (rho 0.98, what the last increment shows) and a slow one (rho 0.9995, a tenth of its size)
+    two = lambda n: u_star + 0.98**n * e_fast + 0.1 * 0.9995**n * e_slow  # noqa: E731
+    n = 2000  # the fast mode has decayed; the damping's rate (eq. 9's rho) is still the fast one
+    true = np.abs(two(n) - u_star).max()
+    eq9 = dr.estimated_error(np.abs(two(n + 1) - two(n)).max(), 0.98)
+    assert eq9 < 0.05 * true, (eq9, true)  # eq. 9 with the fast rate sees almost nothing
+    w = int(0.25 * n)
+    est = dr.window_error(two(n), two(n - w), two(n - 2 * w))
+    np.testing.assert_allclose(est, true, rtol=0.1)
+    # no decay over the window (r >= 1): a large estimate, never a convergence
+    assert dr.window_error(np.ones(3), np.zeros(3), np.ones(3)) > 100
+
+
+def test_snapshots_stay_few_and_cover_the_window():
+    from app.solve import MAX_SNAPSHOTS, Snapshots
+
+    snaps = Snapshots(25)
+    for n in range(25, 20001, 25):
+        snaps.add(n, np.full((2, 2), float(n)))
+        assert len(snaps.states) <= MAX_SNAPSHOTS + 4
+    n = max(snaps.states)
+    assert np.isfinite(snaps.window_error(n))  # states n, n - w, n - 2w with w ~ n/4 are all kept

@@ -147,6 +147,17 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     assert mean[1] <= 0.6 * mean[0] and mean[1] <= 0.07, mean
     assert top[1] <= 0.5, top
     assert share[1] > share[0] and share[1] > 0.88, share
+    # the termination is honest at 1.5 mm: the default-tolerance result lies within the tolerance of a
+    # 1e-5 mm one. Eq. 9 alone stopped at 1433 steps, 0.016 mm away (a slow sliding mode it does not see);
+    # with the windowed check it stopped at 1750 steps, 0.005 mm away (app/solve.py).
+    from app.solve import relax
+    from taichi_kernels.solver import TLEDSolver
+    from taichi_kernels.system import build_system
+
+    tol = case["solver"]["tolerance"]
+    tight = relax(TLEDSolver(build_system(run.model), 20000), 1e-5, 50, 20000, case["solver"]["ramp_steps"])
+    sf = run.model.node_sf
+    assert np.abs(sf.interpolate(run.nodal) - sf.interpolate(tight.nodal)).max() <= tol
 
 
 @pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.104 mm average / 0.70 mm maximum against the paper's 0.05 / 0.6 mm; "
