@@ -88,7 +88,8 @@ def ci_verify(tmp_path_factory):
 def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby): the mesh-free model
     converges within 2000 steps; the FE model holds every contact node on the skull; the differences
-    stay at the level measured when this test was written (0.104 mm average, 0.70 mm maximum, 675 steps;
+    stay at the level measured when this test was written (0.104 mm average, 0.70 mm maximum, 725 steps;
+    675 steps before the windowed termination check;
     0.110 / 0.70 mm and 750 steps before the image stopped darkening the brain's rim; 0.18 / 1.07 mm and
     1950 steps before contact held the boundary faces)."""
     out, r = ci_verify
@@ -163,7 +164,7 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
 @pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.104 mm average / 0.70 mm maximum against the paper's 0.05 / 0.6 mm; "
                    "the 10 Pa ventricles next to the craniotomy collapse less in the mesh-free model (area budget: 0.78 of "
                    "the FE model's area change): the 3 mm nodes' supports span them; at 1.5 mm nodes the difference "
-                   "is 0.058 / 0.48 mm (README, Verification)")
+                   "is 0.061 / 0.46 mm (README, Verification)")
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     _, r = ci_verify
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6
