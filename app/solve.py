@@ -1,4 +1,5 @@
-"""The step loop: adaptive dynamic relaxation driven from the host, with the termination of eq. 9."""
+"""The step loop: adaptive dynamic relaxation driven from the host, with the termination of eq. 9 and a
+windowed check of the same estimate over the last half of the run (``Snapshots``, ``dr.window_error``)."""
 from __future__ import annotations
 
 import math
@@ -22,7 +23,7 @@ class Snapshots:
     """Nodal states kept every ``spacing`` steps over the last half of the run, for :func:`dr.window_error`."""
 
     def __init__(self, base: int):
-        self.base = self.spacing = base
+        self.spacing = base
         self.states = {}
 
     def add(self, n: int, u: np.ndarray):
