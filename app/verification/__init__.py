@@ -245,6 +245,21 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
         record("materials", f"hard (true labels), node spacing {h} mm",
                run_case(case_h, text_h, "", progress=False, write=False, memberships=onehot))
     fine = grid[0][1]["1.5"]
+    # hard materials from the FCM itself (each voxel its class of largest membership): separates where the
+    # classification puts the tissues from eq. 12's blending of partial memberships
+    u = res.run.model.classification.memberships
+    argmax = np.stack([np.argmax(u, axis=0) == k for k in range(len(u))]) & res.truth.mask[None]
+    for label, overrides in (("", []), (", node spacing 1.5 mm", fine)):
+        case_h, text_h = load_case(path, overrides)
+        record("materials", f"hard (FCM argmax){label}",
+               run_case(case_h, text_h, "", progress=False, write=False, memberships=argmax.astype(np.float64)))
+    # nodes at 1.2 mm on cells of one voxel (1.4 points per node; smaller cells add no points): all three
+    finest = ["discretisation.node_spacing=1.2", "discretisation.cell_size=1.0"]
+    case_f, text_f = load_case(path, finest)
+    record("resolution", "1.2 (cell 1.0)", run_case(case_f, text_f, "", progress=False, write=False))
+    for label, mem in (("true labels", onehot), ("FCM argmax", argmax.astype(np.float64))):
+        record("materials", f"hard ({label}), node spacing 1.2 mm, cell 1 mm",
+               run_case(case_f, text_f, "", progress=False, write=False, memberships=mem))
     # the image's blur (partial volumes at the narrow ventricles' walls) against the classification
     _, sharp = prepare_case(res.spec, os.path.join(out, f"{res.spec.name}-psf{SHARP_PSF_MM:g}"), psf_sigma_mm=SHARP_PSF_MM)
     for label, overrides in (("", []), (", node spacing 1.5 mm", fine)):
