@@ -236,6 +236,8 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
                 continue
             record(study, v, run)
     record("fuzziness", "1.5", run_meshfree(path, "", ["classes.fuzziness=1.5"], write=False))
+    record("fuzziness", "1.5, node spacing 1.5 mm, cell 1 mm", run_meshfree(
+        path, "", ["classes.fuzziness=1.5", "discretisation.node_spacing=1.5", "discretisation.cell_size=1.0"], write=False))
     # fuzzy against hard materials: the same discretisation with one-hot memberships from the true labels
     onehot = np.stack([res.truth.labels == k for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]).astype(np.float64)
     record("materials", "hard (true labels)", run_case(case, text, "", progress=False, write=False, memberships=onehot))
