@@ -124,10 +124,10 @@ def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
 
 def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_verify):
     """Classification removed (one-hot memberships from the true labels, as the FE model has): halving the
-    node spacing from 3 to 1.5 mm halves the difference (measured 0.124 -> 0.057 mm average, 0.87 -> 0.42 mm
+    node spacing from 3 to 1.5 mm halves the difference (measured 0.123 -> 0.059 mm average, 0.87 -> 0.42 mm
     maximum, against the coarsest FE mesh), and the mesh-free ventricles collapse nearly as far as the FE
-    ones (0.83 -> 0.93 of their area change). The fuzzy model refines alike (README; there also why this
-    is not yet a clean convergence)."""
+    ones (0.83 -> 0.93 of their area change). At 1.2 mm nodes it meets the paper's bar (README: 0.030 / 0.55
+    mm); the fuzzy model levels off at ~0.06 mm (eq. 12's blend of partial memberships)."""
     from app.case import load_case
     from app.run import run_case
     from app.verification import meshfree_area_change, meshfree_at

@@ -161,12 +161,13 @@ def prepare_case(spec: vc.CaseSpec, case_dir: str, psf_sigma_mm: float = vc.PSF_
     return truth, path
 
 
-def run_meshfree(case_path: str, case_dir: str, overrides=(), write=True):
+def run_meshfree(case_path: str, case_dir: str, overrides=(), write=True, memberships=None):
+    """The case at ``case_path`` with ``overrides``; ``memberships`` (C, *image shape) replaces the FCM's."""
     from ..case import load_case
     from ..run import run_case
 
     case, text = load_case(case_path, list(overrides))
-    return run_case(case, text, case_dir, progress=False, write=write)
+    return run_case(case, text, case_dir, progress=False, write=write, memberships=memberships)
 
 
 def run_verify(out: str, specs=vc.CASES, h_max: float = 16.0, max_levels: int = 3, studies: bool = True, log=print) -> list:
@@ -196,7 +197,6 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     """Mesh-free convergence in node spacing, cell size, dilatation and Gauss points per cell, and fuzzy
     against hard materials, all on the first case against its finest FE solution."""
     from ..case import load_case
-    from ..run import run_case
     from ..solve import SolveFailed
 
     path = os.path.join(out, res.spec.name, "case.toml")
@@ -215,8 +215,11 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
         log(f"  study {study} = {value}: {run.nodes} nodes, {run.steps} steps, average {d.mean():.4f} mm, maximum {d.max():.4f} mm, "
             f"ventricle area change {share:.2f} x the FE model's")
 
+    def run_with(overrides=(), memberships=None):
+        return run_meshfree(path, "", overrides, write=False, memberships=memberships)
+
     record("default", "fuzzy materials", res.run)
-    case, text = load_case(path, [])
+    case, _ = load_case(path, [])
     ratio = case["discretisation"]["cell_size"] / case["discretisation"]["node_spacing"]
     grid = [  # (study, overrides per value); resolution refines nodes and cells together at the case's ratio
         ("resolution", {v: [f"discretisation.node_spacing={v}", f"discretisation.cell_size={float(v) * ratio:.4f}"]
@@ -228,53 +231,47 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     for study, values in grid:
         for v, overrides in values.items():
             try:
-                run = run_meshfree(path, "", overrides, write=False)
+                run = run_with(overrides)
             except (SolveFailed, InputError) as exc:  # a discretisation the method cannot take is a result too
                 rows.append(dict(study=study, value=v, nodes="", integration_points="", steps="", mean_mm="failed", max_mm=str(exc),
                                  ventricle_area_change_vs_fe=""))
                 log(f"  study {study} = {v}: {exc}")
                 continue
             record(study, v, run)
-    record("fuzziness", "1.5", run_meshfree(path, "", ["classes.fuzziness=1.5"], write=False))
-    record("fuzziness", "1.5, node spacing 1.5 mm, cell 1 mm", run_meshfree(
-        path, "", ["classes.fuzziness=1.5", "discretisation.node_spacing=1.5", "discretisation.cell_size=1.0"], write=False))
+    record("fuzziness", "1.5", run_with(["classes.fuzziness=1.5"]))
+    record("fuzziness", "1.5, node spacing 1.5 mm, cell 1 mm", run_with(
+        ["classes.fuzziness=1.5", "discretisation.node_spacing=1.5", "discretisation.cell_size=1.0"]))
     # fuzzy against hard materials: the same discretisation with one-hot memberships from the true labels
     onehot = np.stack([res.truth.labels == k for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]).astype(np.float64)
-    record("materials", "hard (true labels)", run_case(case, text, "", progress=False, write=False, memberships=onehot))
+    record("materials", "hard (true labels)", run_with(memberships=onehot))
     # the same refined: with the classification's effect removed the difference falls with the node spacing
     for h in ("2.0", "1.5"):
-        case_h, text_h = load_case(path, grid[0][1][h])
-        record("materials", f"hard (true labels), node spacing {h} mm",
-               run_case(case_h, text_h, "", progress=False, write=False, memberships=onehot))
+        record("materials", f"hard (true labels), node spacing {h} mm", run_with(grid[0][1][h], onehot))
     fine = grid[0][1]["1.5"]
     # hard materials from the FCM itself (each voxel its class of largest membership): separates where the
     # classification puts the tissues from eq. 12's blending of partial memberships
     u = res.run.model.classification.memberships
-    argmax = np.stack([np.argmax(u, axis=0) == k for k in range(len(u))]) & res.truth.mask[None]
+    argmax = (np.stack([np.argmax(u, axis=0) == k for k in range(len(u))]) & res.truth.mask[None]).astype(np.float64)
     for label, overrides in (("", []), (", node spacing 1.5 mm", fine)):
-        case_h, text_h = load_case(path, overrides)
-        record("materials", f"hard (FCM argmax){label}",
-               run_case(case_h, text_h, "", progress=False, write=False, memberships=argmax.astype(np.float64)))
+        record("materials", f"hard (FCM argmax){label}", run_with(overrides, argmax))
     # nodes at 1.2 mm on cells of one voxel (1.4 points per node; smaller cells add no points): all three
     finest = ["discretisation.node_spacing=1.2", "discretisation.cell_size=1.0"]
-    case_f, text_f = load_case(path, finest)
-    record("resolution", "1.2 (cell 1.0)", run_case(case_f, text_f, "", progress=False, write=False))
-    for label, mem in (("true labels", onehot), ("FCM argmax", argmax.astype(np.float64))):
-        record("materials", f"hard ({label}), node spacing 1.2 mm, cell 1 mm",
-               run_case(case_f, text_f, "", progress=False, write=False, memberships=mem))
+    record("resolution", "1.2 (cell 1.0)", run_with(finest))
+    for label, mem in (("true labels", onehot), ("FCM argmax", argmax)):
+        record("materials", f"hard ({label}), node spacing 1.2 mm, cell 1 mm", run_with(finest, mem))
     # the image's blur (partial volumes at the narrow ventricles' walls) against the classification
     _, sharp = prepare_case(res.spec, os.path.join(out, f"{res.spec.name}-psf{SHARP_PSF_MM:g}"), psf_sigma_mm=SHARP_PSF_MM)
     for label, overrides in (("", []), (", node spacing 1.5 mm", fine)):
         record("image blur", f"PSF sigma {SHARP_PSF_MM:g} mm{label}", run_meshfree(sharp, "", overrides, write=False))
     # nodes at half the spacing near the ventricles only (their memberships), on a grid fine enough for them
     cell = ["discretisation.cell_size=1.0"]
-    record("refinement", "none, cell 1 mm", run_meshfree(path, "", cell, write=False))
+    record("refinement", "none, cell 1 mm", run_with(cell))
     record("refinement", "nodes 1.5 mm within 6 mm of the ventricles, cell 1 mm",
-           run_meshfree(path, "", cell + ['discretisation.refine_classes=["ventricles"]'], write=False))
+           run_with(cell + ['discretisation.refine_classes=["ventricles"]']))
     # the soft inclusions: ventricles given parenchyma properties in *both* models (coarsest FE mesh)
     E, nu = E_LABEL.copy(), NU_LABEL.copy()
     E[vc.VENTRICLES], nu[vc.VENTRICLES] = E[vc.PARENCHYMA], nu[vc.PARENCHYMA]
-    stiff = run_meshfree(path, "", ["materials.ventricles.E=3000.0", "materials.ventricles.nu=0.49"], write=False)
+    stiff = run_with(["materials.ventricles.E=3000.0", "materials.ventricles.nu=0.49"])
     h = res.fe_levels[0][0]
     fem = fe_model(conforming_mesh(res.truth.labels, res.truth.spacing, res.truth.origin, h), stiff, res.spec, E=E, nu=nu)
     record("ventricles", "parenchyma properties in both models", stiff, fe=(fem, fem.solve()))
