@@ -1,5 +1,7 @@
 """The step loop: adaptive dynamic relaxation driven from the host, with the termination of eq. 9 and a
-windowed check of the same estimate over the last half of the run (``Snapshots``, ``dr.window_error``)."""
+windowed check of the same estimate over the last half of the run (``Snapshots``, ``dr.window_error``). The
+damping follows the lower of two lowest-eigenvalue estimates: the last increment's Rayleigh quotient and the
+Rayleigh-Ritz values on the kept states (``dr.ritz_lowest``)."""
 from __future__ import annotations
 
 import math
@@ -17,32 +19,53 @@ RAYLEIGH_WINDOW = 4  # lowest-eigenvalue estimates averaged (geometric mean) for
 WINDOW_FRACTION = 0.25
 MIN_WINDOW = 100
 MAX_SNAPSHOTS = 32
+# The window damping (dr.ritz_lowest) is abandoned for the run if, after the load ramp, a check's largest step
+# change exceeds the smallest one seen by this factor: light damping lets a constrained model chatter (measured:
+# a block between frictionless walls, 1 mm nodes, 2 Gauss points, grew 1e-4 -> 0.05 mm per step), which the
+# increment's estimate damps away (tests/test_physics.py's confined compression fails without this guard)
+GROWTH_LIMIT = 10.0
 
 
 class Snapshots:
-    """Nodal states kept every ``spacing`` steps over the last half of the run, for :func:`dr.window_error`."""
+    """Nodal states and their internal forces kept every ``spacing`` steps over the last half of the run, for
+    :func:`dr.window_error` (termination) and :func:`dr.ritz_lowest` (damping)."""
 
-    def __init__(self, base: int):
+    def __init__(self, base: int, approximate=None):
         self.spacing = base
         self.states = {}
+        self.approximate = approximate or (lambda u: u)  # nodal parameters -> what the window error looks at
 
-    def add(self, n: int, u: np.ndarray):
+    def add(self, n: int, u: np.ndarray, f: np.ndarray | None = None):
         while n / 2 / self.spacing > MAX_SNAPSHOTS:  # thin out: keep every other state
             self.spacing *= 2
             self.states = {k: v for k, v in self.states.items() if k % self.spacing == 0}
         if n % self.spacing == 0:
-            self.states[n] = u
+            self.states[n] = (u, f)
         keep = n // 2 - 3 * self.spacing  # the oldest state a window of ~n/4 (rounded up) reaches
         for k in [k for k in self.states if k < keep]:
             del self.states[k]
 
+    def window(self, n: int) -> int:
+        """The window [steps] used at step n: ~WINDOW_FRACTION n, at least MIN_WINDOW, a multiple of the spacing."""
+        w = max(MIN_WINDOW, int(round(WINDOW_FRACTION * n / self.spacing)) * self.spacing)
+        return -(-w // self.spacing) * self.spacing
+
     def window_error(self, n: int) -> float:
         """dr.window_error at step n over windows of ~WINDOW_FRACTION n steps; inf if the states are missing."""
-        w = max(MIN_WINDOW, int(round(WINDOW_FRACTION * n / self.spacing)) * self.spacing)
-        w = -(-w // self.spacing) * self.spacing
+        w = self.window(n)
         if any(k not in self.states for k in (n, n - w, n - 2 * w)):
             return math.inf
-        return dr.window_error(self.states[n], self.states[n - w], self.states[n - 2 * w])
+        return dr.window_error(*(self.approximate(self.states[k][0]) for k in (n, n - w, n - 2 * w)))
+
+    def window_lambda(self, n: int, first: int, mass: np.ndarray, free: np.ndarray, lam_max: float) -> float | None:
+        """dr.ritz_lowest on the states of the last two windows at step n (~the last half of the run) no older
+        than step ``first`` (the end of the load ramp: before it the differences are driven by the load); None
+        if fewer than three."""
+        w = self.window(n)
+        ks = sorted(k for k in self.states if k >= max(first, n - 2 * w) and self.states[k][1] is not None)
+        if len(ks) < 3:
+            return None
+        return dr.ritz_lowest([self.states[k][0] for k in ks], [self.states[k][1] for k in ks], mass, free, lam_max)
 
 
 class SolveFailed(RuntimeError):
@@ -65,6 +88,7 @@ class Relaxation:
     seconds: float  # wall time of the loop
     lambda_min: float  # final lowest-eigenvalue estimate [1/s^2]
     window_error: float = math.nan  # mm, the windowed estimate (dr.window_error) at the last check
+    window_damping: bool = True  # False where the run fell back to the increment's estimate (GROWTH_LIMIT)
 
 
 def relax(
@@ -88,7 +112,10 @@ def relax(
     """
     sys = solver.sys
     dt, lam_max = sys.dt, sys.lam_max
-    lam_min = 1e-4 * lam_max
+    lam_inc = lam_min = 1e-4 * lam_max
+    lam_win = math.inf
+    window_damping = True  # until a chatter is seen (GROWTH_LIMIT)
+    floor = math.inf  # the smallest check's largest step change after the ramp [mm]
     alpha, beta = dr.fixed_beta_coefficients(lam_min, dt)
     rho = dr.convergence_rate(alpha, beta, lam_min)
     rhos = np.zeros(max_steps)
@@ -99,14 +126,17 @@ def relax(
     converged = False
     n = 0
     solver.reset()
-    snaps = Snapshots(check_every)
+    # the windowed check on the approximated displacement at the nodes: with the light damping of the slowest
+    # mode the MLS parameters can keep drifting along directions that hardly change it (3D MNI: a windowed
+    # estimate of 0.14 mm on the parameters where the approximated displacement was 0.007 mm from converged)
+    snaps = Snapshots(check_every, sys.approximate)
     werr = math.nan
 
     def snapshot(steps):
         mc, jm = solver.history(0, steps)
         return Relaxation(
             converged, steps, solver.displacement(), mc, dr.estimated_error(mc, rhos[:steps]), rhos[:steps].copy(), jm,
-            time.perf_counter() - t0, lam_min, werr,
+            time.perf_counter() - t0, lam_min, werr, window_damping,
         )
 
     while n < max_steps:
@@ -119,9 +149,12 @@ def relax(
                 # the geometric mean of the last RAYLEIGH_WINDOW estimates: near equilibrium with contact, single
                 # estimates cycle by ~2x (period 4 here), and each change of the damping kicks the solution
                 recent = (recent + [lam])[-RAYLEIGH_WINDOW:]
-                lam_min = float(np.exp(np.mean(np.log(recent))))
+                lam_inc = float(np.exp(np.mean(np.log(recent))))
+                lam_min = min(lam_inc, lam_win)
                 alpha, beta = dr.fixed_beta_coefficients(lam_min, dt)
-                rho = dr.convergence_rate(alpha, beta, lam_min)
+                # eq. 9's rho for the mode that dominates the step's change (under-damped once the damping follows
+                # the window estimate: dr.increment_rate)
+                rho = dr.increment_rate(alpha, beta, lam_inc)
         if n % check_every == 0 or n == max_steps:
             mc, jm = solver.history(done, n)
             est = dr.estimated_error(mc, rhos[done:n])
@@ -138,7 +171,14 @@ def relax(
             for k in range(len(est)):
                 step_k = done + k
                 run = run + 1 if (step_k >= ramp_steps and est[k] < tolerance) else 0
-            snaps.add(n, solver.displacement())
+            snaps.add(n, *solver.state_and_forces())
+            if n - check_every >= ramp_steps and len(mc):
+                floor = min(floor, float(mc.max()))
+                if float(mc.max()) > GROWTH_LIMIT * floor:
+                    window_damping, lam_win = False, math.inf
+            lam = snaps.window_lambda(n, ramp_steps, sys.mass, sys.free, lam_max) if window_damping else None
+            if lam is not None:  # damp the slowest mode, not the fast ones the last increment sees (dr.ritz_lowest)
+                lam_win = lam
             if run >= consecutive:  # eq. 9 holds: does the state still creep over the last half of the run?
                 werr = snaps.window_error(n)
                 converged = werr < tolerance

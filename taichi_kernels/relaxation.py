@@ -4,7 +4,10 @@ The explicit update u^{n+1} = u^n + alpha (u^n - u^{n-1}) + beta M^-1 f^n with m
 damping c has, for an eigenmode of M^-1 K with eigenvalue lambda, the error recurrence
 z^2 - (1 + alpha - beta lambda) z + alpha = 0. The lowest mode governs convergence; damping it
 critically (c = 2 sqrt(lambda_min)) is optimal. lambda_min is estimated during the run by the Rayleigh
-quotient of the last displacement increment, which DR aligns with the lowest mode.
+quotient of the last displacement increment (the paper's adaptive DR), and, once the load ramp is over, by
+the Rayleigh-Ritz values on the states of the last half of the run (:func:`ritz_lowest`); the damping
+follows the lower of the two. Near equilibrium with contact the last increment is dominated by fast modes,
+so its quotient alone over-damped the slowest mode (the brain sliding along the skull) by ~20x.
 """
 from __future__ import annotations
 
@@ -45,6 +48,22 @@ def convergence_rate(alpha: float, beta: float, lam: float) -> float:
     return max(abs(0.5 * (b + r)), abs(0.5 * (b - r)))
 
 
+def increment_rate(alpha: float, beta: float, lam: float) -> float:
+    """rho such that (1 - rho) = |1 - z|, z the dominant root of the recurrence for eigenvalue ``lam``: the
+    factor by which eq. 9 must divide a step's change of that mode to get its error, e = |du| / |1 - z|.
+
+    For a critically or over-damped mode z is real and this is :func:`convergence_rate` (eq. 9 as the paper
+    states it). An under-damped mode (lam above the one the damping is set for) oscillates: z = |z| e^(i theta)
+    and a step changes it by |1 - z| ~ sqrt((1 - |z|)^2 + theta^2) of its error, much more than 1 - |z|. With
+    rho = |z| eq. 9 would overestimate that mode's error by 2 / (1 - |z|) at worst (330x at 1 - |z| = 0.006)."""
+    b = 1.0 + alpha - beta * lam
+    disc = b * b - 4.0 * alpha
+    if disc >= 0.0:
+        return convergence_rate(alpha, beta, lam)
+    re, im = 0.5 * b, 0.5 * math.sqrt(-disc)
+    return max(1.0 - math.hypot(1.0 - re, im), 0.0)
+
+
 def estimated_error(max_change: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """Estimated max absolute error rho/(1 - rho) ||u^{n+1} - u^n||_inf [mm] (eq. 9)."""
     rho = np.minimum(np.asarray(rho, dtype=np.float64), 1.0 - 1e-12)
@@ -67,6 +86,37 @@ def window_error(u_now: np.ndarray, u_mid: np.ndarray, u_old: np.ndarray, rho_ca
     den = float(np.sum(b * b))
     r = rho_cap if den <= 0.0 else min(math.sqrt(float(np.sum(a * a)) / den), rho_cap)
     return r / (1.0 - r) * float(np.abs(a).max(initial=0.0))
+
+
+def ritz_lowest(us, fs, mass, free, lam_max: float, rcond: float = 1e-6) -> float | None:
+    """lambda_min estimate [1/s^2] from states kept over a window of the run: the smallest Rayleigh-Ritz value of
+    M^-1 K on the span of the differences of consecutive states ``us`` (list of (N, d) mm), over the free nodes,
+    with K du ~ -df from their internal forces ``fs`` (list of (N, d)); None when not meaningful.
+
+    Why next to the increment's quotient (:func:`rayleigh_lowest`): the last increment is dominated by the fast
+    modes, so its quotient overestimates lambda_min (about 20x at 1 mm nodes) and the damping
+    c = 2 sqrt(lambda) over-damps the slowest mode (the brain sliding along the skull), which then creeps. Over
+    a window of the run the fast modes have decayed and the differences span the slow ones. By Courant-Fischer
+    the estimate is never below the lowest eigenvalue (so it cannot ratchet down past it, a linearised K
+    assumed) and never above the quotient of any one difference. Directions whose mass-metric Gram eigenvalue
+    is below ``rcond`` of the largest are dropped (nearly parallel differences)."""
+    m = np.asarray(free, bool)
+    D = np.stack([(us[i + 1] - us[i])[m].ravel() for i in range(len(us) - 1)], axis=1)
+    G = -np.stack([(fs[i + 1] - fs[i])[m].ravel() for i in range(len(fs) - 1)], axis=1)
+    w = np.repeat(np.asarray(mass)[m], us[0].shape[1])
+    B = D.T @ (w[:, None] * D)
+    A = D.T @ G
+    A = 0.5 * (A + A.T)
+    ev, V = np.linalg.eigh(B)
+    keep = ev > rcond * ev.max()
+    if not keep.any():
+        return None
+    T = V[:, keep] / np.sqrt(ev[keep])
+    lam = np.linalg.eigvalsh(T.T @ A @ T)
+    lam = lam[lam > 0.0]
+    if lam.size == 0:
+        return None
+    return float(min(lam.min(), lam_max))
 
 
 def rayleigh_lowest(du_dot_df: float, du_m_du: float, lam_max: float) -> float | None:

@@ -347,6 +347,12 @@ class TLEDSolver:
         """(N, d) mm: the newest nodal parameters u^{n+1}."""
         return self.u.to_numpy()[self.step_index % 3][: self.sys.n_nodes].astype(np.float64)
 
+    def state_and_forces(self) -> tuple[np.ndarray, np.ndarray]:
+        """((N, d) mm, (N, d)): the state u^n the last step evaluated and its internal forces f(u^n)."""
+        n = self.step_index - 1
+        u = self.u.to_numpy()[self._slots(n)[1]][: self.sys.n_nodes].astype(np.float64)
+        return u, self.forces()
+
     def forces(self) -> np.ndarray:
         """(N, d): the internal forces f(u^n) of the last step."""
         return self.f.to_numpy()[(self.step_index - 1) % 2][: self.sys.n_nodes].astype(np.float64)

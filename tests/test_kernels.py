@@ -165,7 +165,91 @@ def test_snapshots_stay_few_and_cover_the_window():
 
     snaps = Snapshots(25)
     for n in range(25, 20001, 25):
-        snaps.add(n, np.full((2, 2), float(n)))
+        snaps.add(n, np.full((2, 2), float(n)), np.full((2, 2), -float(n)))
         assert len(snaps.states) <= MAX_SNAPSHOTS + 4
     n = max(snaps.states)
     assert np.isfinite(snaps.window_error(n))  # states n, n - w, n - 2w with w ~ n/4 are all kept
+
+
+def _chain(n=60, d=2, seed=5):
+    """A linear model: d independent fixed-free chains of n springs (K tridiagonal, 1/s^2 x mass) with random
+    lumped masses; returns (K (n d, n d) acting on the flattened (n, d) layout, mass (n,))."""
+    rng = np.random.default_rng(seed)
+    k1 = 2.0 * np.eye(n) - np.eye(n, k=1) - np.eye(n, k=-1)
+    k1[-1, -1] = 1.0
+    return np.kron(k1, np.eye(d)), rng.uniform(0.5, 2.0, n)
+
+
+def test_window_ritz_estimate_finds_the_lowest_mode_that_the_last_increment_overestimates():
+    """DR on a linear model (eq. 5 with alpha, beta of dr.fixed_beta_coefficients), damped for a lambda 30x the
+    lowest one, as the increment's Rayleigh quotient left it: the slowest mode is over-damped and creeps. Over
+    the last half of the run dr.ritz_lowest recovers lambda_1 from the kept states and forces (K du = -df),
+    never below it."""
+    from scipy.linalg import eigh
+
+    from taichi_kernels import relaxation as dr
+
+    n, d = 60, 2
+    K, mass = _chain(n, d)
+    Mv = np.repeat(mass, d)
+    lam = eigh(K, np.diag(Mv), eigvals_only=True)
+    lam1, lam_max = lam[0], lam[-1]
+    dt = 1.9 / np.sqrt(lam_max)
+    alpha, beta = dr.fixed_beta_coefficients(30.0 * lam1, dt)
+    b = np.random.default_rng(1).normal(size=n * d)
+    force = lambda u: b - K @ u  # noqa: E731
+    u_prev = u = np.zeros(n * d)
+    us, fs = [], []
+    steps = 4000
+    for k in range(1, steps + 1):
+        f = force(u)
+        if k % 25 == 0 and k > steps // 2:
+            us.append(u.reshape(n, d).copy())
+            fs.append(f.reshape(n, d).copy())
+        u, u_prev = u + alpha * (u - u_prev) + beta * f / Mv, u
+    free = np.ones(n, dtype=np.int32)
+    est = dr.ritz_lowest(us, fs, mass, free, lam_max)
+    assert est >= lam1 * (1 - 1e-9)
+    np.testing.assert_allclose(est, lam1, rtol=0.02)
+    # no larger than the quotient of any one difference in the span (Courant-Fischer), e.g. the whole window's
+    du, df = (us[-1] - us[0]).ravel(), (fs[-1] - fs[0]).ravel()
+    assert est <= dr.rayleigh_lowest(float(du @ df), float(du @ (Mv * du)), lam_max) * (1 + 1e-9)
+
+
+def test_eq9_rate_of_an_under_damped_mode_is_its_change_per_step():
+    """dr.increment_rate: for a critically or over-damped mode it is the convergence rate |z| (eq. 9 as the
+    paper states it); for a mode the damping leaves under-damped, |e| ~ |du| / |1 - z|, so eq. 9 with it tracks
+    the error's envelope, where |z| would overestimate it by ~2 / (1 - |z|)."""
+    from taichi_kernels import relaxation as dr
+
+    dt = 1.0
+    alpha, beta = dr.fixed_beta_coefficients(1e-4, dt)  # critical for lambda = 1e-4: |z| = 0.99
+    for lam in (1e-5, 1e-4):
+        assert dr.increment_rate(alpha, beta, lam) == pytest.approx(dr.convergence_rate(alpha, beta, lam), rel=1e-12)
+    lam = 0.04  # under-damped: theta ~ 0.2 per step
+    e = [1.0, 1.0]
+    for _ in range(3000):
+        e.append((1 + alpha - beta * lam) * e[-1] - alpha * e[-2])
+    e = np.array(e)
+    tail = slice(-200, None)  # several periods
+    envelope = np.abs(e[tail]).max()
+    change = np.abs(np.diff(e))[-200:].max()
+    est = dr.estimated_error(change, dr.increment_rate(alpha, beta, lam))
+    assert 0.7 * envelope < est < 1.3 * envelope, (est, envelope)
+    assert dr.estimated_error(change, dr.convergence_rate(alpha, beta, lam)) > 10 * envelope
+
+
+def test_windowed_check_looks_at_the_approximated_displacement():
+    """Snapshots.window_error applies the system's approximation (nodal parameters -> displacement at the nodes):
+    parameters still drifting along a direction the approximation does not see (the light damping of the slowest
+    mode lets them, measured in 3D) do not hold the run, a drift it sees does."""
+    from app.solve import Snapshots
+
+    P = np.diag([1.0, 1.0, 0.0])  # the approximation ignores the third parameter
+    snaps, seen = Snapshots(25, lambda u: P @ u), Snapshots(25)
+    for n in range(25, 1001, 25):
+        u = np.array([[1.0], [2.0], [1e-3 * n]])  # converged, but for a steady drift of the third parameter
+        snaps.add(n, u)
+        seen.add(n, u)
+    assert snaps.window_error(1000) == 0.0
+    assert seen.window_error(1000) > 100.0  # no decay: 999 window changes of 0.25 mm
