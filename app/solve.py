@@ -19,6 +19,7 @@ RAYLEIGH_WINDOW = 4  # lowest-eigenvalue estimates averaged (geometric mean) for
 WINDOW_FRACTION = 0.25
 MIN_WINDOW = 100
 MAX_SNAPSHOTS = 32
+RITZ_STATES = 12  # at most this many of them, evenly spaced and ending at the newest, span the Rayleigh-Ritz space
 # The window damping (dr.ritz_lowest) is abandoned for the run if, after the load ramp, a check's largest step
 # change exceeds the smallest one seen by this factor: light damping lets a constrained model chatter (measured:
 # a block between frictionless walls, 1 mm nodes, 2 Gauss points, grew 1e-4 -> 0.05 mm per step), which the
@@ -65,6 +66,7 @@ class Snapshots:
         ks = sorted(k for k in self.states if k >= max(first, n - 2 * w) and self.states[k][1] is not None)
         if len(ks) < 3:
             return None
+        ks = ks[::-1][:: -(-len(ks) // RITZ_STATES)][::-1]
         return dr.ritz_lowest([self.states[k][0] for k in ks], [self.states[k][1] for k in ks], mass, free, lam_max)
 
 
