@@ -88,8 +88,8 @@ def ci_verify(tmp_path_factory):
 def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby): the mesh-free model
     converges within 2000 steps; the FE model holds every contact node on the skull; the differences
-    stay at the level measured when this test was written (0.104 mm average, 0.70 mm maximum, 725 steps;
-    675 steps before the windowed termination check;
+    stay at the level measured when this test was written (0.104 mm average, 0.70 mm maximum, 700 steps;
+    725 before the Ritz damping, 675 before the windowed termination check;
     0.110 / 0.70 mm and 750 steps before the image stopped darkening the brain's rim; 0.18 / 1.07 mm and
     1950 steps before contact held the boundary faces)."""
     out, r = ci_verify
@@ -150,7 +150,8 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     assert share[1] > share[0] and share[1] > 0.88, share
     # the termination is honest at 1.5 mm: the default-tolerance result lies within the tolerance of a
     # 1e-5 mm one. Eq. 9 alone stopped at 1433 steps, 0.016 mm away (a slow sliding mode it does not see);
-    # with the windowed check it stopped at 1750 steps, 0.005 mm away (app/solve.py).
+    # with the windowed check it stopped at 1750 steps, 0.005 mm away, and with the Ritz damping at 1550 steps,
+    # 0.006 mm away (app/solve.py).
     from app.solve import relax
     from taichi_kernels.solver import TLEDSolver
     from taichi_kernels.system import build_system
