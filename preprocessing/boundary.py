@@ -30,6 +30,7 @@ class Loading:
     loaded: np.ndarray  # (N,) bool, nodes with an enforced displacement
     prescribed: np.ndarray  # (N, d) float64 mm, final enforced displacement (zero where not loaded)
     contact: np.ndarray  # (N,) bool, surface nodes in frictionless contact with the rigid skull
+    centre: np.ndarray | None = None  # (d,) mm, the craniotomy's centre on the surface (parametric craniotomy only)
 
 
 def craniotomy_profile(s: np.ndarray, radius: float, depth: float) -> np.ndarray:
@@ -39,21 +40,27 @@ def craniotomy_profile(s: np.ndarray, radius: float, depth: float) -> np.ndarray
     return np.where(s < radius, depth * 0.5 * (1.0 + np.cos(np.pi * s / radius)), 0.0)
 
 
-def craniotomy(nodes, surface, normals, centre, radius: float, depth: float) -> Loading:
-    """Parametric craniotomy: surface nodes within ``radius`` [mm] of the surface point nearest
-    ``centre`` move along the inward normal by the smooth profile; the rest of the surface is contact."""
+def craniotomy(nodes, surface, normals, centre, radius: float, depth: float, anchors=None) -> Loading:
+    """Parametric craniotomy: surface nodes within ``radius`` [mm] of the craniotomy's centre on the surface move
+    along the inward normal by the smooth profile; the rest of the surface is contact.
+
+    The centre on the surface is the point of ``anchors`` (M, d) mm nearest ``centre``; the model passes the
+    domain's boundary-face centres, so the loading does not move with the node spacing (with the surface nodes
+    as anchors, the default, it did: verify case 2's centre moved 2.2 mm from 3 mm to 1.5 mm nodes, which at
+    the profile's slope of up to depth pi / (2 radius) = 0.46 mm/mm changed the enforced displacements by ~1 mm)."""
     centre = np.asarray(centre, dtype=np.float64)
     if centre.shape != (nodes.shape[1],):
         raise InputError(f"[loading] centre must have {nodes.shape[1]} coordinates, got {centre.tolist()}")
     if not radius > 0:
         raise InputError(f"[loading] radius = {radius}: must be > 0")
     sidx = np.flatnonzero(surface)
-    dist, k = cKDTree(nodes[sidx]).query(centre)
+    anchors = nodes[sidx] if anchors is None or len(anchors) == 0 else np.asarray(anchors, dtype=np.float64)
+    dist, k = cKDTree(anchors).query(centre)
     if dist > radius:
         raise InputError(
             f"[loading] centre = {centre.tolist()} is {dist:.1f} mm from the brain surface (more than radius = {radius} mm)"
         )
-    c0 = nodes[sidx[k]]
+    c0 = anchors[k]
     s = np.linalg.norm(nodes[sidx] - c0, axis=1)
     mag = craniotomy_profile(s, radius, depth)
     loaded = np.zeros(len(nodes), bool)
@@ -61,7 +68,7 @@ def craniotomy(nodes, surface, normals, centre, radius: float, depth: float) -> 
     prescribed = np.zeros_like(nodes)
     prescribed[sidx] = -normals[sidx] * mag[:, None]
     prescribed[~loaded] = 0.0
-    return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded)
+    return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded, centre=c0.copy())
 
 
 def surface_displacements(nodes, surface, points, vectors, match_distance: float, path: str = "surface displacements") -> Loading:

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import boundary, fcm, integration, mass, materials, mls, nodes
-from .domain import Domain, make_domain
+from .domain import Domain, boundary_faces, make_domain
 from .errors import InputError
 from .image import Image
 
@@ -187,7 +187,7 @@ def build_model(
     kind = loading.get("type")
     if kind == "craniotomy":
         ld = boundary.craniotomy(cloud.positions, cloud.surface, boundary.loading_normals(domain, cloud.positions),
-                                 loading["centre"], loading["radius"], loading["depth"])
+                                 loading["centre"], loading["radius"], loading["depth"], anchors=boundary_faces(domain)[0])
     elif kind == "surface-displacements":
         ld = boundary.surface_displacements(
             cloud.positions, cloud.surface, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements")
@@ -197,7 +197,7 @@ def build_model(
     else:
         raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
     if not contact:
-        ld = boundary.Loading(ld.loaded, ld.prescribed, np.zeros_like(ld.contact))
+        ld = boundary.Loading(ld.loaded, ld.prescribed, np.zeros_like(ld.contact), ld.centre)
     kx = boundary.contact_points(domain, cloud.positions, cloud.surface, ld.contact)
     csf = None
     if len(kx):  # at a convex staircase corner too few nodes are visible: that face is left to its neighbours

@@ -141,7 +141,7 @@ max_steps = 6000
 
 def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     """A small 3D ellipsoid brain (2 mm voxels, shifted origin): converges, the approximated peak equals the
-    enforced depth, and the NIfTI outputs carry the input affine and the same field as result.h5. Its cell of
+    enforced one, and the NIfTI outputs carry the input affine and the same field as result.h5. Its cell of
     3/4 of the node spacing gives ~2.2 points per node, enough in 2D but not in 3D: the run warns."""
     import nibabel as nib
 
@@ -172,7 +172,17 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
         u = f["nodes/displacement"][()]
         loaded = f["nodes/loaded"][()]
     np.testing.assert_allclose(np.asarray(disp.dataobj), np.nan_to_num(field).astype(np.float32))
-    np.testing.assert_allclose(np.linalg.norm(u[loaded], axis=1).max(), 2.0, rtol=1e-6)  # approximated = enforced
+    # approximated = enforced at the peak loaded node (at the rim the last contact sweep moves the loaded nodes
+    # that support held faces slightly); the craniotomy's centre is the boundary-face centre nearest the given
+    # one, so the peak enforced displacement is the depth up to the profile at that face's nearest node
+    from app.case import load_case
+    from app.pipeline import prepare
+
+    case, _ = load_case(str(tmp_path / "case.toml"))
+    enforced = prepare(case, None).model.loading.prescribed[loaded]
+    k = np.argmax(np.linalg.norm(enforced, axis=1))
+    np.testing.assert_allclose(u[loaded][k], enforced[k], rtol=1e-6)
+    assert 0.9 * 2.0 < np.linalg.norm(enforced[k]) <= 2.0  # 1.87 mm measured: no node on the centre
     assert np.nanmax(np.linalg.norm(field, axis=-1)) <= 2.0 * 1.05
 
 

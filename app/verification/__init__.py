@@ -84,9 +84,8 @@ def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, n
     so both solve the same boundary-value problem."""
     model = run.model
     dom = model.domain
-    surf = np.flatnonzero(model.surface)
     ld = model.loading
-    c0 = model.nodes[surf][np.argmax(np.linalg.norm(ld.prescribed[surf], axis=1))]  # the profile's peak
+    c0 = ld.centre  # the craniotomy's centre on the surface (voxel faces: the same for every node spacing)
 
     def loaded(x):
         return np.linalg.norm(x - c0, axis=1) < spec.radius
