@@ -210,3 +210,26 @@ def test_refined_cloud_halves_the_spacing_near_a_class_and_still_reproduces_line
     A = np.array([[0.02, -0.01], [0.015, 0.03]])
     F = reference.deformation_gradients(build_system(fine), fine.nodes @ A.T)
     np.testing.assert_allclose(F, np.broadcast_to(np.eye(2) + A, F.shape), rtol=0, atol=1e-10)
+
+
+def test_craniotomy_does_not_move_with_the_node_spacing():
+    """The craniotomy's centre on the surface is the boundary-face centre nearest the case's centre, so a
+    refinement of the nodes loads the same profile: at every loaded node the enforced displacement is the
+    profile at its distance from that one centre (with the nearest surface *node* as centre, the verify case
+    2 centre moved 2.2 mm between 3 and 1.5 mm nodes, ~1 mm of enforced displacement)."""
+    from preprocessing.boundary import craniotomy_profile
+    from tests.models import block_model
+
+    centre = np.array([13.7, 26.0])  # off every node, above the top face (voxels 1 mm)
+    loading = {"type": "craniotomy", "centre": centre, "radius": 8.0, "depth": 3.0}
+    centres = []
+    for h in (3.0, 2.0, 1.5):
+        m = block_model(shape=(30, 20, 0), spacing=1.0, node_spacing=h, cell_size=2 * h / 3, loading=loading)
+        ld = m.loading
+        centres.append(ld.centre)
+        s = np.linalg.norm(m.nodes[ld.loaded] - ld.centre, axis=1)
+        np.testing.assert_allclose(np.linalg.norm(ld.prescribed[ld.loaded], axis=1), craniotomy_profile(s, 8.0, 3.0),
+                                   rtol=1e-12)
+    np.testing.assert_allclose(centres, [centres[0]] * 3, atol=1e-12)
+    # on the top face (where the top surface nodes lie), within half a voxel of straight below the given centre
+    assert abs(centres[0][0] - centre[0]) <= 0.5 and centres[0][1] == pytest.approx(m.nodes[:, 1].max(), abs=1e-9)
