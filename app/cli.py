@@ -77,8 +77,23 @@ def cmd_verify(args):
         raise InputError(f"--h-max {args.h_max}: must be > 0 mm")
     if args.fe_levels < 1:
         raise InputError(f"--fe-levels {args.fe_levels}: must be >= 1")
+    overrides = args.set or []
+    if overrides:
+        if not args.no_studies:
+            raise InputError("--set needs --no-studies (the studies vary the default discretisation)")
+        import tempfile
+
+        from .case import load_case
+        from .verification import prepare_case
+
+        with tempfile.TemporaryDirectory() as tmp:  # bad keys or values fail here, before anything is written
+            path = prepare_case(specs[0], tmp)[1]
+            try:
+                load_case(path, overrides)
+            except InputError as e:
+                raise InputError("--set: " + str(e).removeprefix(path + ": ")) from None
     out = args.out or os.path.join("out", "verify")
-    run_verify(out, specs, h_max=args.h_max, max_levels=args.fe_levels, studies=not args.no_studies)
+    run_verify(out, specs, h_max=args.h_max, max_levels=args.fe_levels, studies=not args.no_studies, overrides=overrides)
     studies = "" if args.no_studies else " studies.csv,"
     print(f"wrote {os.path.join(out, 'verify.md')}, table1.csv, table2.csv, budget.csv,{studies} figure9.png, figure10.png and recording.rrd")
     return 0
@@ -117,6 +132,8 @@ def build_parser():
     v.add_argument("--h-max", type=float, default=16.0, help="largest interior FE edge of the coarsest mesh [mm] (default 16)")
     v.add_argument("--fe-levels", type=int, default=3, help="most FE meshes, halving h each time (default 3)")
     v.add_argument("--no-studies", action="store_true", help="skip the mesh-free convergence and materials studies")
+    v.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override the mesh-free cases, e.g. discretisation.node_spacing=1.2 (needs --no-studies)")
     b = sub.add_parser("bench", help="performance report: DIR/bench.json and a summary table")
     b.add_argument("--out", help="output directory (default out/bench)")
     b.add_argument("--arch", choices=["cpu", "gpu"], default="cpu")

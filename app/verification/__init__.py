@@ -169,14 +169,16 @@ def run_meshfree(case_path: str, case_dir: str, overrides=(), write=True, member
     return run_case(case, text, case_dir, progress=False, write=write, memberships=memberships)
 
 
-def run_verify(out: str, specs=vc.CASES, h_max: float = 16.0, max_levels: int = 3, studies: bool = True, log=print) -> list:
+def run_verify(out: str, specs=vc.CASES, h_max: float = 16.0, max_levels: int = 3, studies: bool = True, log=print,
+               overrides=()) -> list:
+    """Tables I and II (and the studies) for ``specs``; ``overrides`` (KEY=VALUE) change the mesh-free cases."""
     os.makedirs(out, exist_ok=True)
     results = []
     for spec in specs:
         cdir = os.path.join(out, spec.name)
         truth, path = prepare_case(spec, cdir)
         t0 = time.perf_counter()
-        run = run_meshfree(path, cdir)
+        run = run_meshfree(path, cdir, overrides)
         log(f"{spec.name}: mesh-free {run.nodes} nodes, {run.integration_points} integration points, {run.steps} steps, "
             f"converged {run.converged}, {time.perf_counter() - t0:.1f} s")
         res = CaseResult(spec=spec, truth=truth, run=run)
