@@ -77,19 +77,16 @@ class System:
     lam_max: float  # 1/s^2, bound on the largest eigenvalue of M^-1 K
     # the shape functions at the nodes, CSR (N rows): approximated nodal displacement = Phi u (the termination's
     # windowed check looks at it, not at the MLS parameters u)
-    aptr: np.ndarray | None = None  # (N+1,) int32
-    aidx: np.ndarray | None = None  # (nnzA,) int32
-    aphi: np.ndarray | None = None  # (nnzA,) Phi_ij
+    aptr: np.ndarray  # (N+1,) int32
+    aidx: np.ndarray  # (nnzA,) int32
+    aphi: np.ndarray  # (nnzA,) Phi_ij
 
     @property
     def n_points(self) -> int:
         return len(self.w)
 
     def approximate(self, u: np.ndarray) -> np.ndarray:
-        """(N, d) mm: the approximated displacement at the nodes, sum_j Phi_ij u_j, of nodal parameters u (N, d)
-        mm (u itself where the system has no node rows)."""
-        if self.aptr is None:
-            return u
+        """(N, d) mm: the approximated displacement at the nodes, sum_j Phi_ij u_j, of nodal parameters u (N, d) mm."""
         rows = np.repeat(np.arange(self.n_nodes), np.diff(self.aptr))
         return np.stack([np.bincount(rows, weights=self.aphi * u[self.aidx, a], minlength=self.n_nodes)
                          for a in range(u.shape[1])], axis=1)
