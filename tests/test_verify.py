@@ -86,16 +86,16 @@ def ci_verify(tmp_path_factory):
 
 
 def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
-    """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby): the mesh-free model
-    converges within 2000 steps; the FE model holds every contact node on the skull; the differences
-    stay at the level measured when this test was written (0.104 mm average, 0.70 mm maximum, 700 steps;
-    725 before the Ritz damping, 675 before the windowed termination check;
-    0.110 / 0.70 mm and 750 steps before the image stopped darkening the brain's rim; 0.18 / 1.07 mm and
-    1950 steps before contact held the boundary faces)."""
+    """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby) at the verify default
+    (1.3 mm nodes, 1 mm cells, FCM fuzziness 1.5): the mesh-free model converges within the paper's 2000 steps;
+    the FE model holds every contact node on the skull; the differences stay at the level measured when this
+    test was written (0.041 mm average, 0.37 mm maximum against the coarsest FE mesh, 2000 steps). At the
+    3 mm nodes of the verify default before session 10: 0.104 mm average, 0.70 mm maximum, 700 steps (0.18 /
+    1.07 mm and 1950 steps before contact held the boundary faces)."""
     out, r = ci_verify
-    assert r.run.converged and r.run.steps <= 1000, r.run.steps
+    assert r.run.converged and r.run.steps <= 2000, r.run.steps
     assert r.fe_solution.max_penetration <= 1e-3
-    assert r.diff.mean() <= 0.13 and r.diff.max() <= 0.85, (r.diff.mean(), r.diff.max())
+    assert r.diff.mean() <= 0.045 and r.diff.max() <= 0.45, (r.diff.mean(), r.diff.max())
     # the peak enforced displacement reaches both models
     assert np.linalg.norm(r.fe_solution.displacement, axis=1).max() == pytest.approx(r.spec.depth, rel=1e-9)
     for name in ("verify.md", "table1.csv", "table2.csv", "figure9.png", "figure10.png", "recording.rrd"):
@@ -107,8 +107,9 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
 
 def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
     """The craniotomy pushes the same area into both models (the skull holds the rest of the surface), and
-    with nu = 0.49 tissue the FE model's 10 Pa ventricles take most of it. The mesh-free ventricles take
-    less (0.78 of the FE model's when this test was written): that is the known gap of issue 5."""
+    with nu = 0.49 tissue the FE model's 10 Pa ventricles take most of it. The mesh-free ventricles take nearly
+    as much (0.94 of the FE model's when this test was written; 0.78 at 3 mm nodes, whose 6 mm supports span the
+    narrow ventricles: the gap that kept the verify cases off the paper's bar until session 10)."""
     from app.verification.cases import VENTRICLES
 
     out, r = ci_verify
@@ -116,7 +117,7 @@ def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
     assert fe.sum() < -100.0  # mm^2: 5.75 mm deep over a 25 mm radius pushes in about 150 mm^2
     np.testing.assert_allclose(mf.sum(), fe.sum(), rtol=0.05)
     assert fe[VENTRICLES] / fe.sum() > 0.7
-    assert 0.5 < mf[VENTRICLES] / fe[VENTRICLES] < 0.9, (mf, fe)
+    assert 0.85 < mf[VENTRICLES] / fe[VENTRICLES] < 1.05, (mf, fe)
     with open(os.path.join(out, "budget.csv")) as f:
         row = next(csv.DictReader(f))
     assert float(row["fe_ventricles_mm2"]) == pytest.approx(fe[VENTRICLES], abs=0.05)
@@ -162,12 +163,10 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     assert np.abs(sf.interpolate(run.nodal) - sf.interpolate(tight.nodal)).max() <= tol
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (issue 5): 0.104 mm average / 0.70 mm maximum against the paper's 0.05 / 0.6 mm; "
-                   "the 10 Pa ventricles next to the craniotomy collapse less in the mesh-free model (area budget: 0.78 of "
-                   "the FE model's area change): the 3 mm nodes' supports span them; at 1.5 mm nodes the difference "
-                   "is 0.061 / 0.46 mm (README, Verification)")
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
+    """The paper's Table II bar (average <= 0.05 mm, maximum <= 0.6 mm over every FE node) and its 2000 steps."""
     _, r = ci_verify
+    assert r.run.steps <= 2000
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6
 
 

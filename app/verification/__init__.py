@@ -197,7 +197,6 @@ def run_verify(out: str, specs=vc.CASES, h_max: float = 16.0, max_levels: int = 
 def run_studies(res: CaseResult, out: str, log=print) -> list:
     """Mesh-free convergence in node spacing, cell size, dilatation and Gauss points per cell, and fuzzy
     against hard materials, all on the first case against its finest FE solution."""
-    from ..case import load_case
     from ..solve import SolveFailed
 
     path = os.path.join(out, res.spec.name, "case.toml")
@@ -220,14 +219,15 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
         return run_meshfree(path, "", overrides, write=False, memberships=memberships)
 
     record("default", "fuzzy materials", res.run)
-    case, _ = load_case(path, [])
-    ratio = case["discretisation"]["cell_size"] / case["discretisation"]["node_spacing"]
-    grid = [  # (study, overrides per value); resolution refines nodes and cells together at the case's ratio
-        ("resolution", {v: [f"discretisation.node_spacing={v}", f"discretisation.cell_size={float(v) * ratio:.4f}"]
-                        for v in ("4.0", "3.0", "2.0", "1.5")}),
-        ("cell_size", {v: [f"discretisation.cell_size={v}"] for v in ("3.0", "1.5")}),  # 3.0: one point per node
-        ("dilatation", {v: [f"discretisation.dilatation={v}"] for v in ("1.6", "2.5")}),
-        ("gauss_per_cell", {v: [f"discretisation.gauss_per_cell={v}"] for v in ("2", "3")}),
+    spacing = lambda h, cell: [f"discretisation.node_spacing={h}", f"discretisation.cell_size={cell}"]  # noqa: E731
+    coarse = spacing(3.0, 2.0)  # DESIGN's 3 mm nodes (cells of 2 mm: ~2 points per node), the verify default until session 10
+    grid = [  # (study, overrides per value)
+        ("resolution", {f"{h} (cell {c})": spacing(h, c) for h, c in ((4.0, 2.6667), (3.0, 2.0), (2.0, 1.3333), (1.5, 1.0), (1.2, 1.0))}),
+        ("cell_size", {"1.3 (one point per node)": ["discretisation.cell_size=1.3"]}),
+        ("cell_size at 3 mm nodes", {v: coarse[:1] + [f"discretisation.cell_size={v}"] for v in ("3.0", "1.5")}),
+        ("dilatation", {v: [f"discretisation.dilatation={v}"] for v in ("1.8", "2.5")}),
+        ("gauss_per_cell", {"2": ["discretisation.gauss_per_cell=2"]}),
+        ("fuzziness", {"2 (the usual)": ["classes.fuzziness=2.0"], "2 (the usual), node spacing 3 mm": ["classes.fuzziness=2.0"] + coarse}),
     ]
     for study, values in grid:
         for v, overrides in values.items():
@@ -239,35 +239,22 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
                 log(f"  study {study} = {v}: {exc}")
                 continue
             record(study, v, run)
-    record("fuzziness", "1.5", run_with(["classes.fuzziness=1.5"]))
-    record("fuzziness", "1.5, node spacing 1.5 mm, cell 1 mm", run_with(
-        ["classes.fuzziness=1.5", "discretisation.node_spacing=1.5", "discretisation.cell_size=1.0"]))
-    # fuzzy against hard materials: the same discretisation with one-hot memberships from the true labels
+    # fuzzy against hard materials: the same discretisation with one-hot memberships from the true labels, and
+    # from the FCM itself (each voxel its class of largest membership: separates where the classification puts
+    # the tissues from eq. 12's blending of partial memberships)
     onehot = np.stack([res.truth.labels == k for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]).astype(np.float64)
-    record("materials", "hard (true labels)", run_with(memberships=onehot))
-    # the same refined: with the classification's effect removed the difference falls with the node spacing
-    for h in ("2.0", "1.5"):
-        record("materials", f"hard (true labels), node spacing {h} mm", run_with(grid[0][1][h], onehot))
-    fine = grid[0][1]["1.5"]
-    # hard materials from the FCM itself (each voxel its class of largest membership): separates where the
-    # classification puts the tissues from eq. 12's blending of partial memberships
     u = res.run.model.classification.memberships
     argmax = (np.stack([np.argmax(u, axis=0) == k for k in range(len(u))]) & res.truth.mask[None]).astype(np.float64)
-    for label, overrides in (("", []), (", node spacing 1.5 mm", fine)):
-        record("materials", f"hard (FCM argmax){label}", run_with(overrides, argmax))
-    # nodes at 1.2 mm on cells of one voxel (1.4 points per node; smaller cells add no points): all three
-    finest = ["discretisation.node_spacing=1.2", "discretisation.cell_size=1.0"]
-    record("resolution", "1.2 (cell 1.0)", run_with(finest))
     for label, mem in (("true labels", onehot), ("FCM argmax", argmax)):
-        record("materials", f"hard ({label}), node spacing 1.2 mm, cell 1 mm", run_with(finest, mem))
+        for where, overrides in (("", []), (", node spacing 3 mm", coarse)):
+            record("materials", f"hard ({label}){where}", run_with(overrides, mem))
     # the image's blur (partial volumes at the narrow ventricles' walls) against the classification
     _, sharp = prepare_case(res.spec, os.path.join(out, f"{res.spec.name}-psf{SHARP_PSF_MM:g}"), psf_sigma_mm=SHARP_PSF_MM)
-    for label, overrides in (("", []), (", node spacing 1.5 mm", fine)):
-        record("image blur", f"PSF sigma {SHARP_PSF_MM:g} mm{label}", run_meshfree(sharp, "", overrides, write=False))
-    # nodes at half the spacing near the ventricles only (their memberships), on a grid fine enough for them
-    cell = ["discretisation.cell_size=1.0"]
-    record("refinement", "none, cell 1 mm", run_with(cell))
-    record("refinement", "nodes 1.5 mm within 6 mm of the ventricles, cell 1 mm",
+    record("image blur", f"PSF sigma {SHARP_PSF_MM:g} mm", run_meshfree(sharp, "", [], write=False))
+    # nodes at half the spacing near the ventricles only (their memberships): 3 mm nodes, 1.5 mm near them
+    cell = coarse[:1] + ["discretisation.cell_size=1.0"]
+    record("refinement", "none: nodes 3 mm, cell 1 mm", run_with(cell))
+    record("refinement", "nodes 3 mm, 1.5 mm within 6 mm of the ventricles, cell 1 mm",
            run_with(cell + ['discretisation.refine_classes=["ventricles"]']))
     # the soft inclusions: ventricles given parenchyma properties in *both* models (coarsest FE mesh)
     E, nu = E_LABEL.copy(), NU_LABEL.copy()

@@ -23,6 +23,17 @@ LABEL_NAMES = {PARENCHYMA: "parenchyma", VENTRICLES: "ventricles", TUMOUR: "tumo
 # rendered intensity per label (arbitrary units, T1-like with contrast)
 INTENSITY = {PARENCHYMA: 550.0, VENTRICLES: 120.0, TUMOUR: 1000.0}
 PSF_SIGMA_MM = 1.0  # mm, the rendered image's Gaussian point-spread function
+# The mesh-free cases' discretisation and classification (README, Verification: the convergence table).
+# The nodes must be fine enough for their MLS supports (2 x the spacing) to resolve the lateral ventricles,
+# 3-8 mm wide, which the craniotomy collapses: at DESIGN's 3 mm nodes the 10 Pa ventricles take 0.78 of the FE
+# model's area change and the difference is 0.095-0.123 mm. 1.3 mm is the coarsest spacing measured at which all
+# three cases meet the paper's bars (1.35 mm: case 2 0.051 mm; 1.2 mm: cases 1 and 3 need 2100 and 2350 steps).
+# Cells of one voxel (1.7 points per node). FCM fuzziness 1.5 instead of the usual 2: the paper's eq. 10 gives no
+# exponent, and with m = 2 eq. 12's blend of partial memberships leaves the ventricles stiffer than the voxels the
+# FCM assigns to them (0.060 against 0.043 mm at 1.5 mm nodes, case 1); m = 1.3 is no better (case 2: 0.054 mm).
+NODE_SPACING_MM = 1.3
+CELL_SIZE_MM = 1.0
+FUZZINESS = 1.5
 
 
 @dataclass(frozen=True)
@@ -131,6 +142,7 @@ mask = "mask.nii.gz"
 [classes]
 names = ["ventricles", "parenchyma", "tumour"]
 init = [{init[0]:.4f}, {init[1]:.4f}, {init[2]:.4f}]
+fuzziness = {FUZZINESS}   # crisper than the usual 2 (app/verification/cases.py)
 
 [materials]
 parenchyma = {{ E = 3000.0, nu = 0.49 }}
@@ -139,8 +151,8 @@ tumour     = {{ E = 6000.0, nu = 0.49 }}
 density = 1000.0
 
 [discretisation]
-node_spacing = 3.0
-cell_size = 2.0   # about two integration points per node (README, Known limitations)
+node_spacing = {NODE_SPACING_MM}   # fine enough for the narrow ventricles (app/verification/cases.py)
+cell_size = {CELL_SIZE_MM}      # one voxel: 1.7 integration points per node (README, Known limitations)
 
 [loading]
 type = "craniotomy"
