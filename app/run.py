@@ -1,6 +1,7 @@
 """One simulation from a resolved case: prepare, solve, write results and the recording."""
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -53,9 +54,11 @@ class _Progress:
             self.task = self.bar.add_task("relax", total=total, err="")
             self.bar.start()
 
-    def update(self, step: int, est: float):
+    def update(self, step: int, est: float, window: float = math.nan):
+        """``est`` eq. 9 [mm]; ``window`` the windowed estimate [mm], which decides the stop once eq. 9 holds."""
         if self.bar is not None:
-            self.bar.update(self.task, completed=step, err=f"est. error {est:.3g} mm")
+            err = f"eq. 9 {est:.3g} mm" + (f", windowed {window:.3g} mm" if math.isfinite(window) else "")
+            self.bar.update(self.task, completed=step, err=err)
 
     def close(self):
         if self.bar is not None:
@@ -89,9 +92,9 @@ def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
     log_every = sol_cfg["log_every"]
     state = {"next_log": 0}
 
-    def report(first, mc, est):
+    def report(first, mc, est, window=math.nan):
         step = first + len(mc)
-        bar.update(step, float(est[-1]) if len(est) else float("nan"))
+        bar.update(step, float(est[-1]) if len(est) else float("nan"), window)
         if rec is None:
             return
         rec.convergence(first, mc, est)

@@ -108,8 +108,9 @@ def relax(
     ``consecutive`` steps after the load ramp (eq. 9) and the windowed estimate over the last half of the
     run (``dr.window_error``, checked every ``check_every`` steps) is below it too, or fail.
 
-    ``progress(step, max_change, estimated_error)`` is called every ``check_every`` steps with the new
-    history slices, for progress bars and live recordings. ``points`` (Q, d) mm, the integration points,
+    ``progress(step, max_change, estimated_error, window_error)`` is called every ``check_every`` steps with
+    the new history slices and the last windowed estimate [mm] (NaN until eq. 9 first holds), for progress
+    bars and live recordings. ``points`` (Q, d) mm, the integration points,
     lets a J <= 0 failure name its position. Raises :class:`SolveFailed`.
     """
     sys = solver.sys
@@ -163,7 +164,7 @@ def relax(
             bad_q, bad_node = solver.failure()
             if bad_q >= 0 or bad_node >= 0 or not np.all(np.isfinite(mc)):
                 if progress is not None:  # the diagnostics up to the failure reach the recording
-                    progress(done, mc, est)
+                    progress(done, mc, est, werr)
                 res = snapshot(n)
                 if bad_q >= 0:
                     x = np.round(points[bad_q], 2).tolist() if points is not None else "unknown"
@@ -185,7 +186,7 @@ def relax(
                 werr = snaps.window_error(n)
                 converged = werr < tolerance
             if progress is not None:
-                progress(done, mc, est)
+                progress(done, mc, est, werr)
             done = n
             if converged:
                 break
