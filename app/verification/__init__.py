@@ -219,7 +219,9 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
         return run_meshfree(path, "", overrides, write=False, memberships=memberships)
 
     record("default", "fuzzy materials", res.run)
-    spacing = lambda h, cell: [f"discretisation.node_spacing={h}", f"discretisation.cell_size={cell}"]  # noqa: E731
+    def spacing(h, cell):
+        return [f"discretisation.node_spacing={h}", f"discretisation.cell_size={cell}"]
+
     coarse = spacing(3.0, 2.0)  # DESIGN's 3 mm nodes (cells of 2 mm: ~2 points per node), the verify default until session 10
     grid = [  # (study, overrides per value)
         ("resolution", {f"{h} (cell {c})": spacing(h, c) for h, c in ((4.0, 2.6667), (3.0, 2.0), (2.0, 1.3333), (1.5, 1.0), (1.2, 1.0))}),
