@@ -25,6 +25,15 @@ RITZ_STATES = 12  # at most this many of them, evenly spaced and ending at the n
 # a block between frictionless walls, 1 mm nodes, 2 Gauss points, grew 1e-4 -> 0.05 mm per step), which the
 # increment's estimate damps away (tests/test_physics.py's confined compression fails without this guard)
 GROWTH_LIMIT = 10.0
+# The time step from the largest eigenvalue of M^-1 K (dr.lanczos_largest at the undeformed state) times this
+# margin, capped by the point-wise bound of build_system. The margin covers Lanczos' approach from below and the
+# stiffening under deformation (measured: the tangent's lambda_max at the converged verify case 1 is 1.0005 x
+# the undeformed one); the scheme is stable for lambda_max dt^2 < 2 (1 + alpha) >= 3.33 (fixed_beta_coefficients).
+# Measured: the Lanczos value is 0.31-0.33 of the bound (verify case 1 at 3 and 1.2 mm nodes), so the step is
+# ~1.65x longer. It needs the contact's projected Gauss-Seidel (taichi_kernels/system.py): with Kaczmarz alone
+# the contact nodes rattled at this step.
+LAMBDA_MARGIN = 1.2
+PROBE_MM = 1e-3  # mm, largest nodal displacement of a Lanczos probe: K v by a difference of internal forces
 
 
 class Snapshots:
@@ -70,6 +79,25 @@ class Snapshots:
         return dr.ritz_lowest([self.states[k][0] for k in ks], [self.states[k][1] for k in ks], mass, free, lam_max)
 
 
+def largest_eigenvalue(solver) -> float:
+    """lambda_max [1/s^2] of M^-1 K at the undeformed state, every node free (the essential-BC and contact
+    projections only remove directions, so by Cauchy interlacing they cannot raise it): dr.lanczos_largest with
+    K v = -(f(h v) - f(0)) / h through the solver's own force pass, h scaling the probe to PROBE_MM. Leaves the
+    solver reset."""
+    sys = solver.sys
+    shape = (sys.n_nodes, sys.dim)
+    solver.reset()
+    f0 = solver.forces_at(np.zeros(shape)).ravel()
+
+    def stiffness_action(v):
+        h = PROBE_MM / max(float(np.abs(v).max()), 1e-300)
+        return -(solver.forces_at(h * v.reshape(shape)).ravel() - f0) / h
+
+    lam, _ = dr.lanczos_largest(stiffness_action, np.repeat(sys.mass, sys.dim))
+    solver.reset()
+    return lam
+
+
 class SolveFailed(RuntimeError):
     """The solve diverged or did not converge; ``result`` keeps the diagnostics so far."""
 
@@ -91,6 +119,8 @@ class Relaxation:
     lambda_min: float  # final lowest-eigenvalue estimate [1/s^2]
     window_error: float = math.nan  # mm, the windowed estimate (dr.window_error) at the last check
     window_damping: bool = True  # False where the run fell back to the increment's estimate (GROWTH_LIMIT)
+    dt: float = math.nan  # s, the (fictitious) time step the run used
+    lambda_max: float = math.nan  # 1/s^2, the largest-eigenvalue bound the time step was set for
 
 
 def relax(
@@ -103,6 +133,7 @@ def relax(
     check_every: int = 25,
     progress=None,
     points=None,
+    estimate_lambda_max: bool = True,
 ) -> Relaxation:
     """Run dynamic relaxation until the estimated error stays below ``tolerance`` [mm] for
     ``consecutive`` steps after the load ramp (eq. 9) and the windowed estimate over the last half of the
@@ -110,11 +141,18 @@ def relax(
 
     ``progress(step, max_change, estimated_error, window_error)`` is called every ``check_every`` steps with
     the new history slices and the last windowed estimate [mm] (NaN until eq. 9 first holds), for progress
-    bars and live recordings. ``points`` (Q, d) mm, the integration points,
-    lets a J <= 0 failure name its position. Raises :class:`SolveFailed`.
+    bars and live recordings. ``points`` (Q, d) mm, the integration points, lets a J <= 0 failure name its
+    position. ``estimate_lambda_max``: the time step from the estimated largest eigenvalue
+    (:func:`largest_eigenvalue` x LAMBDA_MARGIN, capped by the system's bound), else from the bound alone.
+    Raises :class:`SolveFailed`.
     """
     sys = solver.sys
+    t0 = time.perf_counter()  # the estimate counts as part of the solve
     dt, lam_max = sys.dt, sys.lam_max
+    if estimate_lambda_max:
+        # sys.dt = 2 / (safety sqrt(sys.lam_max)): the same safety on the smaller lambda_max
+        lam_max = min(lam_max, LAMBDA_MARGIN * largest_eigenvalue(solver))
+        dt = sys.dt * math.sqrt(sys.lam_max / lam_max)
     lam_inc = lam_min = 1e-4 * lam_max
     lam_win = math.inf
     window_damping = True  # until a chatter is seen (GROWTH_LIMIT)
@@ -125,7 +163,6 @@ def relax(
     recent = []  # the last lowest-eigenvalue estimates
     done = 0  # steps already reported
     run = 0  # consecutive steps below tolerance
-    t0 = time.perf_counter()
     converged = False
     n = 0
     solver.reset()
@@ -139,7 +176,7 @@ def relax(
         mc, jm = solver.history(0, steps)
         return Relaxation(
             converged, steps, solver.displacement(), mc, dr.estimated_error(mc, rhos[:steps]), rhos[:steps].copy(), jm,
-            time.perf_counter() - t0, lam_min, werr, window_damping,
+            time.perf_counter() - t0, lam_min, werr, window_damping, dt, lam_max,
         )
 
     while n < max_steps:

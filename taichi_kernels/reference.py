@@ -8,7 +8,7 @@ import numpy as np
 from scipy import ndimage
 
 from .neohookean import first_piola_kirchhoff
-from .system import CONTACT_MARGIN, PROJECTION_SWEEPS, System
+from .system import CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_SWEEPS, System
 
 
 def deformation_gradients(sys: System, u: np.ndarray) -> np.ndarray:
@@ -46,15 +46,20 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
     return u + corr / sys.mass[:, None]
 
 
-def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, iterations: int = 2) -> np.ndarray:
-    """Frictionless rigid skull on approximated positions (see system.py): Gauss-Seidel over the contact
-    points, each moved back along the skull normal (the multilinear interpolant of the distance field's
-    central-difference gradient, continuous across cells) by the mass-metric projection. Only the points
-    flagged in ``near`` (K,) bool are swept (default: all)."""
+def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, iterations: int = 2,
+                    lam: np.ndarray | None = None, primal: bool = False) -> np.ndarray:
+    """Frictionless rigid skull on approximated positions (see system.py): projected Gauss-Seidel over the
+    contact points, each moved along the skull normal (the multilinear interpolant of the distance field's
+    central-difference gradient, continuous across cells) by the mass-metric projection, by the change of
+    its accumulated correction lam_i = max(lam_i + gap_i, 0) [mm]; ``primal``: plain Kaczmarz instead (a
+    point moves only while it penetrates, lam_i += max(gap_i, 0)). ``lam`` (K,) carries the corrections
+    between the passes of one step (updated in place; default: zeros). Only the points flagged in ``near``
+    (K,) bool are swept (default: all)."""
     if len(sys.kx) == 0:
         return u
     grid = sys.sdf.reshape(tuple(sys.sdf_shape))
     grads = np.gradient(grid, *sys.sdf_spacing)
+    lam = np.zeros(len(sys.kx)) if lam is None else lam
     u = u.copy()
     for i in range(len(sys.kx)):
         if near is not None and not near[i]:
@@ -64,12 +69,16 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
         x = sys.kx[i] + sys.kphi[sl] @ u[cols]
         for _ in range(iterations):
             c = ((x - sys.sdf_origin) / sys.sdf_spacing)[:, None]
-            g = ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[i]
-            if g > 0:
-                n = np.array([ndimage.map_coordinates(gr, c, order=1, mode="nearest")[0] for gr in grads])
-                n /= max(np.linalg.norm(n), 1e-30)
-                u[cols] -= g * sys.kcoef[sl, None] * n[None, :]
-                x = x - g * n
+            gap = ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[i]
+            new = lam[i] + max(gap, 0.0) if primal else max(lam[i] + gap, 0.0)
+            dl = new - lam[i]
+            if dl == 0.0:
+                break
+            lam[i] = new
+            n = np.array([ndimage.map_coordinates(gr, c, order=1, mode="nearest")[0] for gr in grads])
+            n /= max(np.linalg.norm(n), 1e-30)
+            u[cols] -= dl * sys.kcoef[sl, None] * n[None, :]
+            x = x - dl * n
     return u
 
 
@@ -100,9 +109,12 @@ def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: flo
     f, J = internal_forces(sys, u)
     u_new = u + alpha * (u - u_prev) + beta * f / sys.mass[:, None]
     near = None
+    lam = np.zeros(len(sys.kx))  # the step's contact corrections, carried over the sweeps
     for sweep in range(PROJECTION_SWEEPS):  # alternating projections, as the kernel
         u_new = impose_essential(sys, u_new, ramp)
         if sweep == 0:
             near = contact_gaps(sys, u_new)[0] > -CONTACT_MARGIN
-        u_new = project_contact(sys, u_new, near)
+        for p in range(CONTACT_PASSES):
+            last = sweep == PROJECTION_SWEEPS - 1 and p == CONTACT_PASSES - 1
+            u_new = project_contact(sys, u_new, near, lam=lam, primal=last)
     return u_new, f, J, float(np.abs(u_new - u).max())

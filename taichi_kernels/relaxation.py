@@ -119,6 +119,39 @@ def ritz_lowest(us, fs, mass, free, lam_max: float, rcond: float = 1e-6) -> floa
     return float(min(lam.min(), lam_max))
 
 
+def lanczos_largest(stiffness_action, mass: np.ndarray, iterations: int = 40, rtol: float = 1e-3, seed: int = 0) -> tuple[float, float]:
+    """(lambda_max, residual) [1/s^2]: the largest eigenvalue of M^-1 K by Lanczos in the mass inner product
+    (M^-1 K is symmetric there), with full reorthogonalisation; ``stiffness_action(v)`` returns K v for a
+    flat vector v (n,), ``mass`` (n,) is diag M. Stops when the Ritz residual |beta_k s_k| is below ``rtol`` of
+    the Ritz value: some eigenvalue then lies within the residual of it (Kahan-Parlett).
+
+    Why: the time step bound (preprocessing.mass.point_time_steps) bounds lambda_max point by point and is ~3x
+    above the true value on the verify and demo models (0.31 x the bound at 3 mm nodes, 0.33 x at 1.2 mm), and
+    the relaxation's steps scale with dt sqrt(lambda_min)^-1. Lanczos converges from below, so the caller adds
+    a margin (and keeps the bound as a cap)."""
+    m = np.asarray(mass, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    q = rng.standard_normal(m.size)
+    Q = [q / math.sqrt(q @ (m * q))]
+    a, b = [], []
+    theta, res = 0.0, math.inf
+    for _ in range(min(iterations, m.size)):
+        w = np.asarray(stiffness_action(Q[-1]), dtype=np.float64) / m
+        a.append(float(w @ (m * Q[-1])))
+        for _ in range(2):  # twice is enough (Kahan's "twice is enough" for Gram-Schmidt)
+            for v in Q:
+                w = w - (w @ (m * v)) * v
+        bk = math.sqrt(max(float(w @ (m * w)), 0.0))
+        T = np.diag(a) + np.diag(b, 1) + np.diag(b, -1)
+        ev, V = np.linalg.eigh(T)
+        theta, res = float(ev[-1]), abs(bk * V[-1, -1])
+        if res <= rtol * abs(theta) or bk == 0.0:
+            break
+        b.append(bk)
+        Q.append(w / bk)
+    return theta, res
+
+
 def rayleigh_lowest(du_dot_df: float, du_m_du: float, lam_max: float) -> float | None:
     """Estimate of lambda_min = -du.df / du.M du [1/s^2] (K du ~ -df); None when not meaningful."""
     if not (du_m_du > 0.0) or not math.isfinite(du_dot_df):

@@ -24,7 +24,7 @@ The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotat
 import numpy as np
 import taichi as ti
 
-from .system import CONTACT_MARGIN, PROJECTION_SWEEPS, System
+from .system import CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_SWEEPS, System
 
 SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores: the
 # 2D demo at 61 k pairs 0.59 ms serial against 1.14 ms parallel, 107 k 1.40 against 1.81, 236 k 2.23 against 2.25)
@@ -132,6 +132,9 @@ class TLEDSolver:
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
         self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
+        # the skull's reaction as displacement: each contact point's accumulated correction [mm] (>= 0, along the
+        # skull normal) and their sum at the nodes, applied again in the next step's predictor (a warm start)
+        self.klam = field(ti.f64, self.n_k)
         self.sdfg, self.sdf_shape = field(r, (len(s.sdf), d + 1)), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
         # state
@@ -177,6 +180,7 @@ class TLEDSolver:
         """Zero state (or start from u0 (N, d) mm), zero history."""
         self.u.fill(0)
         self.f.fill(0)
+        self.klam.fill(0)
         self.hist.fill(0)
         self.jmin.fill(1e30)
         self.bad.fill(0)
@@ -290,21 +294,34 @@ class TLEDSolver:
                     x = self._contact_position(i, o)
                     val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                     self.knear[i] = 1 if val - self.koff[i] > -CONTACT_MARGIN else 0
-            ti.loop_config(serialize=True)
-            for i in range(n_k):
-                if self.knear[i] == 0:
-                    continue
-                x = self._contact_position(i, o)
-                for _ in range(2):
-                    val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
-                    gap = val - self.koff[i]
-                    if gap <= 0.0:
-                        break  # inside: the second look would see the same position
-                    dx = ti.cast(gap * g / ti.max(g.norm(), 1e-30), ti.f64)
-                    x -= dx
-                    for k in range(self.kptr[i], self.kptr[i + 1]):
-                        for a in ti.static(range(d)):
-                            u[o, self.kidx[k], a] -= dx[a] * self.kcoef[k]
+                    self.klam[i] = 0.0
+            # projected Gauss-Seidel on each point's correction within the step, lam <- max(lam + gap, 0): a point
+            # that a neighbour's correction pulled off the skull is moved back toward it, so the step lands near
+            # the *nearest* feasible state, whatever the predictor's push (Kaczmarz alone lands on a feasible one
+            # that depends on it: the contact rattled at a longer time step). The last pass of the last
+            # alternation is plain Kaczmarz, lam += max(gap, 0), which leaves no point inside the skull.
+            for _pass in ti.static(range(CONTACT_PASSES)):
+                primal = ti.static(_sweep == PROJECTION_SWEEPS - 1 and _pass == CONTACT_PASSES - 1)
+                ti.loop_config(serialize=True)
+                for i in range(n_k):
+                    if self.knear[i] == 0:
+                        continue
+                    x = self._contact_position(i, o)
+                    for _ in range(2):
+                        val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                        gap = ti.cast(val - self.koff[i], ti.f64)
+                        lam_new = ti.max(self.klam[i] + gap, 0.0)
+                        if ti.static(primal):
+                            lam_new = self.klam[i] + ti.max(gap, 0.0)
+                        dl = lam_new - self.klam[i]
+                        if dl == 0.0:
+                            break
+                        self.klam[i] = lam_new
+                        dx = ti.cast(dl * g / ti.max(g.norm(), 1e-30), ti.f64)
+                        x -= dx
+                        for k in range(self.kptr[i], self.kptr[i + 1]):
+                            for a in ti.static(range(d)):
+                                u[o, self.kidx[k], a] -= dx[a] * self.kcoef[k]
         ti.loop_config(serialize=self.serial_volume)
         for j in range(ti.static(self.sys.n_nodes)):
             m = ti.cast(0.0, ti.f64)
@@ -352,6 +369,15 @@ class TLEDSolver:
         n = self.step_index - 1
         u = self.u.to_numpy()[self._slots(n)[1]][: self.sys.n_nodes].astype(np.float64)
         return u, self.forces()
+
+    def forces_at(self, u: np.ndarray) -> np.ndarray:
+        """(N, d): the internal forces f(u) of an arbitrary state u (N, d) mm, by the step's own force pass.
+        Overwrites the state and the step's diagnostics: call :meth:`reset` before stepping again."""
+        self.set_state(u, u)
+        p, c, o = self._slots(self.step_index)
+        fs = self.step_index % 2
+        self._forces_update(min(self.step_index, self.max_steps - 1), p, c, o, fs, 0.0, 0.0)
+        return self.f.to_numpy()[fs][: self.sys.n_nodes].astype(np.float64)
 
     def forces(self) -> np.ndarray:
         """(N, d): the internal forces f(u^n) of the last step."""

@@ -14,9 +14,16 @@
 * **Contact** on approximated positions: every contact point p (the centres of the boundary voxel faces
   next to contact nodes) must keep x_p = X_p + sum_k Phi_pk u_k inside the skull (signed distance <= its
   initial offset). A penetrating point is moved back along the skull normal by the mass-metric projection
-  onto its constraint (see ``contact_rows``), one point after the other (Gauss-Seidel, i.e. Kaczmarz, so a
-  point sees its neighbours' corrections); repeated PROJECTION_SWEEPS times per step with the essential
-  BCs. Holding the faces, not only the nodes a node spacing apart, keeps the approximated surface from
+  onto its constraint (see ``contact_rows``), one point after the other (Gauss-Seidel, so a point sees its
+  neighbours' corrections); CONTACT_PASSES passes in each of the PROJECTION_SWEEPS alternations with the
+  essential BCs. Each point keeps the step's accumulated correction lam >= 0 and moves by its change,
+  lam <- max(lam + gap, 0) (projected Gauss-Seidel on the multipliers, Hildreth's method): a point that a
+  neighbour's correction pulled off the skull is moved back toward it. The very last pass is plain Kaczmarz
+  (move only while penetrating), which ends the step feasible. Kaczmarz alone lands on *a* feasible point,
+  not the nearest, so its fixed point depends on the size of the predictor's push beta M^-1 f: the converged
+  state moved 0.013 mm with dt / sqrt(2), and at a 1.65x longer step the contact nodes rattled (a cycle of
+  ~0.015 mm per step that both termination checks missed; session 10). Holding the faces, not only the nodes
+  a node spacing apart, keeps the approximated surface from
   bulging through the skull between nodes.
 """
 from __future__ import annotations
@@ -30,6 +37,13 @@ import numpy as np
 # approximated displacement by at most 1.4e-4 mm (demo) and 1.8e-3 mm (3D MNI, tolerance 0.01 mm), with
 # the same step counts (850, 775); one alone leaves the curved-wall test's slow fight
 PROJECTION_SWEEPS = 2
+# passes over the contact points per alternation: projected Gauss-Seidel on the step's corrections, then in the
+# last pass of the last alternation plain Kaczmarz (feasibility). Measured (session 10): one PGS pass per
+# alternation (no Kaczmarz) left the phantom and curved-wall tests 0.003-0.015 mm inside the skull; two,
+# ending with Kaczmarz, hold them within 1e-3 mm, as three do, and the verify cases converge in 1150 / 875 /
+# 1175 steps (2000 / 1325 / 1900 with Kaczmarz alone, which needed the point-wise time-step bound). They cost
+# the 3D step ~8 ms (42 -> 51 ms, same hour)
+CONTACT_PASSES = 2
 # mm: a step sweeps only the contact points this close to the skull after its first essential-BC projection;
 # one step moves a point by well under this (a point it misses is caught by the next step's scan)
 CONTACT_MARGIN = 0.05

@@ -181,7 +181,7 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     case, _ = load_case(str(tmp_path / "case.toml"))
     enforced = prepare(case, None).model.loading.prescribed[loaded]
     k = np.argmax(np.linalg.norm(enforced, axis=1))
-    np.testing.assert_allclose(u[loaded][k], enforced[k], rtol=1e-6)
+    np.testing.assert_allclose(u[loaded][k], enforced[k], rtol=0, atol=1e-5)  # mm (measured 1.6e-6 mm)
     assert 0.9 * 2.0 < np.linalg.norm(enforced[k]) <= 2.0  # 1.87 mm measured: no node on the centre
     assert np.nanmax(np.linalg.norm(field, axis=-1)) <= 2.0 * 1.05
 

@@ -253,3 +253,30 @@ def test_windowed_check_looks_at_the_approximated_displacement():
         seen.add(n, u)
     assert snaps.window_error(1000) == 0.0
     assert seen.window_error(1000) > 100.0  # no decay: 999 window changes of 0.25 mm
+
+
+def test_lanczos_finds_the_largest_eigenvalue_from_below():
+    """dr.lanczos_largest on M^-1 K of a spring chain with random masses: within 1e-6 of the largest generalised
+    eigenvalue, never above it (Lanczos converges from below; the caller adds a margin)."""
+    from scipy.linalg import eigh
+
+    from taichi_kernels import relaxation as dr
+
+    K, mass = _chain(200, 2)
+    Mv = np.repeat(mass, 2)
+    lam_max = eigh(K, np.diag(Mv), eigvals_only=True)[-1]
+    est, res = dr.lanczos_largest(lambda v: K @ v, Mv, iterations=120, rtol=1e-8)
+    assert est <= lam_max * (1 + 1e-12)
+    np.testing.assert_allclose(est, lam_max, rtol=1e-6)
+    assert res <= 1e-8 * est
+
+
+def test_solver_forces_at_an_arbitrary_state_match_the_reference(taichi_f64):
+    """TLEDSolver.forces_at (the Lanczos probe's K v) is the step's own force pass: equal to the NumPy forces."""
+    from taichi_kernels.solver import TLEDSolver
+
+    m = block_model(shape=(12, 10, 0))
+    s = build_system(m)
+    u = 0.05 * np.random.default_rng(2).standard_normal(m.nodes.shape)
+    f_ref, _ = reference.internal_forces(s, u)
+    np.testing.assert_allclose(TLEDSolver(s, 10).forces_at(u), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
