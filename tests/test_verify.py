@@ -89,7 +89,8 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby) at the verify default
     (1.3 mm nodes, 1 mm cells, FCM fuzziness 1.5): the mesh-free model converges within the paper's 2000 steps;
     the FE model holds every contact node on the skull; the differences stay at the level measured when this
-    test was written (0.041 mm average, 0.37 mm maximum against the coarsest FE mesh, 2000 steps). At the
+    test was written (0.041 mm average, 0.37 mm maximum against the coarsest FE mesh, 1150 steps; 2000 before
+    session 10's time step and contact projection, with the same differences). At the
     3 mm nodes of the verify default before session 10: 0.104 mm average, 0.70 mm maximum, 700 steps (0.18 /
     1.07 mm and 1950 steps before contact held the boundary faces)."""
     out, r = ci_verify

@@ -27,7 +27,8 @@ PSF_SIGMA_MM = 1.0  # mm, the rendered image's Gaussian point-spread function
 # The nodes must be fine enough for their MLS supports (2 x the spacing) to resolve the lateral ventricles,
 # 3-8 mm wide, which the craniotomy collapses: at DESIGN's 3 mm nodes the 10 Pa ventricles take 0.78 of the FE
 # model's area change and the difference is 0.095-0.123 mm. 1.3 mm is the coarsest spacing measured at which all
-# three cases meet the paper's bars (1.35 mm: case 2 0.051 mm; 1.2 mm: cases 1 and 3 need 2100 and 2350 steps).
+# three cases met the paper's bars (1.35 mm: case 2 0.051 mm; 1.2 mm: cases 1 and 3 needed 2100 and 2350 steps
+# before session 10's time step and contact projection; now 1275 on case 1, and no more accurate).
 # Cells of one voxel (1.7 points per node). FCM fuzziness 1.5 instead of the usual 2: the paper's eq. 10 gives no
 # exponent, and with m = 2 eq. 12's blend of partial memberships leaves the ventricles stiffer than the voxels the
 # FCM assigns to them (0.060 against 0.043 mm at 1.5 mm nodes, case 1); m = 1.3 is no better (case 2: 0.054 mm).
