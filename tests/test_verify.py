@@ -94,7 +94,7 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     3 mm nodes of the verify default before session 10: 0.104 mm average, 0.70 mm maximum, 700 steps (0.18 /
     1.07 mm and 1950 steps before contact held the boundary faces)."""
     out, r = ci_verify
-    assert r.run.converged and r.run.steps <= 2000, r.run.steps
+    assert r.run.converged and r.run.steps <= 1500, r.run.steps
     assert r.fe_solution.max_penetration <= 1e-3
     assert r.diff.mean() <= 0.045 and r.diff.max() <= 0.45, (r.diff.mean(), r.diff.max())
     # the peak enforced displacement reaches both models
