@@ -126,7 +126,7 @@ def lanczos_largest(stiffness_action, mass: np.ndarray, iterations: int = 40, rt
     the Ritz value: some eigenvalue then lies within the residual of it (Kahan-Parlett).
 
     Why: the time step bound (preprocessing.mass.point_time_steps) bounds lambda_max point by point and is ~3x
-    above the true value on the verify and demo models (0.31 x the bound at 3 mm nodes, 0.33 x at 1.2 mm), and
+    above the true value (verify case 1: 0.31 x the bound at 3 mm nodes, 0.33 x at 1.2 mm; 3D MNI: 0.27 x), and
     the relaxation's steps scale with dt sqrt(lambda_min)^-1. Lanczos converges from below, so the caller adds
     a margin (and keeps the bound as a cap)."""
     m = np.asarray(mass, dtype=np.float64)

@@ -16,8 +16,10 @@ Step = two launches:
      neo-Hookean), P = F S, stored as w_q P_q (Q d^2 reals, cache-sized); then per node a gather over its
      own pairs, read node-major (fixed order: bitwise reproducible, no atomics), and the damped update
      of eq. 5.
-  2. ``_constraints``: exact essential BCs (projection, see system.py), frictionless rigid-skull contact,
-     and the step's max |u^{n+1} - u^n| and divergence flags.
+  2. ``_constraints``: exact essential BCs (projection, see system.py), frictionless rigid-skull contact
+     (projected Gauss-Seidel on approximated positions, see system.py), and the step's max |u^{n+1} - u^n|
+     and divergence flags.
+``forces_at`` runs the force pass alone on any state (the Lanczos estimate of lambda_max in app/solve.py).
 The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotate by index, not by copy.
 """
 
@@ -132,8 +134,8 @@ class TLEDSolver:
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
         self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
-        # the skull's reaction as displacement: each contact point's accumulated correction [mm] (>= 0, along the
-        # skull normal) and their sum at the nodes, applied again in the next step's predictor (a warm start)
+        # each contact point's accumulated correction within the step [mm] (>= 0, along the skull normal): the
+        # multiplier of the projected Gauss-Seidel contact (see _constraints)
         self.klam = field(ti.f64, self.n_k)
         self.sdfg, self.sdf_shape = field(r, (len(s.sdf), d + 1)), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
