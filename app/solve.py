@@ -29,8 +29,8 @@ GROWTH_LIMIT = 10.0
 # margin, capped by the point-wise bound of build_system. The margin covers Lanczos' approach from below and the
 # stiffening under deformation (measured: the tangent's lambda_max at the converged verify case 1 is 1.0005 x
 # the undeformed one); the scheme is stable for lambda_max dt^2 < 2 (1 + alpha) >= 3.33 (fixed_beta_coefficients).
-# Measured: the Lanczos value is 0.31-0.33 of the bound (verify case 1 at 3 and 1.2 mm nodes), so the step is
-# ~1.65x longer. It needs the contact's projected Gauss-Seidel (taichi_kernels/system.py): with Kaczmarz alone
+# Measured: the Lanczos value is 0.31-0.33 of the bound (verify case 1 at 3 and 1.2 mm nodes) and 0.27 (3D MNI),
+# so the step is ~1.65-1.75x longer. It needs the contact's projected Gauss-Seidel (taichi_kernels/system.py): with Kaczmarz alone
 # the contact nodes rattled at this step.
 LAMBDA_MARGIN = 1.2
 PROBE_MM = 1e-3  # mm, largest nodal displacement of a Lanczos probe: K v by a difference of internal forces
@@ -80,8 +80,9 @@ class Snapshots:
 
 
 def largest_eigenvalue(solver) -> float:
-    """lambda_max [1/s^2] of M^-1 K at the undeformed state, every node free (the essential-BC and contact
-    projections only remove directions, so by Cauchy interlacing they cannot raise it): dr.lanczos_largest with
+    """lambda_max [1/s^2] of M^-1 K at the undeformed state, every node free (the essential-BC projection, and
+    the contact's for a fixed active set, are mass-metric projections: they only remove directions, so by Cauchy
+    interlacing they cannot raise it): dr.lanczos_largest with
     K v = -(f(h v) - f(0)) / h through the solver's own force pass, h scaling the probe to PROBE_MM. Leaves the
     solver reset."""
     sys = solver.sys
