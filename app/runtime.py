@@ -28,7 +28,15 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -
     targets = [ti.cuda, ti.vulkan, ti.cpu] if arch == "gpu" else ti.cpu
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):  # "Starting on arch=..." goes to stdout
-        ti.init(arch=targets, default_fp=fp, offline_cache=True, log_level=ti.ERROR, random_seed=0)
+        # make_cpu_multithreading_loop=False: Taichi then splits a CPU range-for into tasks of the loop's
+        # block_dim iterations (default 32). Its default transform hands each thread at least 512 iterations, so
+        # the force pass's loop over a few chunks of integration points ran on one thread (measured here).
+        # Taichi 1.7.4's offline-cache key leaves that option out (a kernel cached under the default ran serially
+        # here after the change), so our kernels get a cache directory of their own.
+        cache = os.environ.get("TI_OFFLINE_CACHE_FILE_PATH") or os.path.join(
+            os.path.expanduser("~"), ".cache", "taichi", "ticache-fuzzy-mtled")
+        ti.init(arch=targets, default_fp=fp, offline_cache=True, offline_cache_file_path=cache, log_level=ti.ERROR,
+                random_seed=0, make_cpu_multithreading_loop=False)
     used = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
     if arch == "gpu" and used in ("x64", "arm64"):
         print("warning: no CUDA or Vulkan device found; running on the CPU", file=sys.stderr)

@@ -30,6 +30,10 @@ from .system import CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_SWEEPS, System
 
 SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores: the
 # 2D demo at 61 k pairs 0.59 ms serial against 1.14 ms parallel, 107 k 1.40 against 1.81, 236 k 2.23 against 2.25)
+NODE_BLOCK = 1024  # nodes per task of the constraints' closing loop
+FORCE_CHUNKS = 4  # CPU: contiguous blocks of integration points, each scattering into its own force buffer (see
+# _forces_update); a constant, not the thread count, so that the summation order, and so the result to the last
+# bit, is the same on every machine
 
 
 @ti.func
@@ -79,8 +83,7 @@ def _sdf_sample(d: ti.template(), x, sdfg: ti.template(), shape: ti.template(), 
         wv = 1.0
         for a in ti.static(range(d)):
             wv *= t[a] if (corner >> a) & 1 else 1.0 - t[a]
-        for m in ti.static(range(d + 1)):
-            r[m] += wv * sdfg[flat, m]
+        r += wv * sdfg[flat]
     g = ti.Vector([0.0] * d)
     for a in ti.static(range(d)):
         g[a] = r[a + 1]
@@ -92,10 +95,14 @@ def _sdf_sample(d: ti.template(), x, sdfg: ti.template(), shape: ti.template(), 
 class TLEDSolver:
     """Taichi fields for one model and the per-step launches. The app drives the loop.
 
-    ``precision`` must match ``ti.init(default_fp=...)``. Call :meth:`close` to free the fields (sweeps).
+    ``precision`` must match ``ti.init(default_fp=...)``. ``force_chunks``: how the force pass assembles (see
+    ``_forces_update``): that many chunks scattering into their own buffers, or 0 for the gather pass; by
+    default 1 (serial) for a small model on the CPU, FORCE_CHUNKS for a large one, 0 on a GPU. Call
+    :meth:`close` to free the fields (sweeps).
     """
 
-    def __init__(self, system: System, max_steps: int, precision: str = "f64", serial_pairs: int = SERIAL_PAIRS):
+    def __init__(self, system: System, max_steps: int, precision: str = "f64", serial_pairs: int = SERIAL_PAIRS,
+                 force_chunks: int | None = None):
         self.sys = s = system
         # On the CPU a parallel loop costs ~60 us of thread-pool dispatch on this class of machine (more than
         # a surface-sized loop's work): the surface loops always run serially there, the volume loops when the
@@ -104,6 +111,7 @@ class TLEDSolver:
         self.serial_surface = bool(on_cpu)
         self.serial_volume = bool(on_cpu and len(s.idx) < serial_pairs)
         self.serial_contact_scan = bool(on_cpu and len(s.kidx) < serial_pairs)
+        self.serial_contact = self.serial_contact_scan
         r = ti.f64 if precision == "f64" else ti.f32
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
@@ -113,18 +121,40 @@ class TLEDSolver:
         fb = ti.FieldsBuilder()
         i32 = ti.i32
 
-        def field(dtype, shape):
-            shape = tuple(max(int(n), 1) for n in np.atleast_1d(shape))  # Taichi has no empty fields
-            f = ti.field(dtype)
+        def field(dtype, shape, n=0):
+            """A dense scalar field, or (n > 0) a field of n-vectors: the hot loops load a node's or a pair's
+            d components as one vector (13 % faster than d scalar loads in the force pass, measured here)."""
+            shape = tuple(max(int(m), 1) for m in np.atleast_1d(shape))  # Taichi has no empty fields
+            f = ti.Vector.field(n, dtype) if n else ti.field(dtype)
             fb.dense((ti.i, ti.ij, ti.ijk)[len(shape) - 1], shape).place(f)
             return f
 
+        def vfield(dtype, shape):
+            return field(dtype, shape, d)
+
         # model (static)
-        self.ptr, self.idx, self.grad = field(i32, Q + 1), field(i32, nnz), field(r, (nnz, d))
+        self.ptr, self.idx, self.grad = field(i32, Q + 1), field(i32, nnz), vfield(r, nnz)
         self.w, self.mu, self.kappa = field(r, Q), field(r, Q), field(r, Q)
-        self.wP = field(r, (Q, d, d))  # w_q P_q, the only per-point output of the first pass
-        # node-major copies of the pairs so the gather pass reads them contiguously
-        self.nptr, self.gradT, self.qT = field(i32, N + 1), field(r, (nnz, d)), field(i32, nnz)
+        # force assembly (see _forces_update). CPU: T contiguous chunks of integration points (equal pair counts;
+        # one, serial, for a small model), chunk t scattering into its own buffer over the node range
+        # [nlo_t, nhi_t] it touches, at rows noff_t..; GPU: the per-point w_q P_q and node-major copies of the
+        # pairs, so the gather pass reads them contiguously
+        self.chunks = (1 if self.serial_volume else FORCE_CHUNKS) if on_cpu else 0
+        if force_chunks is not None:
+            self.chunks = int(force_chunks)
+        T = max(self.chunks, 1)
+        cut = np.searchsorted(s.ptr, np.linspace(0, nnz, T + 1), side="left").clip(0, Q)
+        cut[0], cut[-1] = 0, Q
+        nlo = np.array([s.idx[s.ptr[cut[t]]:s.ptr[cut[t + 1]]].min(initial=N) for t in range(T)], np.int64)
+        nhi = np.array([s.idx[s.ptr[cut[t]]:s.ptr[cut[t + 1]]].max(initial=-1) for t in range(T)], np.int64)
+        nlo = np.minimum(nlo, nhi + 1)  # an empty chunk: an empty range
+        noff = np.concatenate([[0], np.cumsum(nhi - nlo + 1)])
+        self._chunking = (cut, nlo, nhi, noff)
+        self.qcut, self.nlo, self.nhi, self.noff = field(i32, T + 1), field(i32, T), field(i32, T), field(i32, T + 1)
+        self.fbuf = vfield(r, int(noff[-1]) if self.chunks else 1)
+        G = nnz if self.chunks == 0 else 1
+        self.wP = field(r, (Q if G > 1 else 1, d, d))  # w_q P_q, the only per-point output of the first pass
+        self.nptr, self.gradT, self.qT = field(i32, N + 1), vfield(r, G), field(i32, G)
         self.mass, self.free = field(r, N), field(i32, N)
         self.bptr, self.bidx, self.bphi = field(i32, self.n_b + 1), field(i32, len(s.bidx)), field(r, len(s.bphi))
         self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
@@ -133,26 +163,31 @@ class TLEDSolver:
         self.koff = field(r, self.n_k)
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
+        self.ksplit = field(i32, 3)  # contact point blocks [0, k1), [k1, k2) (parallel), [k2, K) (see contact_schedule)
         self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
         # each contact point's accumulated correction within the step [mm] (>= 0, along the skull normal): the
         # multiplier of the projected Gauss-Seidel contact (see _constraints)
         self.klam = field(ti.f64, self.n_k)
-        self.sdfg, self.sdf_shape = field(r, (len(s.sdf), d + 1)), field(i32, d)
+        self.sdfg, self.sdf_shape = field(r, len(s.sdf), d + 1), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
         # state
         # the state is float64 in both precisions (mixed precision, see the module docstring)
-        self.u = field(ti.f64, (3, N, d))  # slots: see _slots
+        self.u = vfield(ti.f64, (3, N))  # slots: see _slots
         self.f = field(r, (2, N, d))  # f(u^n) in slot step % 2
         self.hist, self.jmin = field(ti.f64, self.max_steps), field(r, self.max_steps)
         self.bad = field(i32, 2)
         self.ray = field(r, 2)
         self._tree = fb.finalize()
         rows = np.repeat(np.arange(Q, dtype=np.int32), np.diff(s.ptr))
-        self._load(self.gradT, s.grad[s.npair])
+        if self.chunks == 0:
+            self._load(self.gradT, s.grad[s.npair])
+            self._load(self.qT, rows[s.npair])
+        self._load(self.ksplit, np.array([0, *s.ksplit], np.int32))
+        for name, a in zip(("qcut", "nlo", "nhi", "noff"), self._chunking):
+            self._load(getattr(self, name), a)
         grid = s.sdf.reshape(tuple(s.sdf_shape))
         grads = np.gradient(grid, *s.sdf_spacing)
         self._load(self.sdfg, np.stack([grid.ravel()] + [g.ravel() for g in grads], axis=1))
-        self._load(self.qT, rows[s.npair])
         for name in ("ptr", "idx", "grad", "w", "mu", "kappa", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
                      "cnode", "cptr", "cb", "cphi", "kx", "koff", "kptr", "kidx", "kphi", "kcoef",
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
@@ -164,7 +199,8 @@ class TLEDSolver:
         a = np.asarray(a)
         if a.size == 0:
             return
-        full = np.zeros(f.shape, dtype=np.int32 if f.dtype == ti.i32 else self.np_real)
+        shape = tuple(f.shape) + ((f.n,) if isinstance(f, ti.MatrixField) else ())
+        full = np.zeros(shape, dtype=np.int32 if f.dtype == ti.i32 else self.np_real)
         full[tuple(slice(0, n) for n in a.shape)] = a
         f.from_numpy(full)
 
@@ -207,39 +243,76 @@ class TLEDSolver:
         self._constraints(n, c, w, ramp)
         self.step_index = n + 1
 
-    @ti.kernel
-    def _forces_update(self, step: ti.i32, p: ti.i32, c: ti.i32, o: ti.i32, fs: ti.i32, alpha: float, beta: float):
+    @ti.func
+    def _point_stress(self, q, c):
+        """(w_q P_q, J_q) at integration point q for the state in slot c: H = grad u = sum_j u_j (x) grad phi_j,
+        S from eq. 13, P = F S."""
         d = ti.static(self.d)
-        ptr, idx, grad, w, mu, kappa, wP = ti.static(self.ptr, self.idx, self.grad, self.w, self.mu, self.kappa, self.wP)
-        nptr, gradT, qT, mass, u, f = ti.static(self.nptr, self.gradT, self.qT, self.mass, self.u, self.f)
-        ti.loop_config(serialize=self.serial_volume)
-        for q in range(ti.static(self.sys.n_points)):
-            H = ti.Matrix.zero(float, d, d)  # grad u, kept apart from I (see _neo_hookean_pk2)
-            for k in range(ptr[q], ptr[q + 1]):
-                j = idx[k]
-                for a in ti.static(range(d)):
-                    for b in ti.static(range(d)):
-                        H[a, b] += ti.cast(u[c, j, a], float) * grad[k, b]
-            S, J = _neo_hookean_pk2(H, mu[q], kappa[q], d)
-            P = S + H @ S  # F S
-            ti.atomic_min(self.jmin[step], J)
-            if J <= 0.0:
-                ti.atomic_max(self.bad[0], q + 1)
+        H = ti.Matrix.zero(float, d, d)  # grad u, kept apart from I (see _neo_hookean_pk2)
+        for k in range(self.ptr[q], self.ptr[q + 1]):
+            uj, gk = self.u[c, self.idx[k]], self.grad[k]
             for a in ti.static(range(d)):
                 for b in ti.static(range(d)):
-                    wP[q, a, b] = w[q] * P[a, b]
-        # f_j = -sum_q w_q P_q grad phi_j(x_q) (eq. 3), gathered over node j's own pairs in a fixed order
+                    H[a, b] += ti.cast(uj[a], float) * gk[b]
+        S, J = _neo_hookean_pk2(H, self.mu[q], self.kappa[q], d)
+        return self.w[q] * (S + H @ S), J
+
+    @ti.kernel
+    def _forces_update(self, step: ti.i32, p: ti.i32, c: ti.i32, o: ti.i32, fs: ti.i32, alpha: float, beta: float):
+        """f_j = -sum_q w_q P_q grad phi_j(x_q) (eq. 3), then the damped update (eq. 5).
+
+        CPU: each chunk of integration points computes its stresses and scatters them at once into its own
+        buffer (serially, so no atomics: on the CPU a float atomic add is a compare-and-swap loop, 4-5x slower),
+        and each node sums the chunks that touch it. One pass over the pairs, read in storage order; the
+        two-pass gather below wrote and re-read Q d^2 stresses and a node-major copy of the pairs, and cost
+        25 ms of the 3D step against ~10 ms for this. GPU: that gather (massively parallel, no atomics).
+        Both sum in a fixed order: bitwise reproducible."""
+        d = ti.static(self.d)
+        grad, wP = ti.static(self.grad, self.wP)
+        nptr, gradT, qT, mass, u, f = ti.static(self.nptr, self.gradT, self.qT, self.mass, self.u, self.f)
+        if ti.static(self.chunks > 0):
+            qcut, nlo, nhi, noff, fbuf = ti.static(self.qcut, self.nlo, self.nhi, self.noff, self.fbuf)
+            ti.loop_config(serialize=self.chunks == 1, block_dim=1)
+            for t in range(ti.static(self.chunks)):
+                lo, off = nlo[t], noff[t]
+                for r in range(noff[t], noff[t + 1]):
+                    fbuf[r] = ti.Vector([0.0] * d)
+                jm = ti.cast(1e30, float)
+                for q in range(qcut[t], qcut[t + 1]):
+                    wPq, J = self._point_stress(q, c)
+                    jm = ti.min(jm, J)
+                    if J <= 0.0:
+                        ti.atomic_max(self.bad[0], q + 1)
+                    for k in range(self.ptr[q], self.ptr[q + 1]):
+                        r = self.idx[k] - lo + off
+                        fbuf[r] = fbuf[r] - wPq @ grad[k]  # not -=: Taichi makes that an atomic in a parallel loop
+                ti.atomic_min(self.jmin[step], jm)
+        else:
+            for q in range(ti.static(self.sys.n_points)):
+                wPq, J = self._point_stress(q, c)
+                ti.atomic_min(self.jmin[step], J)
+                if J <= 0.0:
+                    ti.atomic_max(self.bad[0], q + 1)
+                for a in ti.static(range(d)):
+                    for b in ti.static(range(d)):
+                        wP[q, a, b] = wPq[a, b]
         ti.loop_config(serialize=self.serial_volume)
         for j in range(ti.static(self.sys.n_nodes)):
             fj = ti.Vector([0.0] * d)
-            for k in range(nptr[j], nptr[j + 1]):
-                q = qT[k]
-                for a in ti.static(range(d)):
-                    for b in ti.static(range(d)):
-                        fj[a] -= wP[q, a, b] * gradT[k, b]
+            if ti.static(self.chunks > 0):
+                for t in ti.static(range(self.chunks)):
+                    if self.nlo[t] <= j and j <= self.nhi[t]:
+                        for a in ti.static(range(d)):
+                            fj[a] += self.fbuf[self.noff[t] + j - self.nlo[t]][a]
+            else:
+                for k in range(nptr[j], nptr[j + 1]):
+                    q = qT[k]
+                    for a in ti.static(range(d)):
+                        for b in ti.static(range(d)):
+                            fj[a] -= wP[q, a, b] * gradT[k][b]
             for a in ti.static(range(d)):
                 f[fs, j, a] = fj[a]
-                u[o, j, a] = u[c, j, a] + ti.cast(alpha, ti.f64) * (u[c, j, a] - u[p, j, a]) + ti.cast(beta * fj[a] / mass[j], ti.f64)
+                u[o, j][a] = u[c, j][a] + ti.cast(alpha, ti.f64) * (u[c, j][a] - u[p, j][a]) + ti.cast(beta * fj[a] / mass[j], ti.f64)
 
     @ti.func
     def _contact_position(self, i, o):
@@ -250,8 +323,33 @@ class TLEDSolver:
             x[a] = self.kx[i, a]
         for k in range(self.kptr[i], self.kptr[i + 1]):
             for a in ti.static(range(d)):
-                x[a] += self.kphi[k] * self.u[o, self.kidx[k], a]
+                x[a] += self.kphi[k] * self.u[o, self.kidx[k]][a]
         return x
+
+    @ti.func
+    def _contact_point(self, i, o, primal: ti.template()):
+        """Contact point i's projection in state slot o (see _constraints): up to two moves along the skull
+        normal, each by the change of its correction (projected Gauss-Seidel, or Kaczmarz when ``primal``)."""
+        d = ti.static(self.d)
+        if self.knear[i] != 0:
+            x = self._contact_position(i, o)
+            for _ in range(2):
+                val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                gap = ti.cast(val - self.koff[i], ti.f64)
+                lam_new = ti.max(self.klam[i] + gap, 0.0)
+                if ti.static(primal):
+                    lam_new = self.klam[i] + ti.max(gap, 0.0)
+                dl = lam_new - self.klam[i]
+                if dl == 0.0:
+                    break
+                self.klam[i] = lam_new
+                dx = ti.cast(dl * g / ti.max(g.norm(), 1e-30), ti.f64)
+                x -= dx
+                for k in range(self.kptr[i], self.kptr[i + 1]):
+                    j = self.kidx[k]
+                    for a in ti.static(range(d)):
+                        # not -=: in the parallel block loop Taichi would make that an atomic
+                        self.u[o, j][a] = self.u[o, j][a] - dx[a] * self.kcoef[k]
 
     @ti.kernel
     def _constraints(self, step: ti.i32, c: ti.i32, o: ti.i32, ramp: float):
@@ -270,7 +368,7 @@ class TLEDSolver:
                 for a in ti.static(range(d)):
                     acc = ti.cast(ramp * ubar[b, a], ti.f64)
                     for k in range(bptr[b], bptr[b + 1]):
-                        acc -= bphi[k] * u[o, bidx[k], a]
+                        acc -= bphi[k] * u[o, bidx[k]][a]
                     res[b, a] = acc
             ti.loop_config(serialize=self.serial_surface)
             for b in range(n_b):
@@ -286,7 +384,7 @@ class TLEDSolver:
                     acc = ti.cast(0.0, ti.f64)
                     for k in range(cptr[i], cptr[i + 1]):
                         acc += cphi[k] * lam[cb[k], a]
-                    u[o, j, a] += acc / mass[j]
+                    u[o, j][a] += acc / mass[j]
             # frictionless rigid skull on approximated positions, Gauss-Seidel over the contact points (always
             # serial: each point must see the corrections of the points before it). The first sweep of a step
             # finds, in parallel, the points within CONTACT_MARGIN of the skull; only those are swept.
@@ -302,36 +400,29 @@ class TLEDSolver:
             # the *nearest* feasible state, whatever the predictor's push (Kaczmarz alone lands on a feasible one
             # that depends on it: the contact rattled at a longer time step). The last pass of the last
             # alternation is plain Kaczmarz, lam += max(gap, 0), which leaves no point inside the skull.
+            # The two blocks of contact_schedule share no parameter: swept at once, then the band between them,
+            # this is Gauss-Seidel in index order (the same result, to the bit, serial or parallel).
             for _pass in ti.static(range(CONTACT_PASSES)):
                 primal = ti.static(_sweep == PROJECTION_SWEEPS - 1 and _pass == CONTACT_PASSES - 1)
+                ti.loop_config(serialize=self.serial_contact, block_dim=1)
+                for h in range(2):
+                    for i in range(self.ksplit[h], self.ksplit[h + 1]):
+                        self._contact_point(i, o, primal)
                 ti.loop_config(serialize=True)
-                for i in range(n_k):
-                    if self.knear[i] == 0:
-                        continue
-                    x = self._contact_position(i, o)
-                    for _ in range(2):
-                        val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
-                        gap = ti.cast(val - self.koff[i], ti.f64)
-                        lam_new = ti.max(self.klam[i] + gap, 0.0)
-                        if ti.static(primal):
-                            lam_new = self.klam[i] + ti.max(gap, 0.0)
-                        dl = lam_new - self.klam[i]
-                        if dl == 0.0:
-                            break
-                        self.klam[i] = lam_new
-                        dx = ti.cast(dl * g / ti.max(g.norm(), 1e-30), ti.f64)
-                        x -= dx
-                        for k in range(self.kptr[i], self.kptr[i + 1]):
-                            for a in ti.static(range(d)):
-                                u[o, self.kidx[k], a] -= dx[a] * self.kcoef[k]
-        ti.loop_config(serialize=self.serial_volume)
-        for j in range(ti.static(self.sys.n_nodes)):
+                for i in range(self.ksplit[2], n_k):
+                    self._contact_point(i, o, primal)
+        # the step's max |u^{n+1} - u^n| over blocks of nodes, one atomic per block (one per node, a compare-and-swap
+        # loop on the CPU, cost 0.9 ms of the 3D step)
+        nb = ti.static((self.sys.n_nodes + NODE_BLOCK - 1) // NODE_BLOCK)
+        ti.loop_config(serialize=self.serial_volume, block_dim=1)
+        for t in range(nb):
             m = ti.cast(0.0, ti.f64)
-            for a in ti.static(range(d)):
-                v = u[o, j, a]
-                if not (v == v) or ti.abs(v) > 1e30:
-                    ti.atomic_max(self.bad[1], j + 1)
-                m = ti.max(m, ti.abs(v - u[c, j, a]))
+            for j in range(t * NODE_BLOCK, ti.min((t + 1) * NODE_BLOCK, ti.static(self.sys.n_nodes))):
+                for a in ti.static(range(d)):
+                    v = u[o, j][a]
+                    if not (v == v) or ti.abs(v) > 1e30:
+                        ti.atomic_max(self.bad[1], j + 1)
+                    m = ti.max(m, ti.abs(v - u[c, j][a]))
             ti.atomic_max(self.hist[step], m)
 
     @ti.kernel
@@ -345,7 +436,7 @@ class TLEDSolver:
         for j in range(ti.static(self.sys.n_nodes)):
             if self.free[j] != 0:
                 for a in ti.static(range(d)):
-                    du = u[c, j, a] - u[p, j, a]
+                    du = u[c, j][a] - u[p, j][a]
                     num += du * (f[fc, j, a] - f[fp, j, a])
                     den += mass[j] * du * du
         self.ray[0] = num

@@ -83,6 +83,9 @@ class System:
     kidx: np.ndarray  # (nnzK,) int32
     kphi: np.ndarray  # (nnzK,) Phi_pk
     kcoef: np.ndarray  # (nnzK,) mm/mm, share of a unit correction of point p taken by parameter k (sum_k Phi_pk c_pk = 1)
+    # (2,) int32: contact points [0, ksplit[0]) and [ksplit[0], ksplit[1]) share no parameter, so the kernel sweeps
+    # the two blocks in parallel, then the rest (see contact_schedule); the order is the sweep's Gauss-Seidel order
+    ksplit: np.ndarray
     sdf: np.ndarray  # (n_sdf,) mm, flattened (C order) signed distance grid
     sdf_shape: np.ndarray  # (d,) int32
     sdf_origin: np.ndarray  # (d,) mm
@@ -134,6 +137,44 @@ def contact_rows(model, mass, node_phi, contact):
     return kx, Phi, wk / norm[rows]
 
 
+def contact_schedule(kx: np.ndarray, Phi) -> tuple[np.ndarray, tuple[int, int]]:
+    """(perm (K,) int, (e0, e1)): an order of the contact points ``kx`` (K, d) mm whose first e0 and next e1 - e0
+    touch disjoint sets of parameters (the column sets of their rows of ``Phi``, CSR (K, N)), the rest last.
+
+    Why: the contact projection is Gauss-Seidel, each point seeing the corrections before it, so it ran on one
+    thread (8.7 of the 3D step's 30 ms). Two blocks that share no parameter commute: sweeping them at once on
+    two threads, then the band between them, is exactly Gauss-Seidel in that order. The blocks are the two
+    sides of a plane across the longest extent, less the points whose supports reach the other side (3D MNI:
+    7 % of the points); the plane is moved until the two blocks hold equal numbers of points."""
+    K = len(kx)
+    if K < 2:
+        return np.arange(K), (K, K)
+    inc = Phi.copy().tocsr()
+    inc.data = np.ones_like(inc.data)
+    order = np.argsort(kx[:, int(np.argmax(np.ptp(kx, axis=0)))], kind="stable")
+
+    def blocks(m):
+        a = np.zeros(K, bool)
+        a[order[:m]] = True
+        touched_b = (inc.T @ (~a).astype(float)) > 0  # parameters the far side's points touch
+        first = a & ((inc @ touched_b.astype(float)) == 0)
+        touched_first = (inc.T @ first.astype(float)) > 0
+        second = ~a & ((inc @ touched_first.astype(float)) == 0)
+        return first, second
+
+    lo, hi = 1, K - 1
+    while lo < hi:  # the smallest split whose first block is at least as large as its second
+        m = (lo + hi) // 2
+        first, second = blocks(m)
+        if first.sum() >= second.sum():
+            hi = m
+        else:
+            lo = m + 1
+    first, second = blocks(lo)
+    perm = np.concatenate([np.flatnonzero(first), np.flatnonzero(second), np.flatnonzero(~first & ~second)])
+    return perm, (int(first.sum()), int(first.sum() + second.sum()))
+
+
 def build_system(model, mass_scaling: bool = True, safety: float = 1.1, components: np.ndarray | None = None) -> System:
     """The solver's arrays for ``model``. ``components`` (N, d) bool, optional: which displacement components
     of each loaded node are prescribed (default: all); the others stay free (rollers, symmetry planes)."""
@@ -172,6 +213,10 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     sub = PhiT[touched]
     contact = np.flatnonzero(model.loading.contact).astype(np.int32)
     kx, PhiK, kcoef = contact_rows(model, mass, node_phi, contact)
+    perm, ksplit = contact_schedule(kx, PhiK)
+    coef = PhiK.copy()
+    coef.data = kcoef
+    kx, PhiK, kcoef = kx[perm], PhiK[perm], coef[perm].data  # row slicing keeps each row's entries in order
     koff = np.maximum(model.domain.skull_distance(kx), 0.0) if len(kx) else np.zeros(0)
     return System(
         dim=d,
@@ -204,6 +249,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         kx=kx,
         kphi=PhiK.data.astype(np.float64),
         kcoef=kcoef,
+        ksplit=np.array(ksplit, np.int32),
         sdf=model.domain.skull.ravel().astype(np.float64),
         sdf_shape=np.array(model.domain.skull.shape, np.int32),
         sdf_origin=model.domain.sdf_origin,

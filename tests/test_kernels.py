@@ -24,9 +24,13 @@ def test_stress_is_the_derivative_of_the_energy():
                 np.testing.assert_allclose(P[:, a, b], dU, rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("shape, partial", [((9, 7, 0), False), ((6, 5, 4), False), ((9, 7, 0), True), ((6, 5, 4), True)])
-def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial):
-    """One step, kernel against NumPy; ``partial``: loaded nodes prescribe only some components (rollers)."""
+@pytest.mark.parametrize("shape, partial, chunks", [((9, 7, 0), False, None), ((6, 5, 4), False, None), ((9, 7, 0), True, None),
+                                                    ((6, 5, 4), True, None), ((9, 7, 0), False, 3), ((6, 5, 4), False, 3),
+                                                    ((9, 7, 0), False, 0), ((6, 5, 4), False, 0)])
+def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks):
+    """One step, kernel against NumPy; ``partial``: loaded nodes prescribe only some components (rollers);
+    ``chunks``: the force pass's assembly (None: this model's default, one serial chunk; 3: three chunks in
+    parallel, as a large model on the CPU; 0: the GPU's gather pass)."""
     from taichi_kernels.solver import TLEDSolver
 
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(0, 1): [0.5] + [0.0] * (len(shape) - (shape[2] == 0) - 1)}))
@@ -35,7 +39,7 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial):
     rng = np.random.default_rng(5)
     u_prev = 0.05 * rng.standard_normal(m.nodes.shape)
     u = u_prev + 0.01 * rng.standard_normal(m.nodes.shape)
-    sol = TLEDSolver(s, 10)
+    sol = TLEDSolver(s, 10, force_chunks=chunks)
     sol.set_state(u_prev, u)
     sol.step(0.95, 0.3 * s.dt**2, 0.7)
     ref, f_ref, _, _ = reference.relaxation_step(s, u_prev, u, 0.95, 0.3 * s.dt**2, 0.7)
@@ -62,13 +66,15 @@ def test_patch_test_linear_field(shape):
     assert np.abs(f[deep]).max() <= 1e-10 * scale
 
 
-def test_forces_are_bitwise_reproducible(taichi_f64):
+@pytest.mark.parametrize("chunks", [None, 4])
+def test_forces_are_bitwise_reproducible(taichi_f64, chunks):
+    """Two runs agree to the last bit: no atomics in the force sums, also with chunks assembled in parallel."""
     from taichi_kernels.solver import TLEDSolver
 
     m = block_model(shape=(20, 14, 0), loading=face_loading({"shape": (20, 14, 0)}, {(1, 1): [0.0, -1.0]}))
     out = []
     for _ in range(2):
-        sol = TLEDSolver(build_system(m), 300)
+        sol = TLEDSolver(build_system(m), 300, force_chunks=chunks)
         for n in range(300):
             sol.step(0.97, 0.5 * m.dt**2, min(1.0, n / 100))
         out.append(sol.displacement())
