@@ -86,7 +86,7 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3, timed_steps: int = 50) -> dict:
+def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3) -> dict:
     from taichi_kernels import reference
     from taichi_kernels.solver import TLEDSolver
     from taichi_kernels.system import build_system
@@ -105,10 +105,26 @@ def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3, 
     solver.displacement()
     _sync()
     first_s = time.perf_counter() - t1
-    step_s = _median_step(solver, timed_steps)
-    compile_s = max(first_s - step_s, 0.0)
-    run = relax(solver, sol["tolerance"], sol["consecutive"], sol["max_steps"], sol["ramp_steps"], points=model.points)
+    # step_s: the median over the solve's own steps, each synchronised (a few microseconds each, on the CPU a
+    # no-op): the contact work of a step depends on the state, so steps of a synthetic state (``_median_step``,
+    # kept for the scaling rows) are not those the solve takes
+    step_times = []
+    inner = solver.step
+
+    def timed_step(alpha, beta, ramp):
+        t = time.perf_counter()
+        inner(alpha, beta, ramp)
+        _sync()
+        step_times.append(time.perf_counter() - t)
+
+    solver.step = timed_step
+    try:
+        run = relax(solver, sol["tolerance"], sol["consecutive"], sol["max_steps"], sol["ramp_steps"], points=model.points)
+    finally:
+        del solver.step
     solve_s = run.seconds
+    step_s = statistics.median(step_times)
+    compile_s = max(first_s - step_s, 0.0)
     real_bytes = 8 if sol["precision"] == "f64" else 4
     u = run.nodal
     numpy_times = []

@@ -47,14 +47,15 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
 
 
 def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, iterations: int = 2,
-                    lam: np.ndarray | None = None, primal: bool = False) -> np.ndarray:
+                    lam: np.ndarray | None = None, primal: bool = False, flag: np.ndarray | None = None) -> np.ndarray:
     """Frictionless rigid skull on approximated positions (see system.py): projected Gauss-Seidel over the
     contact points, each moved along the skull normal (the multilinear interpolant of the distance field's
     central-difference gradient, continuous across cells) by the mass-metric projection, by the change of
     its accumulated correction lam_i = max(lam_i + gap_i, 0) [mm]; ``primal``: plain Kaczmarz instead (a
     point moves only while it penetrates, lam_i += max(gap_i, 0)). ``lam`` (K,) carries the corrections
     between the passes of one step (updated in place; default: zeros). Only the points flagged in ``near``
-    (K,) bool are swept (default: all)."""
+    (K,) bool are swept (default: all). ``flag`` (K,) bool, the step's first pass: every point is visited and
+    flag[i] set to whether it lies within CONTACT_MARGIN of the skull when its turn comes (lam is zeroed)."""
     if len(sys.kx) == 0:
         return u
     grid = sys.sdf.reshape(tuple(sys.sdf_shape))
@@ -67,9 +68,12 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
         sl = slice(sys.kptr[i], sys.kptr[i + 1])
         cols = sys.kidx[sl]
         x = sys.kx[i] + sys.kphi[sl] @ u[cols]
-        for _ in range(iterations):
+        for it in range(iterations):
             c = ((x - sys.sdf_origin) / sys.sdf_spacing)[:, None]
             gap = ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[i]
+            if flag is not None and it == 0:
+                lam[i] = 0.0
+                flag[i] = gap > -CONTACT_MARGIN
             new = lam[i] + max(gap, 0.0) if primal else max(lam[i] + gap, 0.0)
             dl = new - lam[i]
             if dl == 0.0:
@@ -108,13 +112,12 @@ def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: flo
     """One damped explicit step (eq. 5) with essential BCs and contact. Returns (u_new, f, J, max|du|)."""
     f, J = internal_forces(sys, u)
     u_new = u + alpha * (u - u_prev) + beta * f / sys.mass[:, None]
-    near = None
+    near = np.zeros(len(sys.kx), bool)  # flagged by the step's first pass
     lam = np.zeros(len(sys.kx))  # the step's contact corrections, carried over the sweeps
     for sweep in range(PROJECTION_SWEEPS):  # alternating projections, as the kernel
         u_new = impose_essential(sys, u_new, ramp)
-        if sweep == 0:
-            near = contact_gaps(sys, u_new)[0] > -CONTACT_MARGIN
         for p in range(CONTACT_PASSES):
             last = sweep == PROJECTION_SWEEPS - 1 and p == CONTACT_PASSES - 1
-            u_new = project_contact(sys, u_new, near, lam=lam, primal=last)
+            first = sweep == 0 and p == 0
+            u_new = project_contact(sys, u_new, None if first else near, lam=lam, primal=last, flag=near if first else None)
     return u_new, f, J, float(np.abs(u_new - u).max())

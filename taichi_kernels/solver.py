@@ -26,7 +26,7 @@ The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotat
 import numpy as np
 import taichi as ti
 
-from .system import CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_SWEEPS, System
+from .system import CONTACT_LEVELS, CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_SWEEPS, System
 
 SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores: the
 # 2D demo at 61 k pairs 0.59 ms serial against 1.14 ms parallel, 107 k 1.40 against 1.81, 236 k 2.23 against 2.25)
@@ -110,8 +110,7 @@ class TLEDSolver:
         on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
         self.serial_surface = bool(on_cpu)
         self.serial_volume = bool(on_cpu and len(s.idx) < serial_pairs)
-        self.serial_contact_scan = bool(on_cpu and len(s.kidx) < serial_pairs)
-        self.serial_contact = self.serial_contact_scan
+        self.serial_contact = bool(on_cpu and len(s.kidx) < serial_pairs)
         r = ti.f64 if precision == "f64" else ti.f32
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
@@ -163,7 +162,7 @@ class TLEDSolver:
         self.koff = field(r, self.n_k)
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
-        self.ksplit = field(i32, 3)  # contact point blocks [0, k1), [k1, k2) (parallel), [k2, K) (see contact_schedule)
+        self.ksplit = field(i32, 2 * CONTACT_LEVELS + 1)  # 0, then the block ends of contact_schedule
         self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
         # each contact point's accumulated correction within the step [mm] (>= 0, along the skull normal): the
         # multiplier of the projected Gauss-Seidel contact (see _constraints)
@@ -327,15 +326,27 @@ class TLEDSolver:
         return x
 
     @ti.func
-    def _contact_point(self, i, o, primal: ti.template()):
+    def _contact_point(self, i, o, primal: ti.template(), scan: ti.template()):
         """Contact point i's projection in state slot o (see _constraints): up to two moves along the skull
-        normal, each by the change of its correction (projected Gauss-Seidel, or Kaczmarz when ``primal``)."""
+        normal, each by the change of its correction (projected Gauss-Seidel, or Kaczmarz when ``primal``).
+        ``scan``: the step's first pass, which visits every point, zeroes its correction and flags it near when
+        it lies within CONTACT_MARGIN of the skull; later passes skip the others. (A point beyond the margin
+        does not move in that pass either: its correction starts at 0 and its gap is negative.) Folding the
+        flagging into the first pass, instead of a parallel scan before it, saved 1.1 ms of the 3D step: the
+        near points' positions and distances were computed twice."""
         d = ti.static(self.d)
-        if self.knear[i] != 0:
+        go = True
+        if ti.static(not scan):
+            go = self.knear[i] != 0
+        if go:
             x = self._contact_position(i, o)
-            for _ in range(2):
+            for it in range(2):
                 val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                 gap = ti.cast(val - self.koff[i], ti.f64)
+                if ti.static(scan):
+                    if it == 0:
+                        self.klam[i] = 0.0
+                        self.knear[i] = 1 if gap > -CONTACT_MARGIN else 0
                 lam_new = ti.max(self.klam[i] + gap, 0.0)
                 if ti.static(primal):
                     lam_new = self.klam[i] + ti.max(gap, 0.0)
@@ -385,32 +396,27 @@ class TLEDSolver:
                     for k in range(cptr[i], cptr[i + 1]):
                         acc += cphi[k] * lam[cb[k], a]
                     u[o, j][a] += acc / mass[j]
-            # frictionless rigid skull on approximated positions, Gauss-Seidel over the contact points (always
-            # serial: each point must see the corrections of the points before it). The first sweep of a step
-            # finds, in parallel, the points within CONTACT_MARGIN of the skull; only those are swept.
-            if ti.static(_sweep == 0):
-                ti.loop_config(serialize=self.serial_contact_scan)
-                for i in range(n_k):
-                    x = self._contact_position(i, o)
-                    val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
-                    self.knear[i] = 1 if val - self.koff[i] > -CONTACT_MARGIN else 0
-                    self.klam[i] = 0.0
+            # frictionless rigid skull on approximated positions, Gauss-Seidel over the contact points: each point
+            # sees the corrections of the points before it. The step's first pass visits every point and flags
+            # those within CONTACT_MARGIN of the skull; the later passes sweep only those.
             # projected Gauss-Seidel on each point's correction within the step, lam <- max(lam + gap, 0): a point
             # that a neighbour's correction pulled off the skull is moved back toward it, so the step lands near
             # the *nearest* feasible state, whatever the predictor's push (Kaczmarz alone lands on a feasible one
             # that depends on it: the contact rattled at a longer time step). The last pass of the last
             # alternation is plain Kaczmarz, lam += max(gap, 0), which leaves no point inside the skull.
             # The two blocks of contact_schedule share no parameter: swept at once, then the band between them,
-            # this is Gauss-Seidel in index order (the same result, to the bit, serial or parallel).
+            # this is Gauss-Seidel in index order.
             for _pass in ti.static(range(CONTACT_PASSES)):
                 primal = ti.static(_sweep == PROJECTION_SWEEPS - 1 and _pass == CONTACT_PASSES - 1)
-                ti.loop_config(serialize=self.serial_contact, block_dim=1)
-                for h in range(2):
-                    for i in range(self.ksplit[h], self.ksplit[h + 1]):
-                        self._contact_point(i, o, primal)
+                scan = ti.static(_sweep == 0 and _pass == 0)
+                for level in ti.static(range(CONTACT_LEVELS)):
+                    ti.loop_config(serialize=self.serial_contact, block_dim=1)
+                    for h in range(2):
+                        for i in range(self.ksplit[2 * level + h], self.ksplit[2 * level + h + 1]):
+                            self._contact_point(i, o, primal, scan)
                 ti.loop_config(serialize=True)
-                for i in range(self.ksplit[2], n_k):
-                    self._contact_point(i, o, primal)
+                for i in range(self.ksplit[2 * CONTACT_LEVELS], n_k):
+                    self._contact_point(i, o, primal, scan)
         # the step's max |u^{n+1} - u^n| over blocks of nodes, one atomic per block (one per node, a compare-and-swap
         # loop on the CPU, cost 0.9 ms of the 3D step)
         nb = ti.static((self.sys.n_nodes + NODE_BLOCK - 1) // NODE_BLOCK)

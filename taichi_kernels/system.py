@@ -47,6 +47,8 @@ CONTACT_PASSES = 2
 # mm: a step sweeps only the contact points this close to the skull after its first essential-BC projection;
 # one step moves a point by well under this (a point it misses is caught by the next step's scan)
 CONTACT_MARGIN = 0.05
+# levels of nested dissection of the contact points (contact_schedule): pairs of blocks the kernel sweeps two at a time
+CONTACT_LEVELS = 2
 
 
 @dataclass(frozen=True)
@@ -83,8 +85,8 @@ class System:
     kidx: np.ndarray  # (nnzK,) int32
     kphi: np.ndarray  # (nnzK,) Phi_pk
     kcoef: np.ndarray  # (nnzK,) mm/mm, share of a unit correction of point p taken by parameter k (sum_k Phi_pk c_pk = 1)
-    # (2,) int32: contact points [0, ksplit[0]) and [ksplit[0], ksplit[1]) share no parameter, so the kernel sweeps
-    # the two blocks in parallel, then the rest (see contact_schedule); the order is the sweep's Gauss-Seidel order
+    # (2 CONTACT_LEVELS,) int32: the ends of the contact point blocks of contact_schedule, swept pair by pair, the two
+    # blocks of a pair in parallel (they share no parameter), then the rest; index order is Gauss-Seidel order
     ksplit: np.ndarray
     sdf: np.ndarray  # (n_sdf,) mm, flattened (C order) signed distance grid
     sdf_shape: np.ndarray  # (d,) int32
@@ -137,20 +139,11 @@ def contact_rows(model, mass, node_phi, contact):
     return kx, Phi, wk / norm[rows]
 
 
-def contact_schedule(kx: np.ndarray, Phi) -> tuple[np.ndarray, tuple[int, int]]:
-    """(perm (K,) int, (e0, e1)): an order of the contact points ``kx`` (K, d) mm whose first e0 and next e1 - e0
-    touch disjoint sets of parameters (the column sets of their rows of ``Phi``, CSR (K, N)), the rest last.
-
-    Why: the contact projection is Gauss-Seidel, each point seeing the corrections before it, so it ran on one
-    thread (8.7 of the 3D step's 30 ms). Two blocks that share no parameter commute: sweeping them at once on
-    two threads, then the band between them, is exactly Gauss-Seidel in that order. The blocks are the two
-    sides of a plane across the longest extent, less the points whose supports reach the other side (3D MNI:
-    7 % of the points); the plane is moved until the two blocks hold equal numbers of points."""
+def _bisect(kx: np.ndarray, inc) -> tuple[np.ndarray, np.ndarray]:
+    """Two disjoint masks over the points ``kx`` (K, d) whose rows of the incidence ``inc`` (CSR (K, N), ones)
+    touch disjoint sets of parameters: the two sides of a plane across the longest extent, less the points whose
+    supports reach the other side; the plane is moved until the two hold equal numbers of points."""
     K = len(kx)
-    if K < 2:
-        return np.arange(K), (K, K)
-    inc = Phi.copy().tocsr()
-    inc.data = np.ones_like(inc.data)
     order = np.argsort(kx[:, int(np.argmax(np.ptp(kx, axis=0)))], kind="stable")
 
     def blocks(m):
@@ -170,9 +163,34 @@ def contact_schedule(kx: np.ndarray, Phi) -> tuple[np.ndarray, tuple[int, int]]:
             hi = m
         else:
             lo = m + 1
-    first, second = blocks(lo)
-    perm = np.concatenate([np.flatnonzero(first), np.flatnonzero(second), np.flatnonzero(~first & ~second)])
-    return perm, (int(first.sum()), int(first.sum() + second.sum()))
+    return blocks(lo)
+
+
+def contact_schedule(kx: np.ndarray, Phi, levels: int = CONTACT_LEVELS) -> tuple[np.ndarray, np.ndarray]:
+    """(perm (K,) int, ends (2 levels,) int): an order of the contact points ``kx`` (K, d) mm in ``levels`` pairs of
+    blocks and a rest; the two blocks of a pair touch disjoint sets of parameters (the column sets of their rows
+    of ``Phi``, CSR (K, N)). Pair l is perm[ends[2l-1]:ends[2l]] and perm[ends[2l]:ends[2l+1]] (ends[-1] = 0);
+    the rest, perm[ends[-1]:], is swept alone.
+
+    Why: the contact projection is Gauss-Seidel, each point seeing the corrections before it, so it ran on one
+    thread (8.7 of the 3D step's 30 ms). Two blocks that share no parameter commute: sweeping them at once on
+    two threads, then what is left, is exactly Gauss-Seidel in that order. The first pair splits the points by
+    a plane (:func:`_bisect`); the band along it that touches both sides (3D MNI: 2262 of 32 205 points) is
+    split again, by a plane across it (nested dissection), leaving 2-3 % to the serial rest."""
+    K = len(kx)
+    perm, ends = np.zeros(0, np.int64), []
+    rest = np.arange(K)
+    inc = Phi.copy().tocsr()
+    inc.data = np.ones_like(inc.data)
+    for _ in range(levels):
+        if len(rest) < 2:
+            ends += [len(perm)] * 2
+            continue
+        first, second = _bisect(kx[rest], inc[rest])
+        perm = np.concatenate([perm, rest[first], rest[second]])
+        ends += [len(perm) - int(second.sum()), len(perm)]
+        rest = rest[~first & ~second]
+    return np.concatenate([perm, rest]), np.array(ends, np.int32)
 
 
 def build_system(model, mass_scaling: bool = True, safety: float = 1.1, components: np.ndarray | None = None) -> System:
@@ -249,7 +267,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         kx=kx,
         kphi=PhiK.data.astype(np.float64),
         kcoef=kcoef,
-        ksplit=np.array(ksplit, np.int32),
+        ksplit=ksplit,
         sdf=model.domain.skull.ravel().astype(np.float64),
         sdf_shape=np.array(model.domain.skull.shape, np.int32),
         sdf_origin=model.domain.sdf_origin,
