@@ -56,8 +56,8 @@ def step_bytes(system, real_bytes: int) -> int:
     (3 reals) and the CSR offset (4 B). Per node: u^n and u^{n-1} read, u^{n+1} written (3 d reals) and the
     mass (1 real). Per contact pair: Phi and the correction share (2 reals) and the node index (4 B); per
     contact point: its position and allowed offset (d + 1 reals) and the CSR offset (4 B): with every
-    boundary face held, contact rows are comparable to the volume's. Not counted: the pair buffer and gather
-    lists of our two-pass kernel, the essential-BC rows (loaded-node-sized), the distance grid, and caches
+    boundary face held, contact rows are comparable to the volume's. Not counted: the chunks' force buffers
+    (CPU) or the stress buffer and gather lists (GPU), the essential-BC rows (loaded-node-sized), the distance grid, and caches
     (a perfectly fused kernel could avoid them)."""
     d, nnz, Q, N = system.dim, len(system.idx), system.n_points, system.n_nodes
     K, nnzK = len(system.kx), len(system.kidx)

@@ -13,12 +13,12 @@ and the termination test (eq. 9) fired early, 1 % of the peak away from the floa
 
 Step = two launches:
   1. ``_forces_update``: per integration point, F = I + sum_j u_j (x) grad phi_j, S (ABAQUS
-     neo-Hookean), P = F S, stored as w_q P_q (Q d^2 reals, cache-sized); then per node a gather over its
-     own pairs, read node-major (fixed order: bitwise reproducible, no atomics), and the damped update
-     of eq. 5.
+     neo-Hookean), P = F S, and its contributions w_q P_q grad phi_j scattered into the force buffer of
+     its chunk of points (CPU; a GPU stores w_q P_q and gathers per node); then per node the sum of the
+     chunks (fixed order: bitwise reproducible, no atomics) and the damped update of eq. 5.
   2. ``_constraints``: exact essential BCs (projection, see system.py), frictionless rigid-skull contact
-     (projected Gauss-Seidel on approximated positions, see system.py), and the step's max |u^{n+1} - u^n|
-     and divergence flags.
+     (projected Gauss-Seidel on approximated positions, see system.py; two parameter-disjoint blocks at a
+     time, system.contact_schedule), and the step's max |u^{n+1} - u^n| and divergence flags.
 ``forces_at`` runs the force pass alone on any state (the Lanczos estimate of lambda_max in app/solve.py).
 The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotate by index, not by copy.
 """

@@ -4,8 +4,11 @@
   path to the static solution, so each integration point's density is scaled so that its critical time
   step equals ``dt * safety``. Every point then runs at its own stability limit; very soft regions
   (ventricles, E = 10 Pa) no longer hold back convergence.
-* **Gather lists**: integration point q writes w_q P_q grad phi_j into a per-pair buffer; node j sums its
-  own pairs in a fixed order, so forces are bitwise reproducible (no atomics).
+* **Gather lists** (node -> its pairs, ``nptr``/``npair``): the GPU's force pass writes w_q P_q per point and
+  node j sums its own pairs in a fixed order, so forces are bitwise reproducible (no atomics); the CPU's
+  scatters per chunk of points instead (taichi_kernels/solver.py).
+* **Contact schedule**: the contact points are stored in nested-dissection order (``contact_schedule``), so
+  the Gauss-Seidel sweep runs two parameter-disjoint blocks at a time.
 * **Exact essential BCs**: MLS does not interpolate, so the constraint is on the *approximated*
   displacement at each loaded node b, sum_j Phi_bj u_j = ubar_b. After each explicit update the
   nodal parameters are projected onto that constraint in the metric of M,

@@ -26,11 +26,13 @@ def test_stress_is_the_derivative_of_the_energy():
 
 @pytest.mark.parametrize("shape, partial, chunks", [((9, 7, 0), False, None), ((6, 5, 4), False, None), ((9, 7, 0), True, None),
                                                     ((6, 5, 4), True, None), ((9, 7, 0), False, 3), ((6, 5, 4), False, 3),
-                                                    ((9, 7, 0), False, 0), ((6, 5, 4), False, 0)])
+                                                    ((9, 7, 0), False, 0), ((6, 5, 4), False, 0), ((9, 7, 0), False, "parallel"),
+                                                    ((6, 5, 4), False, "parallel")])
 def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks):
     """One step, kernel against NumPy; ``partial``: loaded nodes prescribe only some components (rollers);
     ``chunks``: the force pass's assembly (None: this model's default, one serial chunk; 3: three chunks in
-    parallel, as a large model on the CPU; 0: the GPU's gather pass)."""
+    parallel, as a large model on the CPU; 0: the GPU's gather pass; "parallel": every loop a large model
+    runs in parallel does so, the contact blocks included)."""
     from taichi_kernels.solver import TLEDSolver
 
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(0, 1): [0.5] + [0.0] * (len(shape) - (shape[2] == 0) - 1)}))
@@ -39,7 +41,9 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks)
     rng = np.random.default_rng(5)
     u_prev = 0.05 * rng.standard_normal(m.nodes.shape)
     u = u_prev + 0.01 * rng.standard_normal(m.nodes.shape)
-    sol = TLEDSolver(s, 10, force_chunks=chunks)
+    kw = {"serial_pairs": 0} if chunks == "parallel" else {"force_chunks": chunks}
+    sol = TLEDSolver(s, 10, **kw)
+    assert chunks != "parallel" or not (sol.serial_contact or sol.serial_volume)
     sol.set_state(u_prev, u)
     sol.step(0.95, 0.3 * s.dt**2, 0.7)
     ref, f_ref, _, _ = reference.relaxation_step(s, u_prev, u, 0.95, 0.3 * s.dt**2, 0.7)
@@ -286,3 +290,29 @@ def test_solver_forces_at_an_arbitrary_state_match_the_reference(taichi_f64):
     u = 0.05 * np.random.default_rng(2).standard_normal(m.nodes.shape)
     f_ref, _ = reference.internal_forces(s, u)
     np.testing.assert_allclose(TLEDSolver(s, 10).forces_at(u), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
+
+
+def test_contact_schedule_pairs_blocks_that_share_no_parameter():
+    """Nested dissection of the contact points (system.contact_schedule): the order is a permutation, the two
+    blocks of each pair touch disjoint parameter sets (so sweeping them at once is Gauss-Seidel in that order),
+    the blocks of a pair hold nearly equal numbers of points, and few points are left to the serial rest."""
+    from scipy.sparse import csr_matrix
+
+    from taichi_kernels.system import contact_schedule
+
+    rng = np.random.default_rng(0)
+    g = np.stack(np.meshgrid(*[np.arange(-12.0, 13.0, 2.0)] * 3, indexing="ij"), -1).reshape(-1, 3)  # nodes, 2 mm
+    p = rng.standard_normal((3000, 3))
+    p = 10.0 * p / np.linalg.norm(p, axis=1, keepdims=True)  # contact points on a 10 mm sphere
+    dist = np.linalg.norm(p[:, None, :] - g[None, :, :], axis=2)
+    Phi = csr_matrix(np.where(dist < 4.5, 1.0 - dist / 4.5, 0.0))  # supports of radius 4.5 mm
+    perm, ends = contact_schedule(p, Phi, levels=2)
+    assert np.array_equal(np.sort(perm), np.arange(len(p)))
+    rows = Phi[perm]
+    bounds = np.concatenate([[0], ends])
+    for level in range(2):
+        a, b, c = bounds[2 * level], bounds[2 * level + 1], bounds[2 * level + 2]
+        first, second = set(rows[a:b].indices), set(rows[b:c].indices)
+        assert b > a and c > b and not first & second
+        assert abs((b - a) - (c - b)) <= 0.1 * (c - a), (a, b, c)
+    assert len(p) - ends[-1] <= 0.15 * len(p), ends
