@@ -107,7 +107,7 @@ class TLEDSolver:
         # On the CPU a parallel loop costs ~60 us of thread-pool dispatch on this class of machine (more than
         # a surface-sized loop's work): the surface loops always run serially there, the volume loops when the
         # model has fewer than ``serial_pairs`` support pairs. GPUs keep every loop parallel.
-        on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
+        self.on_cpu = on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
         self.serial_surface = bool(on_cpu)
         self.serial_volume = bool(on_cpu and len(s.idx) < serial_pairs)
         self.serial_contact = bool(on_cpu and len(s.kidx) < serial_pairs)
@@ -417,19 +417,30 @@ class TLEDSolver:
                 ti.loop_config(serialize=True)
                 for i in range(self.ksplit[2 * CONTACT_LEVELS], n_k):
                     self._contact_point(i, o, primal, scan)
-        # the step's max |u^{n+1} - u^n| over blocks of nodes, one atomic per block (one per node, a compare-and-swap
-        # loop on the CPU, cost 0.9 ms of the 3D step)
-        nb = ti.static((self.sys.n_nodes + NODE_BLOCK - 1) // NODE_BLOCK)
-        ti.loop_config(serialize=self.serial_volume, block_dim=1)
-        for t in range(nb):
-            m = ti.cast(0.0, ti.f64)
-            for j in range(t * NODE_BLOCK, ti.min((t + 1) * NODE_BLOCK, ti.static(self.sys.n_nodes))):
-                for a in ti.static(range(d)):
-                    v = u[o, j][a]
-                    if not (v == v) or ti.abs(v) > 1e30:
-                        ti.atomic_max(self.bad[1], j + 1)
-                    m = ti.max(m, ti.abs(v - u[c, j][a]))
-            ti.atomic_max(self.hist[step], m)
+        # the step's max |u^{n+1} - u^n|. CPU: over blocks of nodes, one atomic per block (one per node, a
+        # compare-and-swap loop there, cost 0.9 ms of the 3D step); GPU: one thread per node
+        if ti.static(self.on_cpu):
+            nb = ti.static((self.sys.n_nodes + NODE_BLOCK - 1) // NODE_BLOCK)
+            ti.loop_config(serialize=self.serial_volume, block_dim=1)
+            for t in range(nb):
+                m = ti.cast(0.0, ti.f64)
+                for j in range(t * NODE_BLOCK, ti.min((t + 1) * NODE_BLOCK, ti.static(self.sys.n_nodes))):
+                    m = ti.max(m, self._node_change(j, c, o))
+                ti.atomic_max(self.hist[step], m)
+        else:
+            for j in range(ti.static(self.sys.n_nodes)):
+                ti.atomic_max(self.hist[step], self._node_change(j, c, o))
+
+    @ti.func
+    def _node_change(self, j, c, o):
+        """max_a |u^{n+1}_ja - u^n_ja| [mm] of node j (slots c, o), flagging a non-finite or runaway value."""
+        m = ti.cast(0.0, ti.f64)
+        for a in ti.static(range(self.d)):
+            v = self.u[o, j][a]
+            if not (v == v) or ti.abs(v) > 1e30:
+                ti.atomic_max(self.bad[1], j + 1)
+            m = ti.max(m, ti.abs(v - self.u[c, j][a]))
+        return m
 
     @ti.kernel
     def _rayleigh(self, p: ti.i32, c: ti.i32, fp: ti.i32, fc: ti.i32):

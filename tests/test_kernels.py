@@ -31,7 +31,7 @@ def test_stress_is_the_derivative_of_the_energy():
 def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks):
     """One step, kernel against NumPy; ``partial``: loaded nodes prescribe only some components (rollers);
     ``chunks``: the force pass's assembly (None: this model's default, one serial chunk; 3: three chunks in
-    parallel, as a large model on the CPU; 0: the GPU's gather pass; "parallel": every loop a large model
+    parallel, as a large model on the CPU; 0: the GPU's gather pass and closing loop; "parallel": every loop a large model
     runs in parallel does so, the contact blocks included)."""
     from taichi_kernels.solver import TLEDSolver
 
@@ -44,6 +44,8 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks)
     kw = {"serial_pairs": 0} if chunks == "parallel" else {"force_chunks": chunks}
     sol = TLEDSolver(s, 10, **kw)
     assert chunks != "parallel" or not (sol.serial_contact or sol.serial_volume)
+    if chunks == 0:
+        sol.on_cpu = False  # the GPU's loops as well (read when the kernels compile, at the first step)
     sol.set_state(u_prev, u)
     sol.step(0.95, 0.3 * s.dt**2, 0.7)
     ref, f_ref, _, _ = reference.relaxation_step(s, u_prev, u, 0.95, 0.3 * s.dt**2, 0.7)
