@@ -409,14 +409,19 @@ class TLEDSolver:
             for _pass in ti.static(range(CONTACT_PASSES)):
                 primal = ti.static(_sweep == PROJECTION_SWEEPS - 1 and _pass == CONTACT_PASSES - 1)
                 scan = ti.static(_sweep == 0 and _pass == 0)
-                for level in ti.static(range(CONTACT_LEVELS)):
-                    ti.loop_config(serialize=self.serial_contact, block_dim=1)
-                    for h in range(2):
-                        for i in range(self.ksplit[2 * level + h], self.ksplit[2 * level + h + 1]):
-                            self._contact_point(i, o, primal, scan)
-                ti.loop_config(serialize=True)
-                for i in range(self.ksplit[2 * CONTACT_LEVELS], n_k):
-                    self._contact_point(i, o, primal, scan)
+                if ti.static(self.serial_contact):  # one thread: the same order in one loop (a third of the code
+                    ti.loop_config(serialize=True)  # to compile, or to load from the cache: 0.5 s of the demo)
+                    for i in range(n_k):
+                        self._contact_point(i, o, primal, scan)
+                else:
+                    for level in ti.static(range(CONTACT_LEVELS)):
+                        ti.loop_config(block_dim=1)
+                        for h in range(2):
+                            for i in range(self.ksplit[2 * level + h], self.ksplit[2 * level + h + 1]):
+                                self._contact_point(i, o, primal, scan)
+                    ti.loop_config(serialize=True)
+                    for i in range(self.ksplit[2 * CONTACT_LEVELS], n_k):
+                        self._contact_point(i, o, primal, scan)
         # the step's max |u^{n+1} - u^n|. CPU: over blocks of nodes, one atomic per block (one per node, a
         # compare-and-swap loop there, cost 0.9 ms of the 3D step); GPU: one thread per node
         if ti.static(self.on_cpu):
