@@ -148,12 +148,11 @@ class TLEDSolver:
         nhi = np.array([s.idx[s.ptr[cut[t]]:s.ptr[cut[t + 1]]].max(initial=-1) for t in range(T)], np.int64)
         nlo = np.minimum(nlo, nhi + 1)  # an empty chunk: an empty range
         noff = np.concatenate([[0], np.cumsum(nhi - nlo + 1)])
-        self._chunking = (cut, nlo, nhi, noff)
         self.qcut, self.nlo, self.nhi, self.noff = field(i32, T + 1), field(i32, T), field(i32, T), field(i32, T + 1)
         self.fbuf = vfield(r, int(noff[-1]) if self.chunks else 1)
-        G = nnz if self.chunks == 0 else 1
-        self.wP = field(r, (Q if G > 1 else 1, d, d))  # w_q P_q, the only per-point output of the first pass
-        self.nptr, self.gradT, self.qT = field(i32, N + 1), vfield(r, G), field(i32, G)
+        gather = self.chunks == 0
+        self.wP = field(r, (Q if gather else 1, d, d))  # w_q P_q, the only per-point output of the first pass
+        self.nptr, self.gradT, self.qT = field(i32, N + 1), vfield(r, nnz if gather else 1), field(i32, nnz if gather else 1)
         self.mass, self.free = field(r, N), field(i32, N)
         self.bptr, self.bidx, self.bphi = field(i32, self.n_b + 1), field(i32, len(s.bidx)), field(r, len(s.bphi))
         self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
@@ -177,12 +176,12 @@ class TLEDSolver:
         self.bad = field(i32, 2)
         self.ray = field(r, 2)
         self._tree = fb.finalize()
-        rows = np.repeat(np.arange(Q, dtype=np.int32), np.diff(s.ptr))
-        if self.chunks == 0:
+        if gather:
+            rows = np.repeat(np.arange(Q, dtype=np.int32), np.diff(s.ptr))
             self._load(self.gradT, s.grad[s.npair])
             self._load(self.qT, rows[s.npair])
         self._load(self.ksplit, np.array([0, *s.ksplit], np.int32))
-        for name, a in zip(("qcut", "nlo", "nhi", "noff"), self._chunking):
+        for name, a in zip(("qcut", "nlo", "nhi", "noff"), (cut, nlo, nhi, noff)):
             self._load(getattr(self, name), a)
         grid = s.sdf.reshape(tuple(s.sdf_shape))
         grads = np.gradient(grid, *s.sdf_spacing)
@@ -264,7 +263,7 @@ class TLEDSolver:
         buffer (serially, so no atomics: on the CPU a float atomic add is a compare-and-swap loop, 4-5x slower),
         and each node sums the chunks that touch it. One pass over the pairs, read in storage order; the
         two-pass gather below wrote and re-read Q d^2 stresses and a node-major copy of the pairs, and cost
-        25 ms of the 3D step against ~10 ms for this. GPU: that gather (massively parallel, no atomics).
+        25.5 ms of the 3D step against 15.8 ms for this (same process). GPU: that gather (massively parallel, no atomics).
         Both sum in a fixed order: bitwise reproducible."""
         d = ti.static(self.d)
         grad, wP = ti.static(self.grad, self.wP)
@@ -332,7 +331,7 @@ class TLEDSolver:
         ``scan``: the step's first pass, which visits every point, zeroes its correction and flags it near when
         it lies within CONTACT_MARGIN of the skull; later passes skip the others. (A point beyond the margin
         does not move in that pass either: its correction starts at 0 and its gap is negative.) Folding the
-        flagging into the first pass, instead of a parallel scan before it, saved 1.1 ms of the 3D step: the
+        flagging into the first pass, instead of a parallel scan before it, saved 0.85 ms of the 3D step: the
         near points' positions and distances were computed twice."""
         d = ti.static(self.d)
         go = True

@@ -179,7 +179,7 @@ def contact_schedule(kx: np.ndarray, Phi, levels: int = CONTACT_LEVELS) -> tuple
     thread (8.7 of the 3D step's 30 ms). Two blocks that share no parameter commute: sweeping them at once on
     two threads, then what is left, is exactly Gauss-Seidel in that order. The first pair splits the points by
     a plane (:func:`_bisect`); the band along it that touches both sides (3D MNI: 2262 of 32 205 points) is
-    split again, by a plane across it (nested dissection), leaving 2-3 % to the serial rest."""
+    split again, by a plane across it (nested dissection), leaving 120 (0.4 %) to the serial rest."""
     K = len(kx)
     perm, ends = np.zeros(0, np.int64), []
     rest = np.arange(K)
