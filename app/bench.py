@@ -107,21 +107,23 @@ def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3) 
     first_s = time.perf_counter() - t1
     # step_s: the median over the solve's own steps, each synchronised (a few microseconds each, on the CPU a
     # no-op): the contact work of a step depends on the state, so steps of a synthetic state (``_median_step``,
-    # kept for the scaling rows) are not those the solve takes
+    # kept for the scaling rows) are not those the solve takes. The loop hands the solver its steps in blocks
+    # (up to the next adaptation or check, <= 10 steps; one launch for a fully serial model): each step of a
+    # block counts at the block's time per step
     step_times = []
-    inner = solver.step
+    inner = solver.advance
 
-    def timed_step(alpha, beta, ramp):
+    def timed_advance(alpha, beta, ramps):
         t = time.perf_counter()
-        inner(alpha, beta, ramp)
+        inner(alpha, beta, ramps)
         _sync()
-        step_times.append(time.perf_counter() - t)
+        step_times.extend([(time.perf_counter() - t) / len(ramps)] * len(ramps))
 
-    solver.step = timed_step
+    solver.advance = timed_advance
     try:
         run = relax(solver, sol["tolerance"], sol["consecutive"], sol["max_steps"], sol["ramp_steps"], points=model.points)
     finally:
-        del solver.step
+        del solver.advance
     solve_s = run.seconds
     step_s = statistics.median(step_times)
     compile_s = max(first_s - step_s, 0.0)

@@ -181,9 +181,11 @@ def relax(
         )
 
     while n < max_steps:
-        solver.step(alpha, beta, dr.load_ramp(n, ramp_steps))
-        rhos[n] = rho
-        n += 1
+        # the steps up to the next adaptation or check, in one call (a fully serial model runs them in one launch)
+        k = min(adapt_every - n % adapt_every, check_every - n % check_every, max_steps - n)
+        solver.advance(alpha, beta, [dr.load_ramp(n + i, ramp_steps) for i in range(k)])
+        rhos[n:n + k] = rho
+        n += k
         if n % adapt_every == 0 and n >= 2:
             lam = dr.rayleigh_lowest(*solver.rayleigh_sums(), lam_max)
             if lam is not None:

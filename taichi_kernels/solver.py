@@ -19,7 +19,8 @@ Step = two launches:
   2. ``_constraints``: exact essential BCs (projection, see system.py), frictionless rigid-skull contact
      (projected Gauss-Seidel on approximated positions, see system.py; two parameter-disjoint blocks at a
      time, system.contact_schedule), and the step's max |u^{n+1} - u^n| and divergence flags.
-``forces_at`` runs the force pass alone on any state (the Lanczos estimate of lambda_max in app/solve.py).
+A fully serial model (small, on the CPU) runs both passes of up to STEP_BLOCK steps in one launch
+(``_steps``, :meth:`TLEDSolver.advance`). ``forces_at`` runs the force pass alone on any state (the Lanczos estimate of lambda_max in app/solve.py).
 The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotate by index, not by copy.
 """
 
@@ -30,10 +31,34 @@ from .system import CONTACT_LEVELS, CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_S
 
 SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores: the
 # 2D demo at 61 k pairs 0.59 ms serial against 1.14 ms parallel, 107 k 1.40 against 1.81, 236 k 2.23 against 2.25)
+STEP_BLOCK = 25  # steps per launch at most, for a fully serial model (TLEDSolver.advance)
 NODE_BLOCK = 1024  # nodes per task of the constraints' closing loop
 FORCE_CHUNKS = 4  # CPU: contiguous blocks of integration points, each scattering into its own force buffer (see
 # _forces_update); a constant, not the thread count, so that the summation order, and so the result to the last
 # bit, is the same on every machine
+
+
+JM23_NEWTON = 0.05  # |J - 1| below which _j_minus_two_thirds iterates instead of calling pow
+
+
+@ti.func
+def _j_minus_two_thirds(J, Jm1):
+    """J^(-2/3) (eq. 13's deviatoric factor) from J and Jm1 = J - 1, to rounding.
+
+    Near J = 1 (nearly incompressible tissue: almost every point) by two Newton steps for y = J^(-1/3),
+    y <- y (4 - J y^3) / 3, from the cubic Taylor polynomial of (1 + x)^(-1/3): that start is within
+    35/243 x^4 < 1e-6 of y for |x| <= JM23_NEWTON, and each step squares the relative error (e <- -2 e^2,
+    so < 1e-23 after two), leaving a few ulps of rounding. Elsewhere pow. Why: pow was 16 ns of the 30 ns
+    neo-Hookean stress per point here (2D demo: the force pass 0.30 -> 0.24 ms; 3D MNI -1.1 ms)."""
+    r = ti.cast(0.0, float)
+    if ti.abs(Jm1) <= JM23_NEWTON:
+        y = 1.0 + Jm1 * (-1.0 / 3.0 + Jm1 * (2.0 / 9.0 - 14.0 / 81.0 * Jm1))
+        for _ in ti.static(range(2)):
+            y = y * (4.0 - J * (y * y * y)) * (1.0 / 3.0)
+        r = y * y
+    else:
+        r = ti.pow(ti.max(J, 1e-12), -2.0 / 3.0)
+    return r
 
 
 @ti.func
@@ -56,7 +81,7 @@ def _neo_hookean_pk2(H, mu, kappa, d: ti.template()):
     Cinv = (Id + E2).inverse()
     # plane strain: I1 = tr C + 1 (F33 = 1), so C - I1/3 I = E2 - tr(E2)/3 I in 2D as in 3D
     dev = E2 - E2.trace() / 3.0 * Id
-    Jm23 = ti.pow(ti.max(J, 1e-12), -2.0 / 3.0)
+    Jm23 = _j_minus_two_thirds(J, Jm1)
     S = mu * Jm23 * (Cinv @ dev) + kappa * J * Jm1 * Cinv
     return S, J
 
@@ -97,12 +122,13 @@ class TLEDSolver:
 
     ``precision`` must match ``ti.init(default_fp=...)``. ``force_chunks``: how the force pass assembles (see
     ``_forces_update``): that many chunks scattering into their own buffers, or 0 for the gather pass; by
-    default 1 (serial) for a small model on the CPU, FORCE_CHUNKS for a large one, 0 on a GPU. Call
+    default 1 (serial) for a small model on the CPU, FORCE_CHUNKS for a large one, 0 on a GPU. ``fuse_steps``:
+    run blocks of steps in one launch (:meth:`advance`); by default where every loop is serial. Call
     :meth:`close` to free the fields (sweeps).
     """
 
     def __init__(self, system: System, max_steps: int, precision: str = "f64", serial_pairs: int = SERIAL_PAIRS,
-                 force_chunks: int | None = None):
+                 force_chunks: int | None = None, fuse_steps: bool | None = None):
         self.sys = s = system
         # On the CPU a parallel loop costs ~60 us of thread-pool dispatch on this class of machine (more than
         # a surface-sized loop's work): the surface loops always run serially there, the volume loops when the
@@ -141,6 +167,10 @@ class TLEDSolver:
         self.chunks = (1 if self.serial_volume else FORCE_CHUNKS) if on_cpu else 0
         if force_chunks is not None:
             self.chunks = int(force_chunks)
+        # every loop serial: whole blocks of steps run in one launch (advance)
+        self.fused = bool(on_cpu and self.serial_volume and self.serial_contact and self.chunks == 1)
+        if fuse_steps is not None:
+            self.fused = bool(fuse_steps)
         T = max(self.chunks, 1)
         cut = np.searchsorted(s.ptr, np.linspace(0, nnz, T + 1), side="left").clip(0, Q)
         cut[0], cut[-1] = 0, Q
@@ -174,6 +204,8 @@ class TLEDSolver:
         self.f = field(r, (2, N, d))  # f(u^n) in slot step % 2
         self.hist, self.jmin = field(ti.f64, self.max_steps), field(r, self.max_steps)
         self.bad = field(i32, 2)
+        self.ramps = field(r, STEP_BLOCK)  # load factors of the steps of one _steps launch
+        self._ramps_loaded = None
         self.ray = field(r, 2)
         self._tree = fb.finalize()
         if gather:
@@ -233,13 +265,32 @@ class TLEDSolver:
 
     def step(self, alpha: float, beta: float, ramp: float):
         """One relaxation step: u^{n+1} from u^n and u^{n-1}."""
+        self.advance(alpha, beta, (ramp,))
+
+    def advance(self, alpha: float, beta: float, ramps):
+        """len(ramps) relaxation steps with the same alpha and beta, step i at load factor ramps[i].
+
+        A fully serial model (``fused``) runs up to STEP_BLOCK of them per launch: there the ~45 us of each
+        launch's Python and dispatch was a fifth of the 2D demo's step (measured here). Otherwise two
+        launches per step."""
+        ramps = [float(r) for r in ramps]
         n = self.step_index
-        if n >= self.max_steps:
+        if n + len(ramps) > self.max_steps:
             raise RuntimeError("step limit of the history buffer reached")
-        p, c, w = self._slots(n)
-        self._forces_update(n, p, c, w, n % 2, alpha, beta)
-        self._constraints(n, c, w, ramp)
-        self.step_index = n + 1
+        if self.fused:
+            for i in range(0, len(ramps), STEP_BLOCK):
+                part = ramps[i:i + STEP_BLOCK]
+                part = tuple(part + [0.0] * (STEP_BLOCK - len(part)))
+                if part != self._ramps_loaded:  # a copy in is a launch too: after the load ramp, none
+                    self.ramps.from_numpy(np.array(part, self.np_real))
+                    self._ramps_loaded = part
+                self._steps(n + i, min(len(ramps) - i, STEP_BLOCK), alpha, beta, 0)
+        else:
+            for i, ramp in enumerate(ramps):
+                p, c, w = self._slots(n + i)
+                self._forces_update(n + i, p, c, w, (n + i) % 2, alpha, beta)
+                self._constraints(n + i, c, w, ramp)
+        self.step_index = n + len(ramps)
 
     @ti.func
     def _point_stress(self, q, c):
@@ -257,6 +308,26 @@ class TLEDSolver:
 
     @ti.kernel
     def _forces_update(self, step: ti.i32, p: ti.i32, c: ti.i32, o: ti.i32, fs: ti.i32, alpha: float, beta: float):
+        self._forces_body(step, p, c, o, fs, alpha, beta)
+
+    @ti.kernel
+    def _constraints(self, step: ti.i32, c: ti.i32, o: ti.i32, ramp: float):
+        self._constraints_body(step, c, o, ramp)
+
+    @ti.kernel
+    def _steps(self, n0: ti.i32, k: ti.i32, alpha: float, beta: float, forces_only: ti.i32):
+        """Steps n0 .. n0 + k - 1 of a fully serial model in one launch (see :meth:`advance`), the load factors
+        in ``ramps``; ``forces_only``: the force pass alone (:meth:`forces_at`)."""
+        ti.loop_config(serialize=True)
+        for i in range(k):
+            n = n0 + i
+            p, c, o = (n + 2) % 3, n % 3, (n + 1) % 3  # _slots
+            self._forces_body(n, p, c, o, n % 2, alpha, beta)
+            if forces_only == 0:
+                self._constraints_body(n, c, o, self.ramps[i])
+
+    @ti.func
+    def _forces_body(self, step, p, c, o, fs, alpha, beta):
         """f_j = -sum_q w_q P_q grad phi_j(x_q) (eq. 3), then the damped update (eq. 5).
 
         CPU: each chunk of integration points computes its stresses and scatters them at once into its own
@@ -361,8 +432,10 @@ class TLEDSolver:
                         # not -=: in the parallel block loop Taichi would make that an atomic
                         self.u[o, j][a] = self.u[o, j][a] - dx[a] * self.kcoef[k]
 
-    @ti.kernel
-    def _constraints(self, step: ti.i32, c: ti.i32, o: ti.i32, ramp: float):
+    @ti.func
+    def _constraints_body(self, step, c, o, ramp):
+        """Essential BCs and contact on the predicted state in slot o (see the comments below), then the
+        step's max |u^{n+1} - u^n| into hist[step]."""
         d = ti.static(self.d)
         u, mass = ti.static(self.u, self.mass)
         bptr, bidx, bphi, ubar, ainv, res, lam = ti.static(self.bptr, self.bidx, self.bphi, self.ubar, self.ainv, self.res, self.lam)
@@ -490,7 +563,10 @@ class TLEDSolver:
         self.set_state(u, u)
         p, c, o = self._slots(self.step_index)
         fs = self.step_index % 2
-        self._forces_update(min(self.step_index, self.max_steps - 1), p, c, o, fs, 0.0, 0.0)
+        if self.fused and self.step_index < self.max_steps:  # the kernel the steps use: one fewer to compile
+            self._steps(self.step_index, 1, 0.0, 0.0, 1)
+        else:
+            self._forces_update(min(self.step_index, self.max_steps - 1), p, c, o, fs, 0.0, 0.0)
         return self.f.to_numpy()[fs][: self.sys.n_nodes].astype(np.float64)
 
     def forces(self) -> np.ndarray:

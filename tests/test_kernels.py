@@ -24,6 +24,25 @@ def test_stress_is_the_derivative_of_the_energy():
                 np.testing.assert_allclose(P[:, a, b], dU, rtol=1e-6, atol=1e-6)
 
 
+def test_j_minus_two_thirds_is_pow_to_rounding(taichi_f64):
+    """The kernels' J^(-2/3) (Newton near J = 1, pow elsewhere) against NumPy's power, across both branches
+    and their boundary |J - 1| = JM23_NEWTON, to a few ulps."""
+    import taichi as ti
+    from taichi_kernels.solver import JM23_NEWTON, _j_minus_two_thirds
+
+    x = np.concatenate([np.linspace(-JM23_NEWTON, JM23_NEWTON, 2001), np.linspace(-0.7, 2.0, 1001),
+                        JM23_NEWTON * np.array([-1 - 1e-15, -1 + 1e-15, 1 - 1e-15, 1 + 1e-15]), [0.0, 1e-300, -1e-17]])
+    out = np.zeros_like(x)
+
+    @ti.kernel
+    def evaluate(xs: ti.types.ndarray(), r: ti.types.ndarray()):
+        for i in range(xs.shape[0]):
+            r[i] = _j_minus_two_thirds(1.0 + xs[i], xs[i])
+
+    evaluate(x, out)
+    np.testing.assert_allclose(out, (1.0 + x) ** (-2.0 / 3.0), rtol=8 * np.finfo(float).eps, atol=0)
+
+
 @pytest.mark.parametrize("shape, partial, chunks", [((9, 7, 0), False, None), ((6, 5, 4), False, None), ((9, 7, 0), True, None),
                                                     ((6, 5, 4), True, None), ((9, 7, 0), False, 3), ((6, 5, 4), False, 3),
                                                     ((9, 7, 0), False, 0), ((6, 5, 4), False, 0), ((9, 7, 0), False, "parallel"),
@@ -85,6 +104,35 @@ def test_forces_are_bitwise_reproducible(taichi_f64, chunks):
             sol.step(0.97, 0.5 * m.dt**2, min(1.0, n / 100))
         out.append(sol.displacement())
     assert np.array_equal(out[0], out[1])
+
+
+@pytest.mark.parametrize("shape", [(20, 14, 0), (7, 6, 5)])
+def test_blocks_of_steps_in_one_launch_equal_single_steps(taichi_f64, shape):
+    """A fully serial model's fused launch (advance: up to STEP_BLOCK steps per launch) gives, to the last bit,
+    the same steps one at a time, through the load ramp, a change of alpha and blocks longer than STEP_BLOCK; and
+    what one pair of launches per step gives, to rounding (the same arithmetic, but fast-math LLVM contracts
+    the two kernels' expressions differently: 3e-15 mm of 3e-3 after one 3D step)."""
+    from taichi_kernels.relaxation import load_ramp
+    from taichi_kernels.solver import STEP_BLOCK, TLEDSolver
+
+    m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0] + [0.0] * (shape[2] > 0)}))
+    s = build_system(m)
+    blocks = [(0.97, 7), (0.97, 10), (0.9, STEP_BLOCK + 8), (0.95, 1), (0.95, 40)]
+    out = []
+    for fused, split in ((True, False), (True, True), (False, False)):
+        sol = TLEDSolver(s, 200, fuse_steps=fused)
+        assert sol.fused == fused and (sol.serial_contact and sol.serial_volume)
+        n = 0
+        for alpha, k in blocks:
+            ramps = [load_ramp(n + i, 30) for i in range(k)]
+            for part in ([[r] for r in ramps] if split else [ramps]):
+                sol.advance(alpha, 0.5 * s.dt**2, part)
+            n += k
+        out.append((sol.displacement(), sol.forces(), sol.history(0, n)[0], np.array(sol.rayleigh_sums())))
+    assert np.abs(out[0][0]).max() > 0.05  # loaded and moving
+    for a, b, c in zip(*out):
+        assert np.array_equal(a, b)
+        np.testing.assert_allclose(a, c, rtol=0, atol=1e-11 * np.abs(c).max())
 
 
 def newton_reference(s, node_sf, n_iter=30):
