@@ -159,7 +159,9 @@ class TLEDSolver:
 
         # model (static)
         self.ptr, self.idx, self.grad = field(i32, Q + 1), field(i32, nnz), vfield(r, nnz)
-        self.w, self.mu, self.kappa = field(r, Q), field(r, Q), field(r, Q)
+        # w_q mu_q and w_q kappa_q: the stress comes out already weighted. Holding w apart cost 0.8-1.1 ms of the 3D
+        # force pass (same process): fast-math LLVM moved its multiply into the per-pair scatter loop
+        self.wmu, self.wkappa = field(r, Q), field(r, Q)
         # force assembly (see _forces_update). CPU: T contiguous chunks of integration points (equal pair counts;
         # one, serial, for a small model), chunk t scattering into its own buffer over the node range
         # [nlo_t, nhi_t] it touches, at rows noff_t..; GPU: the per-point w_q P_q and node-major copies of the
@@ -218,7 +220,9 @@ class TLEDSolver:
         grid = s.sdf.reshape(tuple(s.sdf_shape))
         grads = np.gradient(grid, *s.sdf_spacing)
         self._load(self.sdfg, np.stack([grid.ravel()] + [g.ravel() for g in grads], axis=1))
-        for name in ("ptr", "idx", "grad", "w", "mu", "kappa", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
+        self._load(self.wmu, s.w * s.mu)
+        self._load(self.wkappa, s.w * s.kappa)
+        for name in ("ptr", "idx", "grad", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
                      "cnode", "cptr", "cb", "cphi", "kx", "koff", "kptr", "kidx", "kphi", "kcoef",
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
@@ -303,8 +307,8 @@ class TLEDSolver:
             for a in ti.static(range(d)):
                 for b in ti.static(range(d)):
                     H[a, b] += ti.cast(uj[a], float) * gk[b]
-        S, J = _neo_hookean_pk2(H, self.mu[q], self.kappa[q], d)
-        return self.w[q] * (S + H @ S), J
+        S, J = _neo_hookean_pk2(H, self.wmu[q], self.wkappa[q], d)  # w_q S_q: eq. 13 is linear in (mu, kappa)
+        return S + H @ S, J
 
     @ti.kernel
     def _forces_update(self, step: ti.i32, p: ti.i32, c: ti.i32, o: ti.i32, fs: ti.i32, alpha: float, beta: float):
