@@ -20,7 +20,8 @@ Step = two launches:
      (projected Gauss-Seidel on approximated positions, see system.py; two parameter-disjoint blocks at a
      time, system.contact_schedule), and the step's max |u^{n+1} - u^n| and divergence flags.
 A fully serial model (small, on the CPU) runs both passes of up to STEP_BLOCK steps in one launch
-(``_steps``, :meth:`TLEDSolver.advance`). ``forces_at`` runs the force pass alone on any state (the Lanczos estimate of lambda_max in app/solve.py).
+(``_steps``, :meth:`TLEDSolver.advance`). ``forces_at`` runs the force pass alone on any state (the
+Lanczos estimate of lambda_max in app/solve.py).
 The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotate by index, not by copy.
 """
 
