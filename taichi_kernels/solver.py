@@ -303,11 +303,19 @@ class TLEDSolver:
         S from eq. 13, P = F S."""
         d = ti.static(self.d)
         H = ti.Matrix.zero(float, d, d)  # grad u, kept apart from I (see _neo_hookean_pk2)
-        for k in range(self.ptr[q], self.ptr[q + 1]):
-            uj, gk = self.u[c, self.idx[k]], self.grad[k]
+        # A while loop with an exit that is never taken (node indices are >= 0): without it LLVM's loop vectoriser
+        # makes this reduction 4 pairs at a time with AVX2 gathers, which ran the 3D force pass 1.2 ms (9 %) and
+        # the 2D step 8 % slower than the scalar loop (same process; Taichi has no pragma to turn it off)
+        k, ke = self.ptr[q], self.ptr[q + 1]
+        while k < ke:
+            j = self.idx[k]
+            uj, gk = self.u[c, j], self.grad[k]
             for a in ti.static(range(d)):
                 for b in ti.static(range(d)):
                     H[a, b] += ti.cast(uj[a], float) * gk[b]
+            if j < 0:
+                break
+            k += 1
         S, J = _neo_hookean_pk2(H, self.wmu[q], self.wkappa[q], d)  # w_q S_q: eq. 13 is linear in (mu, kappa)
         return S + H @ S, J
 
