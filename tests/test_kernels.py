@@ -49,7 +49,8 @@ def test_j_minus_two_thirds_is_pow_to_rounding(taichi_f64):
                                                     ((6, 5, 4), False, "parallel")])
 def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks):
     """One step, kernel against NumPy; ``partial``: loaded nodes prescribe only some components (rollers);
-    ``chunks``: the force pass's assembly (None: this model's default, one serial chunk; 3: three chunks in
+    ``chunks``: the force pass's assembly (None: this model's default, one serial chunk, its steps run by the
+    fused kernel ``_steps``; 3: three chunks in
     parallel, as a large model on the CPU; 0: the GPU's gather pass and closing loop; "parallel": every loop a large model
     runs in parallel does so, the contact blocks included)."""
     from taichi_kernels.solver import TLEDSolver
