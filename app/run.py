@@ -14,7 +14,7 @@ from preprocessing.fields import approximated_at_nodes, displacement_field, warp
 from . import results
 from .pipeline import prepare
 from .recording import Recorder
-from .runtime import init_taichi
+from .runtime import generation, init_taichi
 from .solve import SolveFailed, relax
 
 OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz")
@@ -73,9 +73,30 @@ def clean_outputs(out_dir: str) -> None:
             os.remove(p)
 
 
+_POOL: dict = {}  # the last run's solver and the Taichi generation it lives in (solver_for)
+
+
+def solver_for(system, max_steps: int, precision: str):
+    """A TLEDSolver for ``system``: the last run's, with the new model loaded, where the layout is the same (a
+    sweep over materials or loads, verify's studies), else a new one, the last one closed so that a sweep's
+    fields do not pile up. A new solver compiles its kernels (Taichi's offline cache serves only a process's
+    first instance): ~2.5 s for the 2D demo here, against ~0.1 s to load a model."""
+    from taichi_kernels.solver import TLEDSolver
+
+    old = _POOL.pop("solver", None)
+    if old is not None and _POOL.pop("generation", None) == generation():
+        if old.fits(system, max_steps, precision):
+            old.load(system)
+            _POOL.update(solver=old, generation=generation())
+            return old
+        old.close()
+    solver = TLEDSolver(system, max_steps, precision)
+    _POOL.update(solver=solver, generation=generation())
+    return solver
+
+
 def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
     """The part of :func:`run_case` that runs with the recording open."""
-    from taichi_kernels.solver import TLEDSolver
     from taichi_kernels.system import build_system
 
     model = prepared.model
@@ -87,7 +108,7 @@ def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
     if rec is not None:
         rec.start(prepared.image.data, model.classification, focus)
     system = build_system(model)
-    solver = TLEDSolver(system, sol_cfg["max_steps"], sol_cfg["precision"])
+    solver = solver_for(system, sol_cfg["max_steps"], sol_cfg["precision"])
     peak = float(np.linalg.norm(model.loading.prescribed, axis=1).max()) if model.loading.loaded.any() else None
     log_every = sol_cfg["log_every"]
     state = {"next_log": 0}

@@ -7,7 +7,7 @@ import sys
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # otherwise ti.init tries the network
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
-_state = {"key": None, "arch": None}
+_state = {"key": None, "arch": None, "generation": 0}  # generation: how many times ti.init ran
 
 
 def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -> str:
@@ -40,5 +40,10 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -
     used = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
     if arch == "gpu" and used in ("x64", "arm64"):
         print("warning: no CUDA or Vulkan device found; running on the CPU", file=sys.stderr)
-    _state.update(key=key, arch=used)
+    _state.update(key=key, arch=used, generation=_state["generation"] + 1)
     return used
+
+
+def generation() -> int:
+    """How many times :func:`init_taichi` has (re)initialised Taichi: fields from an earlier one are gone."""
+    return _state["generation"]

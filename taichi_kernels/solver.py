@@ -117,6 +117,41 @@ def _sdf_sample(d: ti.template(), x, sdfg: ti.template(), shape: ti.template(), 
 
 
 
+def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pairs: int, force_chunks, fuse_steps) -> dict:
+    """How a TLEDSolver for ``s`` is laid out: the loop flags, the force chunks (the cut of the integration points
+    and each chunk's node range, see _forces_update) and ``key``, everything that sizes a field or enters the
+    compiled kernels as a constant. Two systems with the same key run on the same fields and kernels
+    (:meth:`TLEDSolver.load`)."""
+    N, Q, nnz = s.n_nodes, s.n_points, len(s.idx)
+    # On the CPU a parallel loop costs ~60 us of thread-pool dispatch on this class of machine (more than
+    # a surface-sized loop's work): the surface loops always run serially there, the volume loops when the
+    # model has fewer than ``serial_pairs`` support pairs. GPUs keep every loop parallel.
+    serial_volume = bool(on_cpu and nnz < serial_pairs)
+    serial_contact = bool(on_cpu and len(s.kidx) < serial_pairs)
+    # force assembly (see _forces_update). CPU: T contiguous chunks of integration points (equal pair counts;
+    # one, serial, for a small model), chunk t scattering into its own buffer over the node range
+    # [nlo_t, nhi_t] it touches, at rows noff_t..; GPU: the per-point w_q P_q and node-major copies of the
+    # pairs, so the gather pass reads them contiguously
+    chunks = (1 if serial_volume else FORCE_CHUNKS) if on_cpu else 0
+    if force_chunks is not None:
+        chunks = int(force_chunks)
+    # every loop serial: whole blocks of steps run in one launch (advance)
+    fused = bool(on_cpu and serial_volume and serial_contact and chunks == 1)
+    if fuse_steps is not None:
+        fused = bool(fuse_steps)
+    T = max(chunks, 1)
+    cut = np.searchsorted(s.ptr, np.linspace(0, nnz, T + 1), side="left").clip(0, Q)
+    cut[0], cut[-1] = 0, Q
+    nlo = np.array([s.idx[s.ptr[cut[t]]:s.ptr[cut[t + 1]]].min(initial=N) for t in range(T)], np.int64)
+    nhi = np.array([s.idx[s.ptr[cut[t]]:s.ptr[cut[t + 1]]].max(initial=-1) for t in range(T)], np.int64)
+    nlo = np.minimum(nlo, nhi + 1)  # an empty chunk: an empty range
+    noff = np.concatenate([[0], np.cumsum(nhi - nlo + 1)])
+    sizes = (s.dim, N, Q, nnz, len(s.bnode), len(s.bidx), len(s.cnode), len(s.cb), len(s.kx), len(s.kidx), len(s.sdf))
+    key = (precision, on_cpu, int(max_steps), sizes, chunks, fused, serial_volume, serial_contact, int(noff[-1]))
+    return dict(serial_surface=bool(on_cpu), serial_volume=serial_volume, serial_contact=serial_contact, chunks=chunks,
+                fused=fused, cut=cut, nlo=nlo, nhi=nhi, noff=noff, key=key)
+
+
 @ti.data_oriented
 class TLEDSolver:
     """Taichi fields for one model and the per-step launches. The app drives the loop.
@@ -125,19 +160,19 @@ class TLEDSolver:
     ``_forces_update``): that many chunks scattering into their own buffers, or 0 for the gather pass; by
     default 1 (serial) for a small model on the CPU, FORCE_CHUNKS for a large one, 0 on a GPU. ``fuse_steps``:
     run blocks of steps in one launch (:meth:`advance`); by default where every loop is serial. Call
-    :meth:`close` to free the fields (sweeps).
+    :meth:`close` to free the fields. :meth:`load` puts another model of the same layout (a sweep over
+    materials or loads) on the same fields and kernels, with no compilation.
     """
 
     def __init__(self, system: System, max_steps: int, precision: str = "f64", serial_pairs: int = SERIAL_PAIRS,
                  force_chunks: int | None = None, fuse_steps: bool | None = None):
         self.sys = s = system
-        # On the CPU a parallel loop costs ~60 us of thread-pool dispatch on this class of machine (more than
-        # a surface-sized loop's work): the surface loops always run serially there, the volume loops when the
-        # model has fewer than ``serial_pairs`` support pairs. GPUs keep every loop parallel.
         self.on_cpu = on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
-        self.serial_surface = bool(on_cpu)
-        self.serial_volume = bool(on_cpu and len(s.idx) < serial_pairs)
-        self.serial_contact = bool(on_cpu and len(s.kidx) < serial_pairs)
+        self._options = (str(precision), on_cpu, serial_pairs, force_chunks, fuse_steps)
+        plan = _layout(s, max_steps, *self._options)
+        self.key = plan["key"]
+        self.serial_surface, self.serial_volume, self.serial_contact = plan["serial_surface"], plan["serial_volume"], plan["serial_contact"]
+        self.chunks, self.fused = plan["chunks"], plan["fused"]
         r = ti.f64 if precision == "f64" else ti.f32
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
@@ -163,24 +198,9 @@ class TLEDSolver:
         # w_q mu_q and w_q kappa_q: the stress comes out already weighted. Holding w apart cost 0.8-1.1 ms of the 3D
         # force pass (same process): fast-math LLVM moved its multiply into the per-pair scatter loop
         self.wmu, self.wkappa = field(r, Q), field(r, Q)
-        # force assembly (see _forces_update). CPU: T contiguous chunks of integration points (equal pair counts;
-        # one, serial, for a small model), chunk t scattering into its own buffer over the node range
-        # [nlo_t, nhi_t] it touches, at rows noff_t..; GPU: the per-point w_q P_q and node-major copies of the
-        # pairs, so the gather pass reads them contiguously
-        self.chunks = (1 if self.serial_volume else FORCE_CHUNKS) if on_cpu else 0
-        if force_chunks is not None:
-            self.chunks = int(force_chunks)
-        # every loop serial: whole blocks of steps run in one launch (advance)
-        self.fused = bool(on_cpu and self.serial_volume and self.serial_contact and self.chunks == 1)
-        if fuse_steps is not None:
-            self.fused = bool(fuse_steps)
+        # the force chunks' layout: see _layout
         T = max(self.chunks, 1)
-        cut = np.searchsorted(s.ptr, np.linspace(0, nnz, T + 1), side="left").clip(0, Q)
-        cut[0], cut[-1] = 0, Q
-        nlo = np.array([s.idx[s.ptr[cut[t]]:s.ptr[cut[t + 1]]].min(initial=N) for t in range(T)], np.int64)
-        nhi = np.array([s.idx[s.ptr[cut[t]]:s.ptr[cut[t + 1]]].max(initial=-1) for t in range(T)], np.int64)
-        nlo = np.minimum(nlo, nhi + 1)  # an empty chunk: an empty range
-        noff = np.concatenate([[0], np.cumsum(nhi - nlo + 1)])
+        noff = plan["noff"]
         self.qcut, self.nlo, self.nhi, self.noff = field(i32, T + 1), field(i32, T), field(i32, T), field(i32, T + 1)
         self.fbuf = vfield(r, int(noff[-1]) if self.chunks else 1)
         gather = self.chunks == 0
@@ -211,12 +231,34 @@ class TLEDSolver:
         self._ramps_loaded = None
         self.ray = field(r, 2)
         self._tree = fb.finalize()
-        if gather:
+        self._upload(s, plan)
+
+    def fits(self, system: System, max_steps: int, precision: str = "f64") -> bool:
+        """Whether a solver for ``system`` (same options) would have this one's layout (field sizes, loop flags,
+        compiled constants), so that :meth:`load` can put it on these fields and kernels."""
+        options = (str(precision), *self._options[1:])
+        return self._tree is not None and _layout(system, max_steps, *options)["key"] == self.key
+
+    def load(self, system: System):
+        """Put ``system`` on this solver's fields (it must :meth:`fits`), and reset the state: the kernels,
+        compiled for the first model, run the new one unchanged. A sweep over materials or loads changes the
+        model's values, not its layout; a new TLEDSolver would compile its kernels again (~2.5 s for the 2D demo
+        here: Taichi's offline cache serves only the first instance of a process)."""
+        plan = _layout(system, self.max_steps, *self._options)
+        if self._tree is None or plan["key"] != self.key:
+            raise ValueError("the system's layout differs from the solver's: build a new TLEDSolver")
+        self.sys = system
+        self._upload(system, plan)
+
+    def _upload(self, s: System, plan: dict):
+        """Copy the model's arrays into the fields, then reset the state."""
+        d, Q = self.d, s.n_points
+        if self.chunks == 0:
             rows = np.repeat(np.arange(Q, dtype=np.int32), np.diff(s.ptr))
             self._load(self.gradT, s.grad[s.npair])
             self._load(self.qT, rows[s.npair])
         self._load(self.ksplit, np.array([0, *s.ksplit], np.int32))
-        for name, a in zip(("qcut", "nlo", "nhi", "noff"), (cut, nlo, nhi, noff)):
+        for name, a in zip(("qcut", "nlo", "nhi", "noff"), (plan["cut"], plan["nlo"], plan["nhi"], plan["noff"])):
             self._load(getattr(self, name), a)
         grid = s.sdf.reshape(tuple(s.sdf_shape))
         grads = np.gradient(grid, *s.sdf_spacing)
@@ -228,6 +270,7 @@ class TLEDSolver:
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
         self._load(self.ainv, s.ainv if self.n_b else np.zeros((d, 1, 1)))
+        self._ramps_loaded = None
         self.reset()
 
     def _load(self, f, a):

@@ -136,6 +136,46 @@ def test_blocks_of_steps_in_one_launch_equal_single_steps(taichi_f64, shape):
         np.testing.assert_allclose(a, c, rtol=0, atol=1e-11 * np.abs(c).max())
 
 
+@pytest.mark.parametrize("options", [{}, {"force_chunks": 4}])
+def test_a_model_loaded_on_a_solver_steps_as_on_a_new_one(taichi_f64, options):
+    """TLEDSolver.load (sweeps): a second model of the same layout (another modulus and another load), put on a
+    solver that compiled and stepped the first, takes to the last bit the steps a new solver for it takes, fused
+    and in chunks (one launch per pass); a model of another layout does not fit and is refused."""
+    from taichi_kernels.relaxation import load_ramp
+    from taichi_kernels.solver import TLEDSolver
+
+    shape = (20, 14, 0)
+
+    def model(E, dv, node_spacing=2.0):
+        load = face_loading({"shape": shape, "node_spacing": node_spacing}, {(1, 1): [0.0, dv] + [0.0] * (shape[2] > 0)})
+        return build_system(block_model(shape=shape, E=E, node_spacing=node_spacing, loading=load))
+
+    first, second = model(3000.0, -1.0), model(6000.0, -1.5)
+    assert not np.array_equal(first.mass, second.mass)  # the fictitious mass follows the material
+
+    def run(sol, s):
+        for n in range(0, 60, 12):
+            sol.advance(0.95, 0.5 * s.dt**2, [load_ramp(n + i, 30) for i in range(12)])
+        return sol.displacement(), sol.forces(), sol.history(0, 60)[0]
+
+    used = TLEDSolver(first, 100, **options)
+    run(used, first)
+    assert used.fits(second, 100)
+    used.load(second)
+    fresh = TLEDSolver(second, 100, **options)
+    assert used.fused == fresh.fused == (not options)
+    a, b = run(used, second), run(fresh, second)
+    assert np.abs(a[0]).max() > 0.05  # loaded and moving
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    other = model(3000.0, -1.0, node_spacing=3.0)
+    assert not used.fits(other, 100) and not used.fits(second, 101)
+    with pytest.raises(ValueError, match="layout"):
+        used.load(other)
+    for sol in (used, fresh):
+        sol.close()
+
+
 def newton_reference(s, node_sf, n_iter=30):
     """Static equilibrium with Phi_B u = ubar by Newton on the KKT system (finite-difference stiffness)."""
     N, d = s.n_nodes, s.dim
