@@ -20,7 +20,7 @@ import numpy as np
 
 from .case import load_case
 from .pipeline import prepare
-from .runtime import init_taichi
+from .runtime import init_taichi, on_gpu
 from .solve import relax
 
 CASES = (
@@ -95,7 +95,7 @@ def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3) 
     sol = case["solver"]
     t0 = time.perf_counter()
     model = prepare(case).model
-    system = build_system(model)
+    system = build_system(model, colour_contact=on_gpu())
     preprocess_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     solver = TLEDSolver(system, sol["max_steps"], sol["precision"])
@@ -167,7 +167,7 @@ def scaling(case: dict, spacings=SCALING_SPACINGS, timed_steps: int = 20) -> lis
     rows = []
     for h in spacings:
         c = dict(case, discretisation=dict(dis, node_spacing=h, cell_size=ratio * h))
-        system = build_system(prepare(c).model)
+        system = build_system(prepare(c).model, colour_contact=on_gpu())
         solver = TLEDSolver(system, timed_steps + 2, c["solver"]["precision"])
         solver.step(0.99, 0.5 * system.dt**2, 1.0)
         _sync()

@@ -14,7 +14,7 @@ from preprocessing.fields import approximated_at_nodes, displacement_field, warp
 from . import results
 from .pipeline import prepare
 from .recording import Recorder
-from .runtime import generation, init_taichi
+from .runtime import generation, init_taichi, on_gpu
 from .solve import SolveFailed, relax
 
 OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz")
@@ -107,7 +107,7 @@ def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
         focus = int(np.clip(round((c[2] - model.domain.origin[2]) / model.domain.spacing[2]), 0, model.domain.mask.shape[2] - 1))
     if rec is not None:
         rec.start(prepared.image.data, model.classification, focus)
-    system = build_system(model)
+    system = build_system(model, colour_contact=on_gpu())
     solver = solver_for(system, sol_cfg["max_steps"], sol_cfg["precision"])
     peak = float(np.linalg.norm(model.loading.prescribed, axis=1).max()) if model.loading.loaded.any() else None
     log_every = sol_cfg["log_every"]

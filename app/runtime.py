@@ -47,3 +47,9 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -
 def generation() -> int:
     """How many times :func:`init_taichi` has (re)initialised Taichi: fields from an earlier one are gone."""
     return _state["generation"]
+
+
+def on_gpu() -> bool:
+    """Whether Taichi runs on a GPU (CUDA or Vulkan): the contact points are then swept colour by colour
+    (taichi_kernels/system.py: contact_colours), not in the CPU's nested-dissection blocks."""
+    return _state["arch"] not in (None, "x64", "arm64")

@@ -1,7 +1,7 @@
 #!/bin/sh
 # GPU benchmark (issue 6): the same bench.json as `mtled bench`, with float32 kernels on CUDA (or Vulkan).
 # On a machine with a GPU, from a checkout whose .venv exists (or that can reach the package registry once):
-#     sh bench/gpu.sh [OUT_DIR]          # default out/bench-gpu; about 2 minutes
+#     sh bench/gpu.sh [OUT_DIR]          # default out/bench-gpu; its time on a GPU is not measured yet
 set -e
 cd "$(dirname "$0")/.."
 [ -x .venv/bin/mtled ] || make .venv/.installed

@@ -19,8 +19,9 @@ Step = two launches:
   2. ``_constraints``: exact essential BCs (projection, see system.py), frictionless rigid-skull contact
      (projected Gauss-Seidel on approximated positions, see system.py; two parameter-disjoint blocks at a
      time, system.contact_schedule), and the step's max |u^{n+1} - u^n| and divergence flags.
-A fully serial model (small, on the CPU) runs both passes of up to STEP_BLOCK steps in one launch
-(``_steps``, :meth:`TLEDSolver.advance`). ``forces_at`` runs the force pass alone on any state (the
+A coloured model on a GPU runs the constraints as several launches instead, colour after colour
+(``_constraints_coloured``). A fully serial model (small, on the CPU) runs both passes of up to STEP_BLOCK
+steps in one launch (``_steps``, :meth:`TLEDSolver.advance`). ``forces_at`` runs the force pass alone on any state (the
 Lanczos estimate of lambda_max in app/solve.py).
 The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotate by index, not by copy.
 """
@@ -34,6 +35,7 @@ SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats
 # 2D demo at 61 k pairs 0.59 ms serial against 1.14 ms parallel, 107 k 1.40 against 1.81, 236 k 2.23 against 2.25)
 STEP_BLOCK = 25  # steps per launch at most, for a fully serial model (TLEDSolver.advance)
 NODE_BLOCK = 1024  # nodes per task of the constraints' closing loop
+COLOURS_PER_LAUNCH = 8  # colour sweep (GPU): colours per launch of _contact_colours, each its own parallel loop
 FORCE_CHUNKS = 4  # CPU: contiguous blocks of integration points, each scattering into its own force buffer (see
 # _forces_update); a constant, not the thread count, so that the summation order, and so the result to the last
 # bit, is the same on every machine
@@ -117,7 +119,8 @@ def _sdf_sample(d: ti.template(), x, sdfg: ti.template(), shape: ti.template(), 
 
 
 
-def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pairs: int, force_chunks, fuse_steps) -> dict:
+def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pairs: int, force_chunks, fuse_steps,
+            colour_sweep) -> dict:
     """How a TLEDSolver for ``s`` is laid out: the loop flags, the force chunks (the cut of the integration points
     and each chunk's node range, see _forces_update) and ``key``, everything that sizes a field or enters the
     compiled kernels as a constant. Two systems with the same key run on the same fields and kernels
@@ -135,10 +138,17 @@ def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pair
     chunks = (1 if serial_volume else FORCE_CHUNKS) if on_cpu else 0
     if force_chunks is not None:
         chunks = int(force_chunks)
+    # a coloured model (system.contact_colours) on a GPU sweeps its contact points colour by colour
+    n_colours = max(len(s.kcolour) - 1, 0)
+    colours = bool(not on_cpu and n_colours > 0) if colour_sweep is None else bool(colour_sweep)
+    if colours and n_colours == 0:
+        raise ValueError("colour_sweep needs a model built with colour_contact=True")
     # every loop serial: whole blocks of steps run in one launch (advance)
-    fused = bool(on_cpu and serial_volume and serial_contact and chunks == 1)
+    fused = bool(on_cpu and serial_volume and serial_contact and chunks == 1 and not colours)
     if fuse_steps is not None:
         fused = bool(fuse_steps)
+    if fused and colours:
+        raise ValueError("the colour sweep runs from the host: it cannot fuse steps")
     T = max(chunks, 1)
     cut = np.searchsorted(s.ptr, np.linspace(0, nnz, T + 1), side="left").clip(0, Q)
     cut[0], cut[-1] = 0, Q
@@ -147,9 +157,16 @@ def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pair
     nlo = np.minimum(nlo, nhi + 1)  # an empty chunk: an empty range
     noff = np.concatenate([[0], np.cumsum(nhi - nlo + 1)])
     sizes = (s.dim, N, Q, nnz, len(s.bnode), len(s.bidx), len(s.cnode), len(s.cb), len(s.kx), len(s.kidx), len(s.sdf))
-    key = (precision, on_cpu, int(max_steps), sizes, chunks, fused, serial_volume, serial_contact, int(noff[-1]))
+    key = (precision, on_cpu, int(max_steps), sizes, chunks, fused, serial_volume, serial_contact, int(noff[-1]),
+           colours, n_colours if colours else 0)
     return dict(serial_surface=bool(on_cpu), serial_volume=serial_volume, serial_contact=serial_contact, chunks=chunks,
-                fused=fused, cut=cut, nlo=nlo, nhi=nhi, noff=noff, key=key)
+                fused=fused, colours=colours, n_colours=n_colours, cut=cut, nlo=nlo, nhi=nhi, noff=noff, key=key)
+
+
+def _pass_kind(sweep: int, p: int) -> tuple[bool, bool]:
+    """(primal, scan) of contact pass p of alternation ``sweep`` (see _constraints_body): the first pass scans,
+    the very last is plain Kaczmarz."""
+    return sweep == PROJECTION_SWEEPS - 1 and p == CONTACT_PASSES - 1, sweep == 0 and p == 0
 
 
 @ti.data_oriented
@@ -159,20 +176,24 @@ class TLEDSolver:
     ``precision`` must match ``ti.init(default_fp=...)``. ``force_chunks``: how the force pass assembles (see
     ``_forces_update``): that many chunks scattering into their own buffers, or 0 for the gather pass; by
     default 1 (serial) for a small model on the CPU, FORCE_CHUNKS for a large one, 0 on a GPU. ``fuse_steps``:
-    run blocks of steps in one launch (:meth:`advance`); by default where every loop is serial. Call
+    run blocks of steps in one launch (:meth:`advance`); by default where every loop is serial. ``colour_sweep``:
+    sweep the contact points colour by colour, each colour's points in parallel (a model built with
+    ``colour_contact=True``); by default on a GPU when the model has colours. Call
     :meth:`close` to free the fields. :meth:`load` puts another model of the same layout (a sweep over
     materials or loads) on the same fields and kernels, with no compilation.
     """
 
     def __init__(self, system: System, max_steps: int, precision: str = "f64", serial_pairs: int = SERIAL_PAIRS,
-                 force_chunks: int | None = None, fuse_steps: bool | None = None):
+                 force_chunks: int | None = None, fuse_steps: bool | None = None, colour_sweep: bool | None = None):
         self.sys = s = system
         self.on_cpu = on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
-        self._options = (str(precision), on_cpu, serial_pairs, force_chunks, fuse_steps)
+        self._options = (str(precision), on_cpu, serial_pairs, force_chunks, fuse_steps, colour_sweep)
         plan = _layout(s, max_steps, *self._options)
         self.key = plan["key"]
-        self.serial_surface, self.serial_volume, self.serial_contact = plan["serial_surface"], plan["serial_volume"], plan["serial_contact"]
+        self.serial_surface, self.serial_volume = plan["serial_surface"], plan["serial_volume"]
+        self.serial_contact = plan["serial_contact"]
         self.chunks, self.fused = plan["chunks"], plan["fused"]
+        self.colours, self.n_colours = plan["colours"], plan["n_colours"]
         r = ti.f64 if precision == "f64" else ti.f32
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
@@ -215,6 +236,8 @@ class TLEDSolver:
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
         self.ksplit = field(i32, 2 * CONTACT_LEVELS + 1)  # 0, then the block ends of contact_schedule
+        # the colour sweep: the colours' starts, padded with n_k to whole launches of COLOURS_PER_LAUNCH
+        self.kcol = field(i32, -(-self.n_colours // COLOURS_PER_LAUNCH) * COLOURS_PER_LAUNCH + 1)
         self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
         # each contact point's accumulated correction within the step [mm] (>= 0, along the skull normal): the
         # multiplier of the projected Gauss-Seidel contact (see _constraints)
@@ -237,7 +260,10 @@ class TLEDSolver:
         """Whether a solver for ``system`` (same options) would have this one's layout (field sizes, loop flags,
         compiled constants), so that :meth:`load` can put it on these fields and kernels."""
         options = (str(precision), *self._options[1:])
-        return self._tree is not None and _layout(system, max_steps, *options)["key"] == self.key
+        try:
+            return self._tree is not None and _layout(system, max_steps, *options)["key"] == self.key
+        except ValueError:  # the options do not apply to it (a colour sweep, and no colours)
+            return False
 
     def load(self, system: System):
         """Put ``system`` on this solver's fields (it must :meth:`fits`), and reset the state: the kernels,
@@ -258,6 +284,8 @@ class TLEDSolver:
             self._load(self.gradT, s.grad[s.npair])
             self._load(self.qT, rows[s.npair])
         self._load(self.ksplit, np.array([0, *s.ksplit], np.int32))
+        if self.colours:
+            self._load(self.kcol, np.concatenate([s.kcolour, np.full(self.kcol.shape[0] - len(s.kcolour), self.n_k)]))
         for name, a in zip(("qcut", "nlo", "nhi", "noff"), (plan["cut"], plan["nlo"], plan["nhi"], plan["noff"])):
             self._load(getattr(self, name), a)
         grid = s.sdf.reshape(tuple(s.sdf_shape))
@@ -334,10 +362,11 @@ class TLEDSolver:
                     self._ramps_loaded = part
                 self._steps(n + i, min(len(ramps) - i, STEP_BLOCK), alpha, beta, 0)
         else:
+            constraints = self._constraints_coloured if self.colours else self._constraints
             for i, ramp in enumerate(ramps):
                 p, c, w = self._slots(n + i)
                 self._forces_update(n + i, p, c, w, (n + i) % 2, alpha, beta)
-                self._constraints(n + i, c, w, ramp)
+                constraints(n + i, c, w, ramp)
         self.step_index = n + len(ramps)
 
     @ti.func
@@ -490,68 +519,83 @@ class TLEDSolver:
 
     @ti.func
     def _constraints_body(self, step, c, o, ramp):
-        """Essential BCs and contact on the predicted state in slot o (see the comments below), then the
-        step's max |u^{n+1} - u^n| into hist[step]."""
+        """Essential BCs and contact on the predicted state in slot o, then the step's max |u^{n+1} - u^n| into
+        hist[step]. The EBC projection moves contact nodes in the loaded nodes' supports and the contact
+        projection moves them back; alternating the two projections twice per step lets a loaded block slide
+        along the skull (a single pass leaves a slowly decaying fight between them: see the curved-wall test)."""
+        for _sweep in ti.static(range(PROJECTION_SWEEPS)):
+            self._ebc_body(o, ramp)
+            for _pass in ti.static(range(CONTACT_PASSES)):
+                # (primal, scan) as _pass_kind gives them
+                self._contact_pass(o, ti.static(_sweep == PROJECTION_SWEEPS - 1 and _pass == CONTACT_PASSES - 1),
+                                   ti.static(_sweep == 0 and _pass == 0))
+        self._change_body(step, c, o)
+
+    @ti.func
+    def _ebc_body(self, o, ramp):
+        """The exact essential BCs on the state in slot o: the residual of the approximated displacement at the
+        loaded nodes, ramp ubar - Phi_B u, and the mass-metric projection onto Phi_B u = ramp ubar (system.py)."""
         d = ti.static(self.d)
         u, mass = ti.static(self.u, self.mass)
         bptr, bidx, bphi, ubar, ainv, res, lam = ti.static(self.bptr, self.bidx, self.bphi, self.ubar, self.ainv, self.res, self.lam)
         cnode, cptr, cb, cphi = ti.static(self.cnode, self.cptr, self.cb, self.cphi)
-        n_b, n_c, n_k = ti.static(self.n_b, self.n_c, self.n_k)
-        # The EBC projection moves contact nodes in the loaded nodes' supports and the contact projection
-        # moves them back; alternating the two projections twice per step lets a loaded block slide
-        # along the skull (a single pass leaves a slowly decaying fight between them: see the curved-wall test).
-        for _sweep in ti.static(range(PROJECTION_SWEEPS)):
-            # essential BCs: residual of the approximated displacement at loaded nodes
-            ti.loop_config(serialize=self.serial_surface)
-            for b in range(n_b):
-                for a in ti.static(range(d)):
-                    acc = ti.cast(ramp * ubar[b, a], ti.f64)
-                    for k in range(bptr[b], bptr[b + 1]):
-                        acc -= bphi[k] * u[o, bidx[k]][a]
-                    res[b, a] = acc
-            ti.loop_config(serialize=self.serial_surface)
-            for b in range(n_b):
-                for a in ti.static(range(d)):
-                    acc = ti.cast(0.0, ti.f64)
-                    for e in range(n_b):
-                        acc += ainv[a, b, e] * res[e, a]
-                    lam[b, a] = acc
-            ti.loop_config(serialize=self.serial_surface)
-            for i in range(n_c):
-                j = cnode[i]
-                for a in ti.static(range(d)):
-                    acc = ti.cast(0.0, ti.f64)
-                    for k in range(cptr[i], cptr[i + 1]):
-                        acc += cphi[k] * lam[cb[k], a]
-                    u[o, j][a] += acc / mass[j]
-            # frictionless rigid skull on approximated positions, Gauss-Seidel over the contact points: each point
-            # sees the corrections of the points before it. The step's first pass visits every point and flags
-            # those within CONTACT_MARGIN of the skull; the later passes sweep only those.
-            # projected Gauss-Seidel on each point's correction within the step, lam <- max(lam + gap, 0): a point
-            # that a neighbour's correction pulled off the skull is moved back toward it, so the step lands near
-            # the *nearest* feasible state, whatever the predictor's push (Kaczmarz alone lands on a feasible one
-            # that depends on it: the contact rattled at a longer time step). The last pass of the last
-            # alternation is plain Kaczmarz, lam += max(gap, 0), which leaves no point inside the skull.
-            # The two blocks of contact_schedule share no parameter: swept at once, then the band between them,
-            # this is Gauss-Seidel in index order.
-            for _pass in ti.static(range(CONTACT_PASSES)):
-                primal = ti.static(_sweep == PROJECTION_SWEEPS - 1 and _pass == CONTACT_PASSES - 1)
-                scan = ti.static(_sweep == 0 and _pass == 0)
-                if ti.static(self.serial_contact):  # one thread: the same order in one loop (a third of the code
-                    ti.loop_config(serialize=True)  # to compile, or to load from the cache: 0.5 s of the demo)
-                    for i in range(n_k):
+        n_b, n_c = ti.static(self.n_b, self.n_c)
+        ti.loop_config(serialize=self.serial_surface)
+        for b in range(n_b):
+            for a in ti.static(range(d)):
+                acc = ti.cast(ramp * ubar[b, a], ti.f64)
+                for k in range(bptr[b], bptr[b + 1]):
+                    acc -= bphi[k] * u[o, bidx[k]][a]
+                res[b, a] = acc
+        ti.loop_config(serialize=self.serial_surface)
+        for b in range(n_b):
+            for a in ti.static(range(d)):
+                acc = ti.cast(0.0, ti.f64)
+                for e in range(n_b):
+                    acc += ainv[a, b, e] * res[e, a]
+                lam[b, a] = acc
+        ti.loop_config(serialize=self.serial_surface)
+        for i in range(n_c):
+            j = cnode[i]
+            for a in ti.static(range(d)):
+                acc = ti.cast(0.0, ti.f64)
+                for k in range(cptr[i], cptr[i + 1]):
+                    acc += cphi[k] * lam[cb[k], a]
+                u[o, j][a] += acc / mass[j]
+
+    @ti.func
+    def _contact_pass(self, o, primal: ti.template(), scan: ti.template()):
+        """One pass of the frictionless rigid-skull contact over the points, in index order (Gauss-Seidel: each
+        point sees the corrections of the points before it): serially, or the pairs of blocks of
+        contact_schedule two at a time (they share no parameter, so this is still Gauss-Seidel in index order),
+        then the rest. A coloured model on a GPU sweeps colour by colour instead (_contact_colours).
+
+        The step's first pass (``scan``) visits every point and flags those within CONTACT_MARGIN of the skull;
+        the later passes sweep only those. Projected Gauss-Seidel on each point's correction within the step,
+        lam <- max(lam + gap, 0): a point that a neighbour's correction pulled off the skull is moved back
+        toward it, so the step lands near the *nearest* feasible state, whatever the predictor's push (Kaczmarz
+        alone lands on a feasible one that depends on it: the contact rattled at a longer time step). The last
+        pass of the last alternation (``primal``) is plain Kaczmarz, lam += max(gap, 0), which leaves no point
+        inside the skull."""
+        n_k = ti.static(self.n_k)
+        if ti.static(self.serial_contact):  # one thread: the same order in one loop (a third of the code
+            ti.loop_config(serialize=True)  # to compile, or to load from the cache: 0.5 s of the demo)
+            for i in range(n_k):
+                self._contact_point(i, o, primal, scan)
+        else:
+            for level in ti.static(range(CONTACT_LEVELS)):
+                ti.loop_config(block_dim=1)
+                for h in range(2):
+                    for i in range(self.ksplit[2 * level + h], self.ksplit[2 * level + h + 1]):
                         self._contact_point(i, o, primal, scan)
-                else:
-                    for level in ti.static(range(CONTACT_LEVELS)):
-                        ti.loop_config(block_dim=1)
-                        for h in range(2):
-                            for i in range(self.ksplit[2 * level + h], self.ksplit[2 * level + h + 1]):
-                                self._contact_point(i, o, primal, scan)
-                    ti.loop_config(serialize=True)
-                    for i in range(self.ksplit[2 * CONTACT_LEVELS], n_k):
-                        self._contact_point(i, o, primal, scan)
-        # the step's max |u^{n+1} - u^n|. CPU: over blocks of nodes, one atomic per block (one per node, a
-        # compare-and-swap loop there, cost 0.9 ms of the 3D step); GPU: one thread per node
+            ti.loop_config(serialize=True)
+            for i in range(self.ksplit[2 * CONTACT_LEVELS], n_k):
+                self._contact_point(i, o, primal, scan)
+
+    @ti.func
+    def _change_body(self, step, c, o):
+        """The step's max |u^{n+1} - u^n| into hist[step]. CPU: over blocks of nodes, one atomic per block (one
+        per node, a compare-and-swap loop there, cost 0.9 ms of the 3D step); GPU: one thread per node."""
         if ti.static(self.on_cpu):
             nb = ti.static((self.sys.n_nodes + NODE_BLOCK - 1) // NODE_BLOCK)
             ti.loop_config(serialize=self.serial_volume, block_dim=1)
@@ -563,6 +607,34 @@ class TLEDSolver:
         else:
             for j in range(ti.static(self.sys.n_nodes)):
                 ti.atomic_max(self.hist[step], self._node_change(j, c, o))
+
+    @ti.kernel
+    def _ebc(self, o: ti.i32, ramp: float):
+        self._ebc_body(o, ramp)
+
+    @ti.kernel
+    def _contact_colours(self, o: ti.i32, first: ti.i32, primal: ti.template(), scan: ti.template()):
+        """Colours first .. first + COLOURS_PER_LAUNCH - 1 of a coloured model (system.contact_colours), one
+        after the other, each colour's points at once (they share no parameter: the same result as sweeping
+        them in index order). One launch holds several colours (each its own parallel loop) so that a pass
+        costs ~n_colours / COLOURS_PER_LAUNCH launches, not n_colours."""
+        for cc in ti.static(range(COLOURS_PER_LAUNCH)):
+            for i in range(self.kcol[first + cc], self.kcol[first + cc + 1]):
+                self._contact_point(i, o, primal, scan)
+
+    @ti.kernel
+    def _change(self, step: ti.i32, c: ti.i32, o: ti.i32):
+        self._change_body(step, c, o)
+
+    def _constraints_coloured(self, step: int, c: int, o: int, ramp: float):
+        """_constraints for the colour sweep: the same projections in the same order, from the host."""
+        for sweep in range(PROJECTION_SWEEPS):
+            self._ebc(o, ramp)
+            for p in range(CONTACT_PASSES):
+                primal, scan = _pass_kind(sweep, p)
+                for first in range(0, self.n_colours, COLOURS_PER_LAUNCH):
+                    self._contact_colours(o, first, primal, scan)
+        self._change(step, c, o)
 
     @ti.func
     def _node_change(self, j, c, o):

@@ -91,6 +91,9 @@ class System:
     # (2 CONTACT_LEVELS,) int32: the ends of the contact point blocks of contact_schedule, swept pair by pair, the two
     # blocks of a pair in parallel (they share no parameter), then the rest; index order is Gauss-Seidel order
     ksplit: np.ndarray
+    # (n_colours + 1,) int32: where the points are in colour order (build_system's colour_contact, for a GPU), the
+    # start of each colour (contact_colours); (0,) in nested-dissection order
+    kcolour: np.ndarray
     sdf: np.ndarray  # (n_sdf,) mm, flattened (C order) signed distance grid
     sdf_shape: np.ndarray  # (d,) int32
     sdf_origin: np.ndarray  # (d,) mm
@@ -196,9 +199,38 @@ def contact_schedule(kx: np.ndarray, Phi, levels: int = CONTACT_LEVELS) -> tuple
     return np.concatenate([perm, rest]), np.array(ends, np.int32)
 
 
-def build_system(model, mass_scaling: bool = True, safety: float = 1.1, components: np.ndarray | None = None) -> System:
+def contact_colours(Phi) -> tuple[np.ndarray, np.ndarray]:
+    """(perm (K,) int, starts (n_colours + 1,) int32): the contact points (rows of ``Phi``, CSR (K, N)) grouped
+    into colours whose points pairwise share no parameter, colour c being perm[starts[c]:starts[c + 1]]
+    (greedy colouring in index order: each point takes the lowest colour none of the points it shares a
+    parameter with has taken).
+
+    Why: within a colour the projections commute, so a GPU sweeps each colour's points at once, one thread each,
+    and the result is Gauss-Seidel in the order perm (the nested dissection of contact_schedule leaves a GPU
+    two threads, each sweeping ~15 k points of the 3D case in turn). 3D MNI: 132 colours of 32 205 points."""
+    K = Phi.shape[0]
+    if K == 0:
+        return np.zeros(0, np.int64), np.zeros(1, np.int32)
+    inc = Phi.copy().tocsr()
+    inc.data = np.ones_like(inc.data)
+    conflict = (inc @ inc.T).tocsr()
+    colour = np.full(K, -1, np.int64)
+    for i in range(K):
+        nb = colour[conflict.indices[conflict.indptr[i]:conflict.indptr[i + 1]]]
+        taken = np.zeros(len(nb) + 1, bool)
+        taken[nb[(nb >= 0) & (nb <= len(nb))]] = True
+        colour[i] = int(np.argmin(taken))  # the lowest colour not taken (at most len(nb))
+    perm = np.argsort(colour, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(np.bincount(colour))]).astype(np.int32)
+    return perm, starts
+
+
+def build_system(model, mass_scaling: bool = True, safety: float = 1.1, components: np.ndarray | None = None,
+                 colour_contact: bool = False) -> System:
     """The solver's arrays for ``model``. ``components`` (N, d) bool, optional: which displacement components
-    of each loaded node are prescribed (default: all); the others stay free (rollers, symmetry planes)."""
+    of each loaded node are prescribed (default: all); the others stay free (rollers, symmetry planes).
+    ``colour_contact``: the contact points in colour order (contact_colours; for a GPU), else in the nested
+    dissection order of contact_schedule."""
     d = model.dim
     sf = model.sf
     N = model.n_nodes
@@ -234,7 +266,12 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     sub = PhiT[touched]
     contact = np.flatnonzero(model.loading.contact).astype(np.int32)
     kx, PhiK, kcoef = contact_rows(model, mass, node_phi, contact)
-    perm, ksplit = contact_schedule(kx, PhiK)
+    if colour_contact:
+        perm, kcolour = contact_colours(PhiK)
+        ksplit = np.full(2 * CONTACT_LEVELS, len(kx), np.int32)  # no blocks: a CPU sweeps them serially, in colour order
+    else:
+        perm, ksplit = contact_schedule(kx, PhiK)
+        kcolour = np.zeros(0, np.int32)
     coef = PhiK.copy()
     coef.data = kcoef
     kx, PhiK, kcoef = kx[perm], PhiK[perm], coef[perm].data  # row slicing keeps each row's entries in order
@@ -271,6 +308,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         kphi=PhiK.data.astype(np.float64),
         kcoef=kcoef,
         ksplit=ksplit,
+        kcolour=kcolour,
         sdf=model.domain.skull.ravel().astype(np.float64),
         sdf_shape=np.array(model.domain.skull.shape, np.int32),
         sdf_origin=model.domain.sdf_origin,

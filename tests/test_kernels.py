@@ -407,3 +407,51 @@ def test_contact_schedule_pairs_blocks_that_share_no_parameter():
         assert b > a and c > b and not first & second
         assert abs((b - a) - (c - b)) <= 0.1 * (c - a), (a, b, c)
     assert len(p) - ends[-1] <= 0.15 * len(p), ends
+
+
+def test_contact_colours_share_no_parameter():
+    """Greedy colouring of the contact points (system.contact_colours): the order is a permutation, no two points
+    of a colour touch a common parameter (so a colour's points can move at once), and the colours are few."""
+    from scipy.sparse import csr_matrix
+
+    from taichi_kernels.system import contact_colours
+
+    rng = np.random.default_rng(0)
+    g = np.stack(np.meshgrid(*[np.arange(-12.0, 13.0, 2.0)] * 3, indexing="ij"), -1).reshape(-1, 3)  # nodes, 2 mm
+    p = rng.standard_normal((3000, 3))
+    p = 10.0 * p / np.linalg.norm(p, axis=1, keepdims=True)  # contact points on a 10 mm sphere
+    dist = np.linalg.norm(p[:, None, :] - g[None, :, :], axis=2)
+    Phi = csr_matrix(np.where(dist < 4.5, 1.0 - dist / 4.5, 0.0))  # supports of radius 4.5 mm
+    perm, starts = contact_colours(Phi)
+    assert np.array_equal(np.sort(perm), np.arange(len(p))) and starts[0] == 0 and starts[-1] == len(p)
+    rows = Phi[perm]
+    for c in range(len(starts) - 1):
+        cols = rows[starts[c]:starts[c + 1]].indices
+        assert len(cols) == len(set(cols)), c  # a parameter appears in one row of the colour at most
+    degree = np.diff((Phi @ Phi.T).tocsr().indptr).max()
+    assert len(starts) - 1 <= degree  # greedy: at most the largest number of conflicts (self included)
+
+
+def test_colour_sweep_is_gauss_seidel_in_colour_order(taichi_f64, shape=(20, 14, 0)):
+    """The GPU's contact sweep (colour by colour, each colour's points at once) gives what the serial sweep of the
+    same coloured model gives, to rounding (separate launches: LLVM contracts the expressions differently), with
+    the load ramp and contact."""
+    from taichi_kernels.relaxation import load_ramp
+    from taichi_kernels.solver import TLEDSolver
+
+    m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0] + [0.0] * (shape[2] > 0)}))
+    s = build_system(m, colour_contact=True)
+    assert len(s.kcolour) > 3
+    out = []
+    for kw in ({"colour_sweep": True}, {"fuse_steps": False}):
+        sol = TLEDSolver(s, 100, **kw)
+        assert sol.colours == ("colour_sweep" in kw)
+        for n in range(0, 60, 10):
+            sol.advance(0.95, 0.5 * s.dt**2, [load_ramp(n + i, 30) for i in range(10)])
+        out.append((sol.displacement(), sol.history(0, 60)[0]))
+        sol.close()
+    assert np.abs(out[0][0]).max() > 0.5  # loaded and moving
+    for a, b in zip(*out):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-11 * np.abs(b).max())
+    with pytest.raises(ValueError, match="colour_contact"):
+        TLEDSolver(build_system(m), 10, colour_sweep=True)
