@@ -383,20 +383,26 @@ def test_solver_forces_at_an_arbitrary_state_match_the_reference(taichi_f64):
     np.testing.assert_allclose(TLEDSolver(s, 10).forces_at(u), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
 
 
+def sphere_contact_rows():
+    """3000 contact points on a 10 mm sphere (K, 3) mm and their rows (CSR (K, N)) on a 2 mm node grid, hat
+    functions of radius 4.5 mm."""
+    from scipy.sparse import csr_matrix
+
+    rng = np.random.default_rng(0)
+    g = np.stack(np.meshgrid(*[np.arange(-12.0, 13.0, 2.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    p = rng.standard_normal((3000, 3))
+    p = 10.0 * p / np.linalg.norm(p, axis=1, keepdims=True)
+    dist = np.linalg.norm(p[:, None, :] - g[None, :, :], axis=2)
+    return p, csr_matrix(np.where(dist < 4.5, 1.0 - dist / 4.5, 0.0))
+
+
 def test_contact_schedule_pairs_blocks_that_share_no_parameter():
     """Nested dissection of the contact points (system.contact_schedule): the order is a permutation, the two
     blocks of each pair touch disjoint parameter sets (so sweeping them at once is Gauss-Seidel in that order),
     the blocks of a pair hold nearly equal numbers of points, and few points are left to the serial rest."""
-    from scipy.sparse import csr_matrix
-
     from taichi_kernels.system import contact_schedule
 
-    rng = np.random.default_rng(0)
-    g = np.stack(np.meshgrid(*[np.arange(-12.0, 13.0, 2.0)] * 3, indexing="ij"), -1).reshape(-1, 3)  # nodes, 2 mm
-    p = rng.standard_normal((3000, 3))
-    p = 10.0 * p / np.linalg.norm(p, axis=1, keepdims=True)  # contact points on a 10 mm sphere
-    dist = np.linalg.norm(p[:, None, :] - g[None, :, :], axis=2)
-    Phi = csr_matrix(np.where(dist < 4.5, 1.0 - dist / 4.5, 0.0))  # supports of radius 4.5 mm
+    p, Phi = sphere_contact_rows()
     perm, ends = contact_schedule(p, Phi, levels=2)
     assert np.array_equal(np.sort(perm), np.arange(len(p)))
     rows = Phi[perm]
@@ -412,16 +418,9 @@ def test_contact_schedule_pairs_blocks_that_share_no_parameter():
 def test_contact_colours_share_no_parameter():
     """Greedy colouring of the contact points (system.contact_colours): the order is a permutation, no two points
     of a colour touch a common parameter (so a colour's points can move at once), and the colours are few."""
-    from scipy.sparse import csr_matrix
-
     from taichi_kernels.system import contact_colours
 
-    rng = np.random.default_rng(0)
-    g = np.stack(np.meshgrid(*[np.arange(-12.0, 13.0, 2.0)] * 3, indexing="ij"), -1).reshape(-1, 3)  # nodes, 2 mm
-    p = rng.standard_normal((3000, 3))
-    p = 10.0 * p / np.linalg.norm(p, axis=1, keepdims=True)  # contact points on a 10 mm sphere
-    dist = np.linalg.norm(p[:, None, :] - g[None, :, :], axis=2)
-    Phi = csr_matrix(np.where(dist < 4.5, 1.0 - dist / 4.5, 0.0))  # supports of radius 4.5 mm
+    p, Phi = sphere_contact_rows()
     perm, starts = contact_colours(Phi)
     assert np.array_equal(np.sort(perm), np.arange(len(p))) and starts[0] == 0 and starts[-1] == len(p)
     rows = Phi[perm]
