@@ -202,3 +202,18 @@ def test_float32_agrees_with_float64_within_1e_3_of_the_peak(tmp_path):
     peak = np.linalg.norm(disp["f64"], axis=1).max()
     diff = np.linalg.norm(disp["f32"] - disp["f64"], axis=1).max()
     assert peak > 5.0 and diff <= 1e-3 * peak, (diff, peak)
+
+
+def test_runs_of_one_layout_share_a_solver_and_others_free_it(taichi_f64):
+    """app/run.py's solver_for (sweeps, verify's studies): a model of the same layout (another modulus) runs on the
+    last run's solver, no compilation; another layout gets a new solver and the old one's fields are freed."""
+    from app.run import solver_for
+    from taichi_kernels.system import build_system
+    from tests.models import block_model
+
+    soft, stiff = (build_system(block_model(shape=(12, 8, 0), E=E)) for E in (3000.0, 9000.0))
+    first = solver_for(soft, 50, "f64")
+    assert solver_for(stiff, 50, "f64") is first and first.sys is stiff
+    other = solver_for(build_system(block_model(shape=(12, 8, 0), node_spacing=3.0)), 50, "f64")
+    assert other is not first and first._tree is None  # closed
+    assert solver_for(soft, 60, "f64") is not other  # max_steps sizes the history: a new solver
