@@ -35,6 +35,7 @@ SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats
 # 2D demo at 61 k pairs 0.59 ms serial against 1.14 ms parallel, 107 k 1.40 against 1.81, 236 k 2.23 against 2.25)
 STEP_BLOCK = 25  # steps per launch at most, for a fully serial model (TLEDSolver.advance)
 NODE_BLOCK = 1024  # nodes per task of the constraints' closing loop
+PREFETCH_BLOCK = 256  # contact points per task of _prefetch_cells
 COLOURS_PER_LAUNCH = 8  # colour sweep (GPU): colours per launch of _contact_colours, each its own parallel loop
 FORCE_CHUNKS = 4  # CPU: contiguous blocks of integration points, each scattering into its own force buffer (see
 # _forces_update); a constant, not the thread count, so that the summation order, and so the result to the last
@@ -239,6 +240,10 @@ class TLEDSolver:
         # the colour sweep: the colours' starts, padded with n_k to whole launches of COLOURS_PER_LAUNCH
         self.kcol = field(i32, -(-self.n_colours // COLOURS_PER_LAUNCH) * COLOURS_PER_LAUNCH + 1)
         self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
+        # the distance grid cell each contact point was in at the last scan, and a sink for the loads that bring
+        # those cells back into the cache before the scan (_prefetch_cells)
+        self.kcell = field(i32, self.n_k)
+        self.kpf = field(r, (self.n_k + PREFETCH_BLOCK - 1) // PREFETCH_BLOCK)
         # each contact point's accumulated correction within the step [mm] (>= 0, along the skull normal): the
         # multiplier of the projected Gauss-Seidel contact (see _constraints)
         self.klam = field(ti.f64, self.n_k)
@@ -325,6 +330,7 @@ class TLEDSolver:
         self.u.fill(0)
         self.f.fill(0)
         self.klam.fill(0)
+        self.kcell.fill(0)
         self.hist.fill(0)
         self.jmin.fill(1e30)
         self.bad.fill(0)
@@ -500,6 +506,7 @@ class TLEDSolver:
                 gap = ti.cast(val - self.koff[i], ti.f64)
                 if ti.static(scan):
                     if it == 0:
+                        self.kcell[i] = self._sdf_cell(x)
                         self.klam[i] = 0.0
                         self.knear[i] = 1 if gap > -CONTACT_MARGIN else 0
                 lam_new = ti.max(self.klam[i] + gap, 0.0)
@@ -523,6 +530,8 @@ class TLEDSolver:
         hist[step]. The EBC projection moves contact nodes in the loaded nodes' supports and the contact
         projection moves them back; alternating the two projections twice per step lets a loaded block slide
         along the skull (a single pass leaves a slowly decaying fight between them: see the curved-wall test)."""
+        if ti.static(self.on_cpu and not self.serial_contact):
+            self._prefetch_cells()
         for _sweep in ti.static(range(PROJECTION_SWEEPS)):
             self._ebc_body(o, ramp)
             for _pass in ti.static(range(CONTACT_PASSES)):
@@ -591,6 +600,38 @@ class TLEDSolver:
             ti.loop_config(serialize=True)
             for i in range(self.ksplit[2 * CONTACT_LEVELS], n_k):
                 self._contact_point(i, o, primal, scan)
+
+    @ti.func
+    def _sdf_cell(self, x):
+        """The flat index of the distance grid's cell (its lowest corner) that holds x [mm], as _sdf_sample finds it."""
+        d = ti.static(self.d)
+        flat = 0
+        for a in ti.static(range(d)):
+            i = ti.cast(ti.floor((x[a] - self.sdf_origin[a]) / self.sdf_spacing[a]), ti.i32)
+            flat = flat * self.sdf_shape[a] + ti.min(ti.max(i, 0), self.sdf_shape[a] - 2)
+        return flat
+
+    @ti.func
+    def _prefetch_cells(self):
+        """Load the distance grid's cells the contact points were in at the last scan (each corner's cache line)
+        back into the cache, in a loop of independent loads, before the step's scan needs them. Why: the force
+        pass streams ~115 MB through the caches (3D MNI) and evicts the grid, and in the scan each point's lookup
+        waits for its own misses, after its position (measured, same process: the lookups' memory stalls were
+        ~0.9 ms of the scan's 2.9 ms; this loop saves ~0.8 ms of the constraints). The values are unused (a sink
+        per block of points keeps the loads); the result is unchanged to the bit."""
+        d = ti.static(self.d)
+        sz = self.sdf_shape[d - 1]
+        sy = self.sdf_shape[d - 2] * sz if ti.static(d == 3) else 0
+        nb = ti.static((self.n_k + PREFETCH_BLOCK - 1) // PREFETCH_BLOCK)
+        ti.loop_config(block_dim=1)
+        for t in range(nb):
+            acc = ti.cast(0.0, float)
+            for i in range(t * PREFETCH_BLOCK, ti.min((t + 1) * PREFETCH_BLOCK, ti.static(self.n_k))):
+                b = self.kcell[i]
+                acc += self.sdfg[b][0] + self.sdfg[b + sz][0]
+                if ti.static(d == 3):
+                    acc += self.sdfg[b + sy][0] + self.sdfg[b + sy + sz][0]
+            self.kpf[t] = acc
 
     @ti.func
     def _change_body(self, step, c, o):
