@@ -617,8 +617,9 @@ class TLEDSolver:
         back into the cache, in a loop of independent loads, before the step's scan needs them. Why: the force
         pass streams ~115 MB through the caches (3D MNI) and evicts the grid, and in the scan each point's lookup
         waits for its own misses, after its position (measured, same process: the lookups' memory stalls were
-        ~0.9 ms of the scan's 2.9 ms; this loop saves ~0.8 ms of the constraints). The values are unused (a sink
-        per block of points keeps the loads); the result is unchanged to the bit."""
+        ~0.9 ms of the scan's 2.9 ms; with this loop the constraints took 6.58 ms against 7.06, medians of 200
+        steps). The values are unused (a sink per block of points keeps the loads); the result is unchanged to
+        the bit."""
         d = ti.static(self.d)
         sz = self.sdf_shape[d - 1]
         sy = self.sdf_shape[d - 2] * sz if ti.static(d == 3) else 0
