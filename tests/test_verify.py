@@ -71,6 +71,10 @@ def test_fe_patch_test_reproduces_a_homogeneous_finite_deformation():
     mu, kappa = 3000.0 / (2 * 1.49), 3000.0 / (3 * (1 - 0.98))
     np.testing.assert_allclose(sol.strain_energy, neo_hookean_energy(F, mu, kappa) * 60.0, rtol=1e-9)
     np.testing.assert_allclose(fem.area_change(sol, 2), [0.0, (np.linalg.det(F) - 1.0) * 60.0], rtol=1e-9, atol=1e-12)
+    # the field between the nodes, evaluated in chunks (memory) as in one call
+    x = np.stack(np.meshgrid(np.linspace(2.5, 11.0, 7), np.linspace(2.5, 7.0, 5), indexing="ij"), -1).reshape(-1, 2)
+    np.testing.assert_allclose(fem.interpolate(sol, x, chunk=4), x @ (F - np.eye(2)).T, atol=1e-9)
+    np.testing.assert_array_equal(fem.interpolate(sol, x, chunk=4), fem.interpolate(sol, x, chunk=len(x)))
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from scipy import ndimage, sparse
 from scipy.sparse.linalg import spsolve
 from scipy.spatial import Delaunay
 
+PROBE_CHUNK = 1024  # points per call of scikit-fem's probes in FEModel.interpolate (memory, see there)
 
 # ---------------------------------------------------------------------------------------------------
 # mesh
@@ -397,7 +398,15 @@ class FEModel:
                 self.trace(f"    Newton {it}: residual {rel:.2e}, step {t:.3g}, min J {np.min(F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]):.3f}")
         return False, u0, max_iter, rel
 
-    def interpolate(self, sol: FESolution, x: np.ndarray) -> np.ndarray:
-        """(n, 2) mm: the FE displacement at points x (n, 2) mm inside the mesh."""
-        M = self.scalar_basis.probes(np.asarray(x, float).T)  # (n, n_dofnodes), same node order
-        return np.stack([M @ sol.displacement[:, 0], M @ sol.displacement[:, 1]], axis=1)
+    def interpolate(self, sol: FESolution, x: np.ndarray, chunk: int = PROBE_CHUNK) -> np.ndarray:
+        """(n, 2) mm: the FE displacement at points x (n, 2) mm inside the mesh.
+
+        In chunks of ``chunk`` points: scikit-fem's probes (its element finder) took ~3 GB for the 15.7 k FE
+        nodes of verify case 1 at once and ~5 GB for its voxel centres, the peak of ``mtled verify`` (measured
+        here); each point's value is its own, so the chunks change nothing."""
+        x = np.asarray(x, float)
+        out = np.zeros((len(x), 2))
+        for s in range(0, len(x), chunk):
+            M = self.scalar_basis.probes(x[s:s + chunk].T)  # (n, n_dofnodes), same node order
+            out[s:s + chunk] = np.stack([M @ sol.displacement[:, 0], M @ sol.displacement[:, 1]], axis=1)
+        return out
