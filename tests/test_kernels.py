@@ -147,7 +147,7 @@ def test_a_model_loaded_on_a_solver_steps_as_on_a_new_one(taichi_f64, options):
     shape = (20, 14, 0)
 
     def model(E, dv, node_spacing=2.0):
-        load = face_loading({"shape": shape, "node_spacing": node_spacing}, {(1, 1): [0.0, dv] + [0.0] * (shape[2] > 0)})
+        load = face_loading({"shape": shape, "node_spacing": node_spacing}, {(1, 1): [0.0, dv]})
         return build_system(block_model(shape=shape, E=E, node_spacing=node_spacing, loading=load))
 
     first, second = model(3000.0, -1.0), model(6000.0, -1.5)
@@ -431,14 +431,15 @@ def test_contact_colours_share_no_parameter():
     assert len(starts) - 1 <= degree  # greedy: at most the largest number of conflicts (self included)
 
 
-def test_colour_sweep_is_gauss_seidel_in_colour_order(taichi_f64, shape=(20, 14, 0)):
+def test_colour_sweep_is_gauss_seidel_in_colour_order(taichi_f64):
     """The GPU's contact sweep (colour by colour, each colour's points at once) gives what the serial sweep of the
     same coloured model gives, to rounding (separate launches: LLVM contracts the expressions differently), with
     the load ramp and contact."""
     from taichi_kernels.relaxation import load_ramp
     from taichi_kernels.solver import TLEDSolver
 
-    m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0] + [0.0] * (shape[2] > 0)}))
+    shape = (20, 14, 0)
+    m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0]}))
     s = build_system(m, colour_contact=True)
     assert len(s.kcolour) > 3
     out = []
