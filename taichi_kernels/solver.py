@@ -42,6 +42,11 @@ FORCE_CHUNKS = 4  # CPU: contiguous blocks of integration points, each scatterin
 # bit, is the same on every machine
 
 
+# mm: what rounding may add to a contact point's gap bound (see _contact_point), generously: only points within it
+# of a pass's threshold look their distance up for nothing
+LOOKUP_SLACK = {"f64": 1e-9, "f32": 1e-3}
+
+
 JM23_NEWTON = 0.05  # |J - 1| below which _j_minus_two_thirds iterates instead of calling pow
 
 
@@ -164,6 +169,15 @@ def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pair
                 fused=fused, colours=colours, n_colours=n_colours, cut=cut, nlo=nlo, nhi=nhi, noff=noff, key=key)
 
 
+def sdf_slopes(grid: np.ndarray, spacing) -> np.ndarray:
+    """(d,) mm/mm: L_a = max |v_(i + e_a) - v_i| / h_a over the edges of the distance grid ``grid`` along axis a
+    (spacing h_a [mm]). Its multilinear interpolant f, clamped at the grid's border as _sdf_sample clamps, then
+    satisfies |f(x) - f(y)| <= sum_a L_a |x_a - y_a|: along axis a, f is piecewise linear, each piece's slope a
+    convex combination of edge slopes. For a distance field L_a ~ 1."""
+    g = np.asarray(grid, np.float64)
+    return np.array([np.abs(np.diff(g, axis=a)).max(initial=0.0) / float(h) for a, h in enumerate(spacing)])
+
+
 def _pass_kind(sweep: int, p: int) -> tuple[bool, bool]:
     """(primal, scan) of contact pass p of alternation ``sweep`` (see _constraints_body): the first pass scans,
     the very last is plain Kaczmarz."""
@@ -189,6 +203,7 @@ class TLEDSolver:
         self.sys = s = system
         self.on_cpu = on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
         self._options = (str(precision), on_cpu, serial_pairs, force_chunks, fuse_steps, colour_sweep)
+        self.precision = str(precision)
         plan = _layout(s, max_steps, *self._options)
         self.key = plan["key"]
         self.serial_surface, self.serial_volume = plan["serial_surface"], plan["serial_volume"]
@@ -247,6 +262,11 @@ class TLEDSolver:
         # each contact point's accumulated correction within the step [mm] (>= 0, along the skull normal): the
         # multiplier of the projected Gauss-Seidel contact (see _constraints)
         self.klam = field(ti.f64, self.n_k)
+        # each contact point's position at its last distance lookup [mm] and its gap there [mm], and the distance
+        # grid's slope bound along each axis [mm/mm]: a point that cannot have reached the pass's threshold since
+        # then needs no lookup (_contact_point)
+        self.kxlook, self.kglook = field(ti.f64, self.n_k, d), field(ti.f64, self.n_k)
+        self.sdf_slope = field(ti.f64, d)
         self.sdfg, self.sdf_shape = field(r, len(s.sdf), d + 1), field(i32, d)
         self.sdf_origin, self.sdf_spacing = field(r, d), field(r, d)
         # state
@@ -296,6 +316,7 @@ class TLEDSolver:
         grid = s.sdf.reshape(tuple(s.sdf_shape))
         grads = np.gradient(grid, *s.sdf_spacing)
         self._load(self.sdfg, np.stack([grid.ravel()] + [g.ravel() for g in grads], axis=1))
+        self._load(self.sdf_slope, sdf_slopes(grid.astype(self.np_real), s.sdf_spacing))  # of the values as stored
         self._load(self.wmu, s.w * s.mu)
         self._load(self.wkappa, s.w * s.kappa)
         for name in ("ptr", "idx", "grad", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
@@ -331,6 +352,8 @@ class TLEDSolver:
         self.f.fill(0)
         self.klam.fill(0)
         self.kcell.fill(0)
+        self.kxlook.fill(0)
+        self.kglook.fill(np.inf)  # no lookup yet: no bound
         self.hist.fill(0)
         self.jmin.fill(1e30)
         self.bad.fill(0)
@@ -494,16 +517,41 @@ class TLEDSolver:
         it lies within CONTACT_MARGIN of the skull; later passes skip the others. (A point beyond the margin
         does not move in that pass either: its correction starts at 0 and its gap is negative.) Folding the
         flagging into the first pass, instead of a parallel scan before it, saved 0.85 ms of the 3D step: the
-        near points' positions and distances were computed twice."""
+        near points' positions and distances were computed twice.
+
+        A point whose gap lies below the pass's threshold (0; -CONTACT_MARGIN in the scan) stays where it is, and
+        is not near in the scan, when its correction is 0 (or the pass is the primal one). Its gap is bounded
+        without a lookup from the last one, kglook + sum_a L_a |x_a - kxlook_a| (sdf_slopes), so only the points
+        that the bound leaves above the threshold look their distance up. Exact: the same points move, by the
+        same lookups (fast_math=False: the 3D state bitwise equal after 60 steps; with fast math, LLVM contracts
+        the kernel differently, 2e-12 mm). 3D MNI: 12.7 k of the scan's 32 k lookups and ~14 k of each later
+        pass's 19.5 k are left out; the constraints took 6.96 ms against 8.49 ms a step (medians over a solve,
+        same machine, one after the other)."""
         d = ti.static(self.d)
         go = True
         if ti.static(not scan):
             go = self.knear[i] != 0
         if go:
             x = self._contact_position(i, o)
+            look = True
+            if ti.static(primal or scan) or self.klam[i] == 0.0:  # a gap below the threshold leaves it where it is
+                bound = self.kglook[i]
+                for a in ti.static(range(d)):
+                    bound += self.sdf_slope[a] * ti.abs(x[a] - self.kxlook[i][a])
+                threshold = -CONTACT_MARGIN if ti.static(scan) else 0.0
+                if bound < threshold - ti.static(LOOKUP_SLACK[self.precision]):
+                    look = False
+                    if ti.static(scan):
+                        self.klam[i] = 0.0
+                        self.knear[i] = 0
             for it in range(2):
+                if not look:
+                    break
                 val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                 gap = ti.cast(val - self.koff[i], ti.f64)
+                self.kglook[i] = gap
+                for a in ti.static(range(d)):
+                    self.kxlook[i][a] = x[a]
                 if ti.static(scan):
                     if it == 0:
                         self.kcell[i] = self._sdf_cell(x)

@@ -73,6 +73,68 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks)
     np.testing.assert_allclose(sol.forces(), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
 
 
+@pytest.mark.parametrize("shape, parallel", [((20, 14, 0), False), ((20, 14, 0), True), ((7, 6, 5), True)])
+def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel):
+    """Sixty steps through the load ramp into contact, kernel against NumPy: the contact points whose gap the
+    kernel bounds from an earlier lookup instead of looking it up (_contact_point; the points away from the walls,
+    from the second step on) move, and are flagged near, as the reference's lookups say. ``parallel``: the
+    contact blocks and the force chunks in parallel, as the 3D case runs them."""
+    from taichi_kernels.relaxation import load_ramp
+    from taichi_kernels.solver import TLEDSolver, sdf_slopes
+    from taichi_kernels.system import CONTACT_MARGIN
+
+    m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0] + [0.0] * (shape[2] > 0)}))
+    s = build_system(m)
+    sol = TLEDSolver(s, 100, **({"serial_pairs": 0} if parallel else {}))
+    assert sol.serial_contact != parallel
+    u_prev = u = np.zeros(m.nodes.shape)
+    for n in range(60):
+        ramp = load_ramp(n, 30)
+        sol.step(0.95, 0.5 * s.dt**2, ramp)
+        u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp)[0]
+    gap, _ = reference.contact_gaps(s, u)
+    assert (gap > -1e-6).sum() >= 5 and (gap < -2 * CONTACT_MARGIN).sum() >= 10  # in contact, and far from it
+    np.testing.assert_allclose(sol.displacement(), u, rtol=0, atol=1e-10 * np.abs(u).max())
+    # the bound is in use: the next scan leaves out the lookups of points whose bounded gap is below the margin
+    K = len(s.kx)
+    x = reference.contact_positions(s, sol.displacement())
+    bound = sol.kglook.to_numpy()[:K] + np.abs(x - sol.kxlook.to_numpy()[:K]) @ sdf_slopes(grid_of(s), s.sdf_spacing)
+    assert (bound < -CONTACT_MARGIN).sum() >= 5
+
+
+def grid_of(s):
+    """The system's distance grid as an array (sdf_shape) mm."""
+    return s.sdf.reshape(tuple(s.sdf_shape))
+
+
+def test_distance_grid_slopes_bound_the_interpolated_distance():
+    """sdf_slopes: |f(x) - f(y)| <= sum_a L_a |x_a - y_a| for the distance grid's multilinear interpolant f
+    (clamped at the border, as the kernel samples it), for pairs inside the grid, outside it and across cells; and
+    the bound is tight along an axis (so the kernel's skipped lookups are not few by a loose L)."""
+    from scipy import ndimage
+
+    from taichi_kernels.solver import sdf_slopes
+
+    for shape in ((20, 14, 0), (7, 6, 5)):
+        s = build_system(block_model(shape=shape))
+        grid = grid_of(s)
+        L = sdf_slopes(grid, s.sdf_spacing)
+        assert np.all(L > 0.5) and np.all(L < 1.5)  # a distance field
+
+        def f(x):
+            return ndimage.map_coordinates(grid, ((x - s.sdf_origin) / s.sdf_spacing).T, order=1, mode="nearest")
+
+        rng = np.random.default_rng(1)
+        lo = s.sdf_origin - 3.0
+        hi = s.sdf_origin + (s.sdf_shape - 1) * s.sdf_spacing + 3.0
+        x = lo + (hi - lo) * rng.random((20000, s.dim))
+        for step in (0.3, 3.0, 30.0):
+            y = x + step * rng.standard_normal(x.shape)
+            assert np.all(np.abs(f(x) - f(y)) <= np.abs(x - y) @ L + 1e-12)
+        ratio = [np.abs(f(x) - f(x + 0.1 * np.eye(s.dim)[a])).max() / (0.1 * L[a]) for a in range(s.dim)]
+        assert min(ratio) > 0.9, ratio
+
+
 @pytest.mark.parametrize("shape", [(16, 14, 0), (14, 14, 14)])
 def test_patch_test_linear_field(shape):
     """u = A X gives F = I + A at every integration point, and zero force at nodes deep inside (symmetric
