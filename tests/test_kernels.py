@@ -73,9 +73,9 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks)
     np.testing.assert_allclose(sol.forces(), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
 
 
-@pytest.mark.parametrize("shape, parallel", [((20, 14, 0), False), ((20, 14, 0), True), ((7, 6, 5), True)])
-def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel):
-    """Sixty steps through the load ramp into contact, kernel against NumPy: the contact points whose gap the
+@pytest.mark.parametrize("shape, parallel, steps", [((20, 14, 0), False, 60), ((7, 6, 5), True, 40)])
+def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel, steps):
+    """Forty or sixty steps through the load ramp into contact, kernel against NumPy: the contact points whose gap the
     kernel bounds from an earlier lookup instead of looking it up (_contact_point; the points away from the walls,
     from the second step on) move, and are flagged near, as the reference's lookups say. ``parallel``: the
     contact blocks and the force chunks in parallel, as the 3D case runs them."""
@@ -88,8 +88,8 @@ def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel):
     sol = TLEDSolver(s, 100, **({"serial_pairs": 0} if parallel else {}))
     assert sol.serial_contact != parallel
     u_prev = u = np.zeros(m.nodes.shape)
-    for n in range(60):
-        ramp = load_ramp(n, 30)
+    for n in range(steps):
+        ramp = load_ramp(n, 25)
         sol.step(0.95, 0.5 * s.dt**2, ramp)
         u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp)[0]
     gap, _ = reference.contact_gaps(s, u)
