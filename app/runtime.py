@@ -8,6 +8,10 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # otherwise ti.init tries 
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 _state = {"key": None, "arch": None, "generation": 0}  # generation: how many times ti.init ran
+# Taichi's offline cache keeps at most 100 MB by default and then drops the least recently used quarter. The test
+# suite's kernel variants fill ~90 MB, so after `make test` the demo's and the bench's kernels were dropped and
+# compiled again (measured: the bench's 2D total 9.6 s against 2.5 s warm). Our directory may hold this much instead.
+OFFLINE_CACHE_BYTES = 1 << 30
 
 
 def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -> str:
@@ -36,7 +40,7 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -
         cache = os.environ.get("TI_OFFLINE_CACHE_FILE_PATH") or os.path.join(
             os.path.expanduser("~"), ".cache", "taichi", "ticache-fuzzy-mtled")
         ti.init(arch=targets, default_fp=fp, offline_cache=True, offline_cache_file_path=cache, log_level=ti.ERROR,
-                random_seed=0, make_cpu_multithreading_loop=False)
+                random_seed=0, make_cpu_multithreading_loop=False, offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES)
     used = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
     if arch == "gpu" and used in ("x64", "arm64"):
         print("warning: no CUDA or Vulkan device found; running on the CPU", file=sys.stderr)
