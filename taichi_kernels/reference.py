@@ -58,7 +58,7 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
     flag[i] set to whether it lies within CONTACT_MARGIN of the skull when its turn comes (lam is zeroed)."""
     if len(sys.kx) == 0:
         return u
-    grid = sys.sdf.reshape(tuple(sys.sdf_shape))
+    grid = sys.sdf_grid
     grads = np.gradient(grid, *sys.sdf_spacing)
     lam = np.zeros(len(sys.kx)) if lam is None else lam
     u = u.copy()
@@ -101,7 +101,7 @@ def contact_gaps(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d = sys.dim
     if len(sys.kx) == 0:
         return np.zeros(0), np.zeros((0, d))
-    grid = sys.sdf.reshape(tuple(sys.sdf_shape))
+    grid = sys.sdf_grid
     c = ((contact_positions(sys, u) - sys.sdf_origin) / sys.sdf_spacing).T
     gap = ndimage.map_coordinates(grid, c, order=1, mode="nearest") - sys.koff
     n = np.stack([ndimage.map_coordinates(g, c, order=1, mode="nearest") for g in np.gradient(grid, *sys.sdf_spacing)], 1)

@@ -313,7 +313,7 @@ class TLEDSolver:
             self._load(self.kcol, np.concatenate([s.kcolour, np.full(self.kcol.shape[0] - len(s.kcolour), self.n_k)]))
         for name, a in zip(("qcut", "nlo", "nhi", "noff"), (plan["cut"], plan["nlo"], plan["nhi"], plan["noff"])):
             self._load(getattr(self, name), a)
-        grid = s.sdf.reshape(tuple(s.sdf_shape))
+        grid = s.sdf_grid
         grads = np.gradient(grid, *s.sdf_spacing)
         self._load(self.sdfg, np.stack([grid.ravel()] + [g.ravel() for g in grads], axis=1))
         self._load(self.sdf_slope, sdf_slopes(grid.astype(self.np_real), s.sdf_spacing))  # of the values as stored
@@ -524,9 +524,10 @@ class TLEDSolver:
         without a lookup from the last one, kglook + sum_a L_a |x_a - kxlook_a| (sdf_slopes), so only the points
         that the bound leaves above the threshold look their distance up. Exact: the same points move, by the
         same lookups (fast_math=False: the 3D state bitwise equal after 60 steps; with fast math, LLVM contracts
-        the kernel differently, 2e-12 mm). 3D MNI: 12.7 k of the scan's 32 k lookups and ~14 k of each later
-        pass's 19.5 k are left out; the constraints took 6.96 ms against 8.49 ms a step (medians over a solve,
-        same machine, one after the other)."""
+        the kernel differently, 2e-12 mm). A point the scan leaves out keeps its last kcell (only the prefetch
+        reads it). 3D MNI: 12.7 k of the scan's 32 k lookups and ~14 k of each later pass's 19.5 k are left out;
+        the constraints took 0.4-1.0 ms less a step at the converged state (medians of 60-100 steps, solvers side
+        by side in one process)."""
         d = ti.static(self.d)
         go = True
         if ti.static(not scan):

@@ -110,6 +110,11 @@ class System:
     def n_points(self) -> int:
         return len(self.w)
 
+    @property
+    def sdf_grid(self) -> np.ndarray:
+        """(sdf_shape) mm: the signed distance grid as an array (a view of ``sdf``)."""
+        return self.sdf.reshape(tuple(self.sdf_shape))
+
     def approximate(self, u: np.ndarray) -> np.ndarray:
         """(N, d) mm: the approximated displacement at the nodes, sum_j Phi_ij u_j, of nodal parameters u (N, d) mm."""
         rows = np.repeat(np.arange(self.n_nodes), np.diff(self.aptr))

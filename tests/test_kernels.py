@@ -98,13 +98,8 @@ def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel, ste
     # the bound is in use: the next scan leaves out the lookups of points whose bounded gap is below the margin
     K = len(s.kx)
     x = reference.contact_positions(s, sol.displacement())
-    bound = sol.kglook.to_numpy()[:K] + np.abs(x - sol.kxlook.to_numpy()[:K]) @ sdf_slopes(grid_of(s), s.sdf_spacing)
+    bound = sol.kglook.to_numpy()[:K] + np.abs(x - sol.kxlook.to_numpy()[:K]) @ sdf_slopes(s.sdf_grid, s.sdf_spacing)
     assert (bound < -CONTACT_MARGIN).sum() >= 5
-
-
-def grid_of(s):
-    """The system's distance grid as an array (sdf_shape) mm."""
-    return s.sdf.reshape(tuple(s.sdf_shape))
 
 
 def test_distance_grid_slopes_bound_the_interpolated_distance():
@@ -117,7 +112,7 @@ def test_distance_grid_slopes_bound_the_interpolated_distance():
 
     for shape in ((20, 14, 0), (7, 6, 5)):
         s = build_system(block_model(shape=shape))
-        grid = grid_of(s)
+        grid = s.sdf_grid
         L = sdf_slopes(grid, s.sdf_spacing)
         assert np.all(L > 0.5) and np.all(L < 1.5)  # a distance field
 
