@@ -1,9 +1,10 @@
 """``mtled bench``: performance figures (issue 6), written to DIR/bench.json and printed.
 
-Every figure is measured in this process, on this machine, in the same run as the figures it is compared
-with: the Taichi step against the NumPy reference step on the same model, and the step against a
-bandwidth bound from a large NumPy copy measured just before. No recorder, no progress bar: the solve is
-timed as the kernels and the step loop run it.
+Every figure is measured on this machine in the same run as the figures it is compared with: the Taichi
+step against the NumPy reference step on the same model, and the step against a bandwidth bound from a
+large NumPy copy measured just before and just after that case (in a child process, so that the copy's
+buffers stay out of the case's peak memory). No recorder, no progress bar: the solve is timed as the
+kernels and the step loop run it.
 """
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ import os
 import platform
 import resource
 import statistics
+import subprocess
+import sys
 import time
 from importlib import resources
 
@@ -31,6 +34,9 @@ SCALING_SPACINGS = (10.0, 8.0, 6.0, 5.0, 4.0)  # mm, 3D MNI node spacing (cell s
 
 
 def _case_path(where):
+    """A case file's path: ``where`` is (package, path in it) for the shipped cases, or a path."""
+    if isinstance(where, (str, os.PathLike)):
+        return os.fspath(where)
     pkg, rel = where
     if pkg == "app":
         return str(resources.files("app") / rel)
@@ -47,6 +53,16 @@ def memory_bandwidth(n_bytes: int = 1 << 28, repeats: int = 5) -> float:
         np.copyto(b, a)
         best = min(best, time.perf_counter() - t)
     return 2.0 * a.nbytes / best
+
+
+def sample_bandwidth() -> float:
+    """:func:`memory_bandwidth` [bytes/s] in a fresh Python process: its two 256 MB buffers would otherwise
+    set this process's peak RSS (the 2D demo's peak_rss_mb was mostly them). Why per case: on a shared VM the
+    copy bandwidth drifts by 20-30 % within an hour, and the 3D case ran a minute after a single measurement."""
+    code = "import app.bench as b; print(repr(b.memory_bandwidth()))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    return float(out.stdout.strip().splitlines()[-1])
 
 
 def step_bytes(system, real_bytes: int) -> int:
@@ -87,7 +103,9 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3) -> dict:
+def bench_case(name: str, case: dict, numpy_repeats: int = 3) -> dict:
+    """One case's figures; the bandwidth bound is filled in by :func:`with_bound` once the bandwidth measured
+    around the case is known."""
     from taichi_kernels import reference
     from taichi_kernels.solver import TLEDSolver
     from taichi_kernels.system import build_system
@@ -151,10 +169,17 @@ def bench_case(name: str, case: dict, bandwidth: float, numpy_repeats: int = 3) 
         "total_s": preprocess_s + first_s + solve_s,
         "step_s": step_s,
         "numpy_step_s": statistics.median(numpy_times),
-        "bound_step_s": nbytes / bandwidth,
         "bytes_per_step": nbytes,
         "peak_rss_mb": _peak_rss_mb(),
     }
+
+
+def with_bound(record: dict, samples) -> dict:
+    """``record`` with ``memory_bandwidth_gb_s`` (the highest of the copy bandwidths ``samples`` [bytes/s]
+    measured just before and after the case: the smallest bound, the hardest to reach) and ``bound_step_s``
+    = bytes_per_step over it."""
+    bandwidth = max(samples)
+    return dict(record, memory_bandwidth_gb_s=bandwidth / 1e9, bound_step_s=record["bytes_per_step"] / bandwidth)
 
 
 def scaling(case: dict, spacings=SCALING_SPACINGS, timed_steps: int = 20) -> list[dict]:
@@ -202,16 +227,20 @@ def run_bench(out_dir: str, arch: str = "cpu", precision: str = "f64", scaling_s
     import taichi as ti
 
     used = init_taichi(arch, precision)
-    bandwidth = memory_bandwidth()
     results = []
     mni = None
+    before = sample_bandwidth()
     for name, where in cases:
         path = _case_path(where)
         case, _ = load_case(path, [f'solver.arch="{arch}"', f'solver.precision="{precision}"'])
         if name.startswith("3d"):
             mni = case
-        results.append(bench_case(name, case, bandwidth))
+        record = bench_case(name, case)
+        after = sample_bandwidth()  # also the next case's "before"
+        results.append(with_bound(record, (before, after)))
+        before = after
         print(_line(results[-1]), flush=True)
+    bandwidth = max(c["memory_bandwidth_gb_s"] for c in results) * 1e9 if results else before
     report = {"cases": results, "machine": machine(used, bandwidth), "taichi": ".".join(map(str, ti.__version__)),
               "precision": precision}
     if mni is not None and scaling_spacings:
@@ -237,15 +266,15 @@ def _line(c: dict) -> str:
 def summary(r: dict) -> str:
     m = r["machine"]
     lines = [f"machine: {m['cpu']}, {m['cores']} cores, arch {m['arch']}" + (f", GPU {m['gpu']}" if m.get("gpu") else "")
-             + f", copy bandwidth {m['memory_bandwidth_gb_s']:.1f} GB/s, {r['precision']}"]
+             + f", copy bandwidth up to {m['memory_bandwidth_gb_s']:.1f} GB/s, {r['precision']}"]
     hdr = f"{'case':8} {'nodes':>7} {'points':>7} {'steps':>6} {'prep s':>7} {'compile s':>9} {'solve s':>8} {'total s':>8} " \
-          f"{'step ms':>8} {'numpy/step':>10} {'bound/step':>10} {'RSS MB':>7}"
+          f"{'step ms':>8} {'numpy/step':>10} {'GB/s':>5} {'bound/step':>10} {'RSS MB':>7}"
     lines.append(hdr)
     for c in r["cases"]:
         lines.append(
             f"{c['name']:8} {c['nodes']:7d} {c['integration_points']:7d} {c['steps']:6d} {c['preprocess_s']:7.2f} {c['compile_s']:9.2f} "
             f"{c['solve_s']:8.2f} {c['total_s']:8.2f} {1e3 * c['step_s']:8.3f} {c['numpy_step_s'] / c['step_s']:9.1f}x "
-            f"{c['bound_step_s'] / c['step_s']:10.0%} {c['peak_rss_mb']:7.0f}"
+            f"{c['memory_bandwidth_gb_s']:5.1f} {c['bound_step_s'] / c['step_s']:10.0%} {c['peak_rss_mb']:7.0f}"
         )
     if "scaling" in r:
         pts = ", ".join(f"{s['integration_points']}: {1e3 * s['step_s']:.2f} ms" for s in r["scaling"])
