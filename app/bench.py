@@ -188,10 +188,10 @@ def scaling(case: dict, spacings=SCALING_SPACINGS, timed_steps: int = 20) -> lis
     from taichi_kernels.system import build_system
 
     dis = case["discretisation"]
-    ratio = dis["cell_size"] / dis["node_spacing"]
+    ratio = dis["cell_size"] / dis["node_spacing"] if "cell_size" in dis else None
     rows = []
     for h in spacings:
-        c = dict(case, discretisation=dict(dis, node_spacing=h, cell_size=ratio * h))
+        c = dict(case, discretisation=dict(dis, node_spacing=h, **({"cell_size": ratio * h} if ratio else {})))
         system = build_system(prepare(c).model, colour_contact=on_gpu())
         solver = TLEDSolver(system, timed_steps + 2, c["solver"]["precision"])
         solver.step(0.99, 0.5 * system.dt**2, 1.0)

@@ -37,7 +37,7 @@ SCHEMA = {
     "materials": {"density": ((int, float), 1000.0)},  # plus one table per class name
     "discretisation": {
         "node_spacing": ((int, float), 3.0),
-        "cell_size": ((int, float), 3.0),
+        "cell_size": ((int, float), None),  # absent: preprocessing.model.default_cell_size (follows node_spacing)
         "gauss_per_cell": (int, 1),
         "dilatation": ((int, float), 2.0),
         "visibility": (bool, True),
@@ -227,7 +227,7 @@ def _validate(case, path, names):
         raise InputError(f"{path}: [classes] fuzziness = {cls['fuzziness']}: must be > 1")
     dis = case["discretisation"]
     for key in ("node_spacing", "cell_size", "dilatation"):
-        if not (math.isfinite(dis[key]) and dis[key] > 0):
+        if key in dis and not (math.isfinite(dis[key]) and dis[key] > 0):
             raise InputError(f"{path}: [discretisation] {key} = {dis[key]}: must be > 0")
     if dis["dilatation"] < 1.0:
         raise InputError(f"{path}: [discretisation] dilatation = {dis['dilatation']}: must be >= 1 (supports would be empty)")

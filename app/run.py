@@ -163,8 +163,6 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
     prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
     init_taichi(sol_cfg["arch"], sol_cfg["precision"])
     model = prepared.model
-    if (warning := model.quadrature_warning()) is not None:
-        print(f"warning: {warning}", file=sys.stderr)
     t_pre = time.perf_counter() - t0
     if write:
         os.makedirs(out_dir, exist_ok=True)

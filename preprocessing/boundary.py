@@ -45,7 +45,7 @@ def craniotomy(nodes, surface, normals, centre, radius: float, depth: float, anc
     along the inward normal by the smooth profile; the rest of the surface is contact.
 
     The centre on the surface is the point of ``anchors`` (M, d) mm nearest ``centre``; the model passes the
-    domain's boundary-face centres, so the loading does not move with the node spacing (with the surface nodes
+    domain's boundary quadrature points, so the loading does not move with the node spacing (with the surface nodes
     as anchors, the default, it did: verify case 2's centre moved 2.2 mm from 3 mm to 1.5 mm nodes, which at
     the profile's slope of up to depth pi / (2 radius) = 0.46 mm/mm changed the enforced displacements by ~1 mm)."""
     centre = np.asarray(centre, dtype=np.float64)
@@ -99,16 +99,14 @@ def surface_displacements(nodes, surface, points, vectors, match_distance: float
     return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded)
 
 
-def contact_points(domain, x: np.ndarray, surface: np.ndarray, contact: np.ndarray) -> np.ndarray:
-    """(K, d) mm: the boundary-face centres (the domain's surface voxel faces) whose nearest surface node
-    (``x`` (N, d) mm, ``surface`` (N,) bool) is a contact node (``contact`` (N,) bool). The skull holds the
-    approximated position of every one of them, not only of the contact nodes: between nodes a node
-    spacing apart the approximated surface would otherwise bulge through the skull."""
-    from .domain import boundary_faces
-
+def contact_points(points: np.ndarray, x: np.ndarray, surface: np.ndarray, contact: np.ndarray) -> np.ndarray:
+    """(K,) bool over the boundary quadrature points ``points`` (K, d) mm (the smooth surface's element
+    midpoints / centroids): those whose nearest surface node (``x`` (N, d) mm, ``surface`` (N,) bool) is a
+    contact node (``contact`` (N,) bool). The skull holds the approximated position of every one of them, not
+    only of the contact nodes: between nodes a node spacing apart the approximated surface would otherwise
+    bulge through the skull."""
     surf = np.flatnonzero(surface)
-    if not np.any(contact) or len(surf) == 0:
-        return np.zeros((0, domain.dim))
-    faces, _ = boundary_faces(domain)
-    _, near = cKDTree(x[surf]).query(faces)
-    return faces[np.asarray(contact)[surf[near]]]
+    if not np.any(contact) or len(surf) == 0 or len(points) == 0:
+        return np.zeros(len(points), bool)
+    _, near = cKDTree(x[surf]).query(points)
+    return np.asarray(contact)[surf[near]]

@@ -1,9 +1,10 @@
-"""The simulation domain: the union of the mask's voxels, and its signed distance field (the skull).
+"""The simulation domain: the region inside the mask's smooth surface (:mod:`preprocessing.surface`), and its
+signed distance field (the skull).
 
-Each mask voxel is a box of size ``spacing`` centred on its voxel centre, so the exact boundary lies on
-voxel faces. The signed distance field (negative inside) is sampled at voxel centres and interpolated
-(bi/trilinear) elsewhere; it rounds corners by less than a voxel, which is what the skull surface and the
-surface normals use.
+The signed distance to the surface (negative inside) is sampled at voxel centres and interpolated
+(bi/trilinear) elsewhere: it is what the skull, the inside test, the visibility criterion and the surface
+normals use. The mask's voxels stay the image-side view of the domain: the output field is given at their
+centres and the memberships are read from them.
 """
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+
+from .surface import Surface, build_surface, signed_distance_grid
 
 PAD = 3  # voxels of outside margin kept around the mask's bounding box in the distance grid
 
@@ -22,7 +25,8 @@ class Domain:
     origin: np.ndarray  # (d,) float64 mm, centre of voxel 0
     sdf: np.ndarray  # (*shape + 2 PAD,) float64 mm, signed distance at (padded) voxel centres, < 0 inside
     sdf_origin: np.ndarray  # (d,) float64 mm, centre of sdf voxel 0 (= origin - PAD * spacing)
-    skull: np.ndarray  # same grid as sdf, float64 mm: sdf smoothed (Gaussian, 1 voxel), the rigid skull
+    skull: np.ndarray  # same grid as sdf, float64 mm: the rigid skull's signed distance (the initial surface)
+    surface: Surface  # the smooth brain surface and its boundary quadrature
 
     @property
     def dim(self) -> int:
@@ -35,8 +39,8 @@ class Domain:
 
     @property
     def volume(self) -> float:
-        """Exact area/volume of the voxel union, mm^d."""
-        return float(self.mask.sum()) * self.voxel_volume
+        """Area/volume enclosed by the surface, mm^d."""
+        return self.surface.volume
 
     def inside_voxels(self) -> np.ndarray:
         """(n, d) float64 mm: centres of the voxels inside, C order."""
@@ -49,16 +53,8 @@ class Domain:
         return np.clip(idx, 0, np.array(self.mask.shape) - 1)
 
     def contains(self, x: np.ndarray) -> np.ndarray:
-        """(n,) bool: points (n, d) mm inside the voxel union (a point on a shared face counts as inside
-        when either voxel is)."""
-        x = np.atleast_2d(x)
-        f = (x - self.origin) / self.spacing + 0.5
-        idx = np.floor(f).astype(np.int64)
-        shape = np.array(self.mask.shape)
-        ok = np.all((idx >= 0) & (idx < shape), axis=1)
-        out = np.zeros(len(x), bool)
-        out[ok] = self.mask[tuple(idx[ok].T)]
-        return out
+        """(n,) bool: points (n, d) mm inside the surface (interpolated signed distance <= 0)."""
+        return self.signed_distance(x) <= 0.0
 
     def signed_distance(self, x: np.ndarray) -> np.ndarray:
         """(n,) float64 mm: interpolated signed distance (negative inside) at points (n, d) mm."""
@@ -80,63 +76,27 @@ class Domain:
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def signed_distance_grid(mask: np.ndarray, spacing: np.ndarray) -> np.ndarray:
-    """Signed distance [mm] to the voxel-face boundary at the centres of the padded grid, < 0 inside.
-
-    The Euclidean distance transform measures centre-to-centre distances; the boundary lies half a voxel
-    from the nearest centre of the other kind, hence the shift by half the smallest spacing.
-    """
-    m = np.pad(mask, PAD, constant_values=False)
-    half = 0.5 * float(np.min(spacing))
-    d_out = ndimage.distance_transform_edt(~m, sampling=spacing)  # outside voxels: distance to inside
-    d_in = ndimage.distance_transform_edt(m, sampling=spacing)  # inside voxels: distance to outside
-    return np.where(m, -(d_in - half), d_out - half)
-
-
 def make_domain(mask: np.ndarray, spacing, origin) -> Domain:
     spacing = np.asarray(spacing, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
-    sdf = signed_distance_grid(np.asarray(mask, bool), spacing)
-    # The raw distance of a voxelised boundary is staircase-shaped: its gradient flips between axis
-    # directions at every step, which makes contact normals chatter. A one-voxel Gaussian keeps linear
-    # (flat-wall) distance exact and rounds corners by less than a voxel (DESIGN §2).
-    return Domain(
-        mask=np.asarray(mask, bool),
-        spacing=spacing,
-        origin=origin,
-        sdf=sdf,
-        sdf_origin=origin - PAD * spacing,
-        skull=ndimage.gaussian_filter(sdf, 1.0, mode="nearest"),
-    )
+    mask = np.asarray(mask, bool)
+    surface = build_surface(mask, spacing, origin)
+    sdf = signed_distance_grid(mask, spacing, origin, surface, PAD)
+    # the skull is the initial surface itself: its distance is smooth near it (no staircase to smooth away)
+    return Domain(mask=mask, spacing=spacing, origin=origin, sdf=sdf, sdf_origin=origin - PAD * spacing, skull=sdf,
+                  surface=surface)
 
 
-def boundary_faces(domain: Domain) -> tuple[np.ndarray, np.ndarray]:
-    """Centres (n, d) mm and outward unit normals (n, d) of every voxel face between inside and outside."""
-    m = np.pad(domain.mask, 1, constant_values=False)
-    d = domain.dim
-    centres, normals = [], []
-    for a in range(d):
-        lo = [slice(None)] * d
-        hi = [slice(None)] * d
-        lo[a] = slice(0, -1)
-        hi[a] = slice(1, None)
-        a_in, b_in = m[tuple(lo)], m[tuple(hi)]
-        for sel, sign in ((a_in & ~b_in, 1.0), (~a_in & b_in, -1.0)):
-            idx = np.argwhere(sel).astype(np.float64)  # index in padded-lo coordinates
-            idx -= 1.0  # back to unpadded voxel index of the "lo" voxel
-            idx[:, a] += 0.5  # the face is half a voxel past the lo voxel's centre
-            centres.append(domain.origin + idx * domain.spacing)
-            nrm = np.zeros((len(idx), d))
-            nrm[:, a] = sign
-            normals.append(nrm)
-    return np.concatenate(centres), np.concatenate(normals)
+def boundary_points(domain: Domain) -> tuple[np.ndarray, np.ndarray]:
+    """The boundary quadrature points (n, d) mm and their outward unit normals (n, d): the surface elements'
+    midpoints / centroids."""
+    return domain.surface.points, domain.surface.normals
 
 
-def boundary_integral(domain: Domain, field) -> np.ndarray:
-    """Surface integral of ``field(x) . n`` over the voxel faces (midpoint rule per face), for checks.
+def boundary_integral(domain: Domain, field) -> float:
+    """Surface integral of ``field(x) . n`` over the surface (midpoint rule per element), for checks.
 
     ``field`` maps (n, d) mm to (n, d); returns the scalar flux. Exact for fields linear in x.
     """
-    c, n = boundary_faces(domain)
-    area = np.prod(domain.spacing) / domain.spacing[np.argmax(np.abs(n), axis=1)]
-    return float(np.sum((field(c) * n).sum(axis=1) * area))
+    s = domain.surface
+    return float(np.sum((field(s.points) * s.normals).sum(axis=1) * s.weights))

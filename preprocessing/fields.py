@@ -16,9 +16,24 @@ def displacement_field(model, nodal: np.ndarray) -> np.ndarray:
     """(*image shape, d) mm: u^h at every voxel centre inside the mask, NaN outside."""
     dom = model.domain
     pts = dom.inside_voxels()
-    sf = shape_functions(pts, model.nodes, model.radii, domain=dom, gradients=False)
+    # a mask voxel whose centre lies outside the smooth surface (at a convex corner the surface cuts the staircase
+    # by up to a voxel) takes the displacement of the surface point nearest it
+    gap = dom.signed_distance(pts)
+    out = gap > 0.0
+    if out.any():
+        pts = pts.copy()
+        pts[out] -= (gap[out] + 1e-3 * float(np.min(dom.spacing)))[:, None] * dom.outward_normal(pts[out])
+    sf, kept = shape_functions(pts, model.nodes, model.radii, domain=dom, gradients=False, drop_singular=True)
+    values = np.empty((len(pts), model.dim))
+    values[kept] = sf.interpolate(nodal)
+    if len(kept) < len(pts):  # too few visible nodes (a voxel in a corner): its nearest evaluated voxel's value
+        from scipy.spatial import cKDTree
+
+        lost = np.setdiff1d(np.arange(len(pts)), kept)
+        _, near = cKDTree(pts[kept]).query(pts[lost])
+        values[lost] = values[kept][near]
     field = np.full(dom.mask.shape + (model.dim,), np.nan)
-    field[dom.mask] = sf.interpolate(nodal)
+    field[dom.mask] = values
     return field
 
 

@@ -37,7 +37,11 @@ def memberships_at_points(domain, memberships_inside: np.ndarray, points, cells=
         sums = np.zeros((n, C))
         np.add.at(sums, cell_of_voxel, memberships_inside)
         cnt = np.bincount(cell_of_voxel, minlength=n)
-        return sums[cells] / cnt[cells][:, None]
+        out = sums[cells] / np.maximum(cnt[cells], 1)[:, None]
+        empty = cnt[cells] == 0  # a cut cell whose inside holds no voxel centre: its point's nearest voxel
+        if empty.any():
+            out[empty] = memberships_at_points(domain, memberships_inside, points[empty])
+        return out
     lookup = -np.ones(domain.mask.shape, np.int64)
     lookup[domain.mask] = np.arange(int(domain.mask.sum()))
     k = lookup[tuple(domain.voxel_index(points).T)]

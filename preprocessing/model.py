@@ -5,8 +5,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import boundary, fcm, integration, mass, materials, mls, nodes
-from .domain import Domain, boundary_faces, make_domain
+from . import boundary, consistency, fcm, integration, mass, materials, mls, nodes
+from .domain import Domain, boundary_points, make_domain
 from .errors import InputError
 from .image import Image
 
@@ -17,6 +17,14 @@ from .image import Image
 # steps, at 2.2 the default tolerance takes 2585 steps, at 3.8 775 (README, Known limitations). The paper's
 # (2D) models have 1.2-1.4 (Table II).
 MIN_POINTS_PER_NODE = {2: 1.5, 3: 3.0}
+# The default cell size as a fraction of the node spacing: about 2.25 integration points per interior node in 2D and
+# 4.1 in 3D, above MIN_POINTS_PER_NODE with margin (the shipped cases' choice before it became the default).
+CELL_FRACTION = {2: 2.0 / 3.0, 3: 5.0 / 8.0}
+
+
+def default_cell_size(dim: int, node_spacing: float) -> float:
+    """mm: the background cell size that follows ``node_spacing`` [mm] (CELL_FRACTION)."""
+    return CELL_FRACTION[dim] * float(node_spacing)
 
 
 @dataclass(frozen=True)
@@ -63,13 +71,9 @@ class Model:
         return len(self.points)
 
     def quadrature_warning(self) -> str | None:
-        """A one-line warning when the model has fewer than MIN_POINTS_PER_NODE[dim] integration points per node."""
-        ratio = self.n_points / max(self.n_nodes, 1)
-        least = MIN_POINTS_PER_NODE[self.dim]
-        if ratio >= least:
-            return None
-        return (f"{self.n_points} integration points for {self.n_nodes} nodes ({ratio:.2f} per node, fewer than "
-                f"{least} in {self.dim}D): spurious low-energy modes slow the relaxation; use a smaller cell_size")
+        """A one-line warning when the model has fewer than MIN_POINTS_PER_NODE[dim] integration points per node
+        (:func:`build_model` refuses such a model unless asked not to)."""
+        return quadrature_problem(self.n_points, self.n_nodes, self.dim, None)
 
     def summary(self) -> dict:
         return {
@@ -85,6 +89,46 @@ class Model:
             "dt_s": self.dt,
             "peak_loading_mm": float(np.linalg.norm(self.loading.prescribed, axis=1).max()),
         }
+
+
+def quadrature_problem(n_points: int, n_nodes: int, dim: int, cell_size: float | None) -> str | None:
+    """What is wrong with a quadrature of ``n_points`` integration points for ``n_nodes`` nodes in ``dim`` D, and
+    what to change (a smaller ``cell_size`` [mm] or more Gauss points), or None when it has at least
+    MIN_POINTS_PER_NODE[dim] per node."""
+    ratio = n_points / max(n_nodes, 1)
+    least = MIN_POINTS_PER_NODE[dim]
+    if ratio >= least:
+        return None
+    fix = "a smaller cell_size"
+    if cell_size is not None:  # the point count scales with cell_size^-d
+        fix = f"cell_size <= {cell_size * (ratio / least) ** (1.0 / dim):.3g} mm, or a larger gauss_per_cell"
+    return (f"{n_points} integration points for {n_nodes} nodes ({ratio:.2f} per node, fewer than {least} in {dim}D) "
+            f"leave near-zero-energy nodal modes that relaxation does not damp: use {fix}")
+
+
+def _drop_points(ip: integration.IntegrationPoints, kept: np.ndarray) -> integration.IntegrationPoints:
+    """The integration points ``kept`` (indices) of ``ip``, each dropped point's weight added to its nearest kept
+    point, so the weights still sum to the enclosed volume (a point of a cut cell at a convex corner can see too
+    few nodes for an MLS fit)."""
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    if len(kept) == 0:
+        raise InputError("no integration point has enough visible supporting nodes: decrease node_spacing or increase dilatation")
+    drop = np.setdiff1d(np.arange(len(ip.weights)), kept)
+    w = ip.weights[kept].copy()
+    _, near = cKDTree(ip.positions[kept]).query(ip.positions[drop])
+    np.add.at(w, near, ip.weights[drop])
+    return replace(ip, positions=ip.positions[kept], weights=w, cell=ip.cell[kept])
+
+
+def _rows(sf: mls.ShapeFunctions, keep: np.ndarray) -> mls.ShapeFunctions:
+    """The shape functions at the points where ``keep`` (P,) bool is set."""
+    counts = sf.counts()[keep]
+    pairs = np.repeat(keep, sf.counts())
+    return mls.ShapeFunctions(indptr=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), indices=sf.indices[pairs],
+                              phi=sf.phi[pairs], grad=None if sf.grad is None else sf.grad[pairs])
 
 
 # a voxel belongs to the classes to refine around where their memberships sum to at least this
@@ -127,7 +171,7 @@ def build_model(
     class_nu,
     density: float,
     node_spacing: float,
-    cell_size: float,
+    cell_size: float | None = None,
     gauss_per_cell: int = 1,
     dilatation: float = 2.0,
     visibility: bool = True,
@@ -137,14 +181,20 @@ def build_model(
     loading: dict | None = None,
     contact: bool = True,
     time_step_safety: float = 1.1,
+    check_quadrature: bool = True,
 ) -> Model:
     """Node cloud, integration grid, materials, MLS shape functions, mass, time step and loading.
 
-    ``loading`` is ``{"type": "craniotomy", "centre", "radius", "depth"}`` or
-    ``{"type": "surface-displacements", "points", "vectors", "match_distance", "path"}``. ``refine``: indices
+    ``cell_size`` [mm] defaults to :func:`default_cell_size`. A model with fewer than MIN_POINTS_PER_NODE integration
+    points per node is an InputError saying what to change (``check_quadrature=False``: built anyway, for studies
+    of that defect). ``loading`` is ``{"type": "craniotomy", "centre", "radius", "depth"}``,
+    ``{"type": "surface-displacements", "points", "vectors", "match_distance", "path"}`` or a
+    :class:`boundary.Loading` of the cloud's nodes (the cloud does not depend on the loading). ``refine``: indices
     of classes near which the nodes are at half the spacing (:func:`refinement_region`).
     """
     d = image.dim
+    if cell_size is None:
+        cell_size = default_cell_size(d, node_spacing)
     for key, val in (("node_spacing", node_spacing), ("cell_size", cell_size), ("dilatation", dilatation)):
         if not val > 0:
             raise InputError(f"[discretisation] {key} = {val}: must be > 0")
@@ -161,10 +211,45 @@ def build_model(
     if len(cloud.positions) < 2 * (d + 1):
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm leaves only {len(cloud.positions)} nodes")
     ip = integration.build_integration(domain, cell_size, gauss_per_cell)
+    if check_quadrature and (problem := quadrature_problem(len(ip.weights), len(cloud.positions), d, cell_size)):
+        raise InputError(f"[discretisation] {problem}")
     radii = mls.support_radii(cloud.positions, dilatation)
     vis = domain if visibility else None
-    sf = mls.shape_functions(ip.positions, cloud.positions, radii, domain=vis, gradients=True)
+    sf, kept = mls.shape_functions(ip.positions, cloud.positions, radii, domain=vis, gradients=True, drop_singular=True)
+    if len(kept) < len(ip.weights):
+        ip = _drop_points(ip, kept)
     node_sf = mls.shape_functions(cloud.positions, cloud.positions, radii, domain=vis, gradients=False)
+    loading = loading or {"type": "none"}
+    kind = "given" if isinstance(loading, boundary.Loading) else loading.get("type")
+    if kind == "given":  # node sets built by the caller (tests: rollers, symmetry planes)
+        ld = loading
+    elif kind == "craniotomy":
+        ld = boundary.craniotomy(cloud.positions, cloud.surface, boundary.loading_normals(domain, cloud.positions),
+                                 loading["centre"], loading["radius"], loading["depth"], anchors=boundary_points(domain)[0])
+    elif kind == "surface-displacements":
+        ld = boundary.surface_displacements(
+            cloud.positions, cloud.surface, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements")
+        )
+    elif kind == "none":
+        ld = boundary.Loading(np.zeros(len(cloud.positions), bool), np.zeros_like(cloud.positions), cloud.surface.copy())
+    else:
+        raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
+    if not contact:
+        ld = boundary.Loading(ld.loaded, ld.prescribed, np.zeros_like(ld.contact), ld.centre)
+    # the surface's quadrature points: the boundary integrals of the consistent integration, and the contact
+    # points. At a convex corner too few nodes may be visible: such a point is left to its neighbours
+    surf = domain.surface
+    bsf, bkept = mls.shape_functions(surf.points, cloud.positions, radii, domain=vis, gradients=False, drop_singular=True)
+    bx, bva = surf.points[bkept], (surf.weights[:, None] * surf.normals)[bkept]
+    # the loaded part of the surface is integrated on the loaded nodes, where its reactions act (lumped_boundary);
+    # the rest on the surface's own points (the contact points among them)
+    on_loaded = boundary.contact_points(bx, cloud.positions, cloud.surface, ld.loaded)
+    held = boundary.contact_points(bx, cloud.positions, cloud.surface, ld.contact)
+    parts = [(_rows(bsf, ~on_loaded), bva[~on_loaded])]
+    if on_loaded.any():
+        lnodes = np.flatnonzero(ld.loaded)
+        parts.append((_rows(node_sf, ld.loaded), consistency.lumped_boundary(bx[on_loaded], bva[on_loaded], cloud.positions[lnodes])))
+    sf, _ = consistency.consistent_gradients(sf, ip.positions, ip.weights, cloud.positions, parts)
     # materials (eq. 12)
     u_inside = classification.memberships[:, mask].T
     if material_sampling == "nearest":
@@ -183,26 +268,8 @@ def build_model(
             f"node at {np.round(cloud.positions[j], 3).tolist()} mm supports no integration point: "
             "decrease cell_size or increase dilatation"
         )
-    loading = loading or {"type": "none"}
-    kind = loading.get("type")
-    if kind == "craniotomy":
-        ld = boundary.craniotomy(cloud.positions, cloud.surface, boundary.loading_normals(domain, cloud.positions),
-                                 loading["centre"], loading["radius"], loading["depth"], anchors=boundary_faces(domain)[0])
-    elif kind == "surface-displacements":
-        ld = boundary.surface_displacements(
-            cloud.positions, cloud.surface, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements")
-        )
-    elif kind == "none":
-        ld = boundary.Loading(np.zeros(len(cloud.positions), bool), np.zeros_like(cloud.positions), cloud.surface.copy())
-    else:
-        raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
-    if not contact:
-        ld = boundary.Loading(ld.loaded, ld.prescribed, np.zeros_like(ld.contact), ld.centre)
-    kx = boundary.contact_points(domain, cloud.positions, cloud.surface, ld.contact)
-    csf = None
-    if len(kx):  # at a convex staircase corner too few nodes are visible: that face is left to its neighbours
-        csf, kept = mls.shape_functions(kx, cloud.positions, radii, domain=vis, gradients=False, drop_singular=True)
-        kx = kx[kept]
+    kx = bx[held]
+    csf = _rows(bsf, held) if held.any() else None
     return Model(
         dim=d,
         nodes=cloud.positions,

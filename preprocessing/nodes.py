@@ -1,7 +1,7 @@
 """The node cloud: surface nodes on the domain boundary plus interior nodes. The nodes form no elements.
 
-Surface nodes are voxel-face centres (so they lie exactly on the voxel-union boundary), thinned to the
-requested spacing; their normals come from the smoothed distance field. Interior nodes are the points
+Surface nodes are boundary quadrature points of the smooth surface (element midpoints / centroids, so they lie
+on it), thinned to the requested spacing, with their elements' normals. Interior nodes are the points
 of a regular lattice at the requested spacing lying at least ``0.4 x spacing`` inside the boundary, so no
 interior node crowds a surface node.
 """
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .domain import Domain, boundary_faces
+from .domain import Domain, boundary_points
 
 
 @dataclass(frozen=True)
@@ -57,10 +57,8 @@ def thin_points(x: np.ndarray, min_distance: float, priority: np.ndarray | None 
 
 def build_node_cloud(domain: Domain, spacing: float) -> NodeCloud:
     """Surface + interior nodes at ``spacing`` [mm]."""
-    faces, _ = boundary_faces(domain)
-    # prefer faces whose smoothed distance is closest to zero (flat parts of the boundary), then thin
-    sdf = np.abs(domain.signed_distance(faces))
-    keep = thin_points(faces, 0.75 * spacing, priority=np.round(sdf, 6))
+    faces, face_normals = boundary_points(domain)
+    keep = thin_points(faces, 0.75 * spacing)
     surf = faces[keep]
     # interior lattice, anchored on the mask's bounding box so the cloud does not depend on image padding
     inside = domain.inside_voxels()
@@ -76,7 +74,7 @@ def build_node_cloud(domain: Domain, spacing: float) -> NodeCloud:
     surface = np.zeros(len(positions), bool)
     surface[: len(surf)] = True
     normals = np.zeros_like(positions)
-    normals[: len(surf)] = domain.outward_normal(surf)
+    normals[: len(surf)] = face_normals[keep]
     return NodeCloud(positions=positions, surface=surface, normals=normals)
 
 

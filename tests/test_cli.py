@@ -69,7 +69,8 @@ def test_run_writes_results_and_recording(tiny):
         mc = f["convergence/max_displacement_change"][()]
         est = f["convergence/estimated_error"][()]
         assert len(mc) == f.attrs["steps"] and (est[-50:] < 0.02).all()
-        np.testing.assert_allclose(f["integration/weight"][()].sum(), inside.sum(), rtol=1e-12)
+        # the weights sum to the area inside the smooth surface, within a few tenths of a percent of the mask's
+        np.testing.assert_allclose(f["integration/weight"][()].sum(), inside.sum(), rtol=5e-3)
     rec = rr.chunk.RrdReader(str(out / "recording.rrd"))
     chunks = rec.stream().filter(content="/convergence/max_displacement_change", is_static=False).to_chunks()
     pairs = []
@@ -125,7 +126,6 @@ init = [0.5, 0.1, 0.9]
 
 [discretisation]
 node_spacing = 4.0
-cell_size = 3.0
 
 [loading]
 type = "craniotomy"
@@ -141,8 +141,9 @@ max_steps = 6000
 
 def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     """A small 3D ellipsoid brain (2 mm voxels, shifted origin): converges, the approximated peak equals the
-    enforced one, and the NIfTI outputs carry the input affine and the same field as result.h5. Its cell of
-    3/4 of the node spacing gives ~2.2 points per node, enough in 2D but not in 3D: the run warns."""
+    enforced one, and the NIfTI outputs carry the input affine and the same field as result.h5; the default cell
+    size (5/8 of the node spacing in 3D) needs no warning. A cell of 3/4 of the node spacing (~2.2 points per
+    node, enough in 2D but not in 3D) is refused with exit 2 before any work."""
     import nibabel as nib
 
     from app.cli import main
@@ -160,8 +161,12 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     (tmp_path / "case.toml").write_text(CASE3D.format(cx=top[0], cy=top[1], cz=top[2]))
     out = tmp_path / "out"
     assert main(["run", str(tmp_path / "case.toml"), "--out", str(out), "--quiet"]) == 0
+    assert capsys.readouterr().err.strip() == ""
+    assert main(["run", str(tmp_path / "case.toml"), "--out", str(tmp_path / "coarse"), "--quiet",
+                 "--set", "discretisation.cell_size=3.0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("warning: ") and "fewer than 3.0 in 3D" in err[0], err
+    assert len(err) == 1 and err[0].startswith("error: ") and "fewer than 3.0 in 3D" in err[0], err
+    assert not (tmp_path / "coarse" / "result.h5").exists()
     disp = nib.load(str(out / "displacement.nii.gz"))
     warped = nib.load(str(out / "warped.nii.gz"))
     np.testing.assert_allclose(disp.affine, affine)

@@ -18,18 +18,45 @@ def disc_domain(spacing=(1.0, 1.0)):
 
 
 @pytest.mark.parametrize("gauss", [1, 2, 3])
-def test_integration_weights_sum_to_the_exact_area_and_first_moments(gauss):
+def test_integration_weights_sum_to_the_enclosed_area_and_first_moments(gauss):
+    """Every point lies inside the smooth surface, the weights sum to the area it encloses exactly, and the first
+    moments are those of the enclosed region (its centroid, by the divergence theorem on the polyline) up to the
+    cut cells' share (measured 1e-4 relative)."""
     dom = disc_domain()
     ip = build_integration(dom, cell_size=3.0, gauss_per_cell=gauss)
     assert dom.contains(ip.positions).all()
     np.testing.assert_allclose(ip.weights.sum(), dom.volume, rtol=1e-12)
-    # first moments of the voxel union (exact for voxel-aligned cells)
-    exact = dom.inside_voxels().sum(axis=0) * dom.voxel_volume
-    np.testing.assert_allclose((ip.weights[:, None] * ip.positions).sum(axis=0), exact, rtol=1e-12)
+    s = dom.surface
+    # int x_a dA = (1/2) flux of x_a^2 e_a: midpoint rule per segment is exact for the quadratic along a segment
+    # only up to the segment's length squared, so compare at that level
+    a, b = s.vertices[s.elements[:, 0]], s.vertices[s.elements[:, 1]]
+    sq = (a**2 + a * b + b**2) / 3.0  # the mean of x_a^2 along each segment
+    exact = 0.5 * np.einsum("s,sd,sd->d", s.weights, sq, s.normals)
+    np.testing.assert_allclose((ip.weights[:, None] * ip.positions).sum(axis=0), exact, rtol=2e-3)
+
+
+def test_the_smooth_surface_of_a_voxelised_disc():
+    """The 0.5 iso-contour of the smoothed mask of a disc of radius 20 mm (1 mm voxels): closed (its vector areas
+    sum to zero), enclosing pi r^2 of its mean radius within 0.5 %, its points within 0.25 mm of that circle and its
+    normals within 15 degrees of the radial direction (measured 0.23 mm and 13.5 degrees: the digital disc's flat
+    runs, which a one-voxel smoothing leaves; docs/solver.md); the signed distance grid is the distance to it."""
+    x, y = np.meshgrid(np.arange(50) - 24.5, np.arange(50) - 24.5, indexing="ij")
+    dom = make_domain(x**2 + y**2 <= 20.0**2, (1.0, 1.0), (-24.5, -24.5))
+    s = dom.surface
+    np.testing.assert_allclose((s.weights[:, None] * s.normals).sum(axis=0), 0.0, atol=1e-9)
+    r = np.linalg.norm(s.points, axis=1)
+    assert np.abs(r - r.mean()).max() <= 0.25 and abs(r.mean() - 20.0) <= 0.3, (r.min(), r.max())
+    np.testing.assert_allclose(s.volume, np.pi * r.mean() ** 2, rtol=5e-3)
+    radial = s.points / r[:, None]
+    assert np.degrees(np.arccos(np.clip(np.einsum("sd,sd->s", radial, s.normals), -1, 1))).max() <= 15.0
+    g = np.linalg.norm(np.stack(np.gradient(dom.sdf, *dom.spacing)), axis=0)
+    near = np.abs(dom.sdf) < 3.0
+    np.testing.assert_allclose(g[near], 1.0, atol=0.05)
+    np.testing.assert_allclose(dom.signed_distance(s.points), 0.0, atol=0.02)
 
 
 def test_divergence_theorem_on_a_linear_field():
-    """sum_q w_q div v = flux of v through the voxel faces, v(x) = A x + b."""
+    """sum_q w_q div v = flux of v through the smooth surface, v(x) = A x + b."""
     dom = disc_domain(spacing=(0.8, 1.2))
     A = np.array([[0.3, -1.1], [0.7, 2.0]])
     ip = build_integration(dom, cell_size=2.4, gauss_per_cell=2)
@@ -59,7 +86,7 @@ def _nifti_model(tmp_path, data, affine, name):
     im = load_image(str(p))
     mask = compute_mask(im.data)
     cl = classify(im, [], mask, ["parenchyma", "ventricles", "tumour"], [0.5, 0.1, 0.9])
-    return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, 4.0, 4.0, 1, 2.0, True)
+    return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, 4.0, None, 1, 2.0, True)
 
 
 def test_flipped_or_permuted_affine_gives_the_same_world_model(tmp_path):
@@ -90,7 +117,7 @@ def phantom_model(**kw):
 
     im = Image(img, np.ones(2), np.zeros(2), np.eye(3), "phantom")
     cl = classify(im, [], mask, ["parenchyma", "ventricles", "tumour"], [0.5, 0.1, 0.9])
-    args = dict(node_spacing=4.0, cell_size=4.0, loading={"type": "craniotomy", "centre": [60.0, 28.0], "radius": 15.0, "depth": 3.0})
+    args = dict(node_spacing=4.0, loading={"type": "craniotomy", "centre": [60.0, 28.0], "radius": 15.0, "depth": 3.0})
     args.update(kw)
     return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, **args)
 
@@ -106,7 +133,7 @@ def test_stable_time_step_bounds_the_largest_eigenvalue():
     from taichi_kernels.reference import internal_forces
     from taichi_kernels.system import build_system
 
-    m = phantom_model(node_spacing=6.0, cell_size=6.0)
+    m = phantom_model(node_spacing=6.0)
     s = build_system(m, mass_scaling=False)
     n = m.n_nodes * 2
     K = np.zeros((n, n))
@@ -154,10 +181,10 @@ def test_craniotomy_direction_follows_the_surface_not_the_voxel_staircase():
     boundary face, and turns like it from face to face (within 1 degree); the skull's one-voxel normal
     turns by several degrees more at the steps, which sheared the surface layer under a 7 mm load."""
     from preprocessing.boundary import loading_normals
-    from preprocessing.domain import boundary_faces
+    from preprocessing.domain import boundary_points
 
     dom = disc_domain()
-    faces, _ = boundary_faces(dom)
+    faces, _ = boundary_points(dom)
     ring = faces[np.argsort(np.arctan2(faces[:, 1] - 29.0, (faces[:, 0] - 20.0) / 26.0 * 20.0))]
     p = (ring - [20.0, 29.0]) / [26.0, 20.0]  # ellipse centre (-10 + 30, 5 + 24), semi-axes 26 and 20 mm
     exact = p / [26.0, 20.0]

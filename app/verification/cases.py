@@ -123,9 +123,9 @@ def make_truth(spec: CaseSpec, psf_sigma_mm: float = PSF_SIGMA_MM, noise: float 
     s = noise * INTENSITY[PARENCHYMA]
     image = np.hypot(blurred + s * rng.standard_normal(mask.shape), s * rng.standard_normal(mask.shape))
     # craniotomy over the tumour: the brain-surface voxel face nearest the tumour centre
-    from preprocessing.domain import boundary_faces, make_domain
+    from preprocessing.domain import boundary_points, make_domain
 
-    faces, _ = boundary_faces(make_domain(mask, spacing, origin))
+    faces, _ = boundary_points(make_domain(mask, spacing, origin))
     centre = faces[np.argmin(np.linalg.norm(faces - np.asarray(spec.tumour_centre), axis=1))]
     return Truth(labels=labels.astype(np.int64), image=image.astype(np.float32), spacing=spacing, origin=origin, affine=affine,
                  craniotomy_centre=centre)

@@ -1,0 +1,179 @@
+"""The brain surface: a smooth sub-voxel surface of the mask, its boundary quadrature and its signed distance.
+
+The surface is the 0.5 iso-contour of the mask smoothed by a Gaussian of SURFACE_SIGMA voxels (a polyline in 2D
+from ``skimage.measure.find_contours``, a triangle surface in 3D from ``skimage.measure.marching_cubes``), not
+the union of the mask's voxels. Why: a frictionless body pressed against a staircase cannot slide along it
+(every step is a wall), so the voxel union locks the sliding that the skull allows. Smoothing a half-space's
+indicator keeps its 0.5 level on the voxel face (a flat, axis-aligned wall stays exact); on an oblique wall it
+suppresses the staircase's voxel-scale harmonics by exp(-(2 pi sigma)^2 / 2) ~ 3e-9, leaving the slope
+through the voxel centres; convex corners are rounded over about a voxel.
+
+Each segment (triangle) is one boundary quadrature point: its midpoint (centroid), outward unit normal and
+length (area). The midpoint rule integrates linear fields exactly on it, so sum_b a_b n_b = 0 and
+sum_b a_b x_b . n_b / d is the enclosed volume: the volume and boundary quadratures agree, as the consistent
+integration of :mod:`preprocessing.consistency` needs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+SURFACE_SIGMA = 1.0  # voxels: Gaussian smoothing of the mask before its 0.5 iso-contour is taken
+EXACT_BAND = 3.0  # voxels: within this distance of the surface the signed distance is exact (point-to-element)
+EXACT_NEIGHBOURS = 8  # elements (by centroid) searched for the nearest one within the band
+
+
+@dataclass(frozen=True)
+class Surface:
+    vertices: np.ndarray  # (V, d) float64 mm
+    elements: np.ndarray  # (S, d) int64, vertex ids of each segment (2D) or triangle (3D)
+    points: np.ndarray  # (S, d) float64 mm, element midpoints / centroids (the boundary quadrature points)
+    normals: np.ndarray  # (S, d) float64, unit outward normals
+    weights: np.ndarray  # (S,) float64 mm^(d-1), element lengths / areas
+    volume: float  # mm^d, the enclosed area / volume
+
+    @property
+    def dim(self) -> int:
+        return self.vertices.shape[1]
+
+
+def smoothed_mask(mask: np.ndarray, pad: int) -> np.ndarray:
+    """(*shape + 2 pad,) float64: the mask as 0/1, padded with zeros, smoothed by SURFACE_SIGMA voxels."""
+    m = np.pad(np.asarray(mask, np.float64), pad)
+    return ndimage.gaussian_filter(m, SURFACE_SIGMA, mode="constant")
+
+
+def _orient(points, normals, smooth, origin, spacing):
+    """Flip normals (in place) that point into the body: the smoothed mask a quarter voxel along them is above
+    0.5. Returns the flip mask."""
+    h = 0.25 * float(np.min(spacing))
+    probe = ((points + h * normals - origin) / spacing).T
+    flip = ndimage.map_coordinates(smooth, probe, order=1, mode="nearest") > 0.5
+    normals[flip] *= -1.0
+    return flip
+
+
+def build_surface(mask: np.ndarray, spacing, origin, pad: int = 2) -> Surface:
+    """The smooth surface of ``mask`` (*shape,) bool with voxel ``spacing`` (d,) mm and voxel 0 at ``origin``."""
+    from skimage import measure
+
+    spacing = np.asarray(spacing, np.float64)
+    origin = np.asarray(origin, np.float64)
+    d = mask.ndim
+    smooth = smoothed_mask(mask, pad)
+    sorigin = origin - pad * spacing
+    if d == 2:
+        verts, elems = [], []
+        n0 = 0
+        for c in measure.find_contours(smooth, 0.5):
+            closed = np.allclose(c[0], c[-1])
+            pts = c[:-1] if closed else c
+            if len(pts) < 3:
+                continue
+            idx = np.arange(len(pts))
+            seg = np.stack([idx, np.roll(idx, -1)], axis=1) if closed else np.stack([idx[:-1], idx[1:]], axis=1)
+            verts.append(sorigin + pts * spacing)
+            elems.append(seg + n0)
+            n0 += len(pts)
+        V = np.concatenate(verts)
+        S = np.concatenate(elems).astype(np.int64)
+        a, b = V[S[:, 0]], V[S[:, 1]]
+        t = b - a
+        w = np.linalg.norm(t, axis=1)
+        n = np.stack([t[:, 1], -t[:, 0]], axis=1)
+    else:
+        V, S, _, _ = measure.marching_cubes(smooth, 0.5, spacing=tuple(spacing))
+        V = V.astype(np.float64) + sorigin
+        S = S.astype(np.int64)
+        a, b, c = V[S[:, 0]], V[S[:, 1]], V[S[:, 2]]
+        n = np.cross(b - a, c - a)
+        w = 0.5 * np.linalg.norm(n, axis=1)
+    keep = w > 1e-12 * float(np.max(spacing)) ** (d - 1)
+    S, n, w = S[keep], n[keep], w[keep]
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    P = V[S].mean(axis=1)
+    if d == 3:  # marching cubes winds all triangles alike: orient them together, by the majority
+        flip = _orient(P, n.copy(), smooth, sorigin, spacing)
+        if flip.mean() > 0.5:
+            n = -n
+            S = S[:, ::-1]
+    else:  # contours wind one way or the other: orient each one
+        flip = _orient(P, n, smooth, sorigin, spacing)
+        S[flip] = S[flip][:, ::-1]
+    volume = float(np.sum(w * np.einsum("ij,ij->i", P, n)) / d)
+    return Surface(vertices=V, elements=S, points=P, normals=n, weights=w, volume=volume)
+
+
+def _segment_distance(x, a, b):
+    """(n,) distance from points x (n, 2) to segments a-b (n, 2)."""
+    t = b - a
+    s = np.clip(np.einsum("ij,ij->i", x - a, t) / np.maximum(np.einsum("ij,ij->i", t, t), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(x - (a + s[:, None] * t), axis=1)
+
+
+def _triangle_distance(p, a, b, c):
+    """(n,) distance from points p (n, 3) to triangles abc (n, 3 each): the closest point by Voronoi region of
+    the triangle (Ericson, Real-Time Collision Detection, 5.1.5), vectorised."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    denom = np.where(np.abs(va + vb + vc) > 0, va + vb + vc, 1e-300)
+    v, w = vb / denom, vc / denom
+    q = a + v[:, None] * ab + w[:, None] * ac  # interior of the face
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cases = [
+            ((d1 <= 0) & (d2 <= 0), a),
+            ((d3 >= 0) & (d4 <= d3), b),
+            ((d6 >= 0) & (d5 <= d6), c),
+            ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + (d1 / np.where(d1 - d3 != 0, d1 - d3, 1e-300))[:, None] * ab),
+            ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + (d2 / np.where(d2 - d6 != 0, d2 - d6, 1e-300))[:, None] * ac),
+            ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0),
+             b + ((d4 - d3) / np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) + (d5 - d6), 1e-300))[:, None] * (c - b)),
+        ]
+    done = np.zeros(len(p), bool)
+    for cond, point in cases:
+        sel = cond & ~done
+        q[sel] = point[sel]
+        done |= sel
+    return np.linalg.norm(p - q, axis=1)
+
+
+def distance_to_surface(surface: Surface, x: np.ndarray, spacing) -> np.ndarray:
+    """(n,) mm: unsigned distance from points x (n, d) mm to the surface. Exact (nearest element among the
+    EXACT_NEIGHBOURS nearest by centroid) within EXACT_BAND voxels; beyond, the distance to the nearest element
+    centroid (off by at most half an element, a voxel or less, where no contact point ever goes)."""
+    x = np.atleast_2d(x)
+    tree = cKDTree(surface.points)
+    d0, _ = tree.query(x, k=1)
+    band = np.flatnonzero(d0 < EXACT_BAND * float(np.max(spacing)))
+    out = d0.copy()
+    if len(band):
+        k = min(EXACT_NEIGHBOURS, len(surface.points))
+        _, nb = tree.query(x[band], k=k)
+        nb = nb.reshape(len(band), k)
+        xs = np.repeat(x[band], k, axis=0)
+        e = surface.elements[nb.ravel()]
+        V = surface.vertices
+        if surface.dim == 2:
+            dist = _segment_distance(xs, V[e[:, 0]], V[e[:, 1]])
+        else:
+            dist = _triangle_distance(xs, V[e[:, 0]], V[e[:, 1]], V[e[:, 2]])
+        out[band] = dist.reshape(len(band), k).min(axis=1)
+    return out
+
+
+def signed_distance_grid(mask: np.ndarray, spacing, origin, surface: Surface, pad: int) -> np.ndarray:
+    """(*shape + 2 pad,) mm: signed distance to ``surface`` at the padded grid's voxel centres, < 0 inside. The
+    sign is the smoothed mask's side of 0.5 at the centre, which is the side of its iso-contour exactly."""
+    spacing = np.asarray(spacing, np.float64)
+    smooth = smoothed_mask(mask, pad)
+    grid = np.indices(smooth.shape).reshape(mask.ndim, -1).T * spacing + (np.asarray(origin) - pad * spacing)
+    dist = distance_to_surface(surface, grid, spacing).reshape(smooth.shape)
+    return np.where(smooth > 0.5, -dist, dist)

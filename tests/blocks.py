@@ -1,0 +1,100 @@
+"""Confined-compression blocks through the whole pipeline: a box drawn in an image at any orientation to the
+voxel axes, its top face pushed in by a surface-displacement CSV, every other face on the frictionless rigid
+skull. The exact answer is the homogeneous uniaxial strain u = -delta (y' / H) e_y' (block frame: y' from the
+bottom face, e_y' its normal), for any material, since a homogeneous F has a diagonal stress in the block frame
+and the walls take only normal tractions."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+
+def rotation(dim: int, angles) -> np.ndarray:
+    """(d, d) rotation: in 2D by angles[0] [deg]; in 3D by angles (deg) about z, then y, then x."""
+    a = np.radians(np.atleast_1d(np.asarray(angles, float)))
+    if dim == 2:
+        c, s = np.cos(a[0]), np.sin(a[0])
+        return np.array([[c, -s], [s, c]])
+    a = np.concatenate([a, np.zeros(3 - len(a))])
+    cz, sz, cy, sy, cx, sx = np.cos(a[0]), np.sin(a[0]), np.cos(a[1]), np.sin(a[1]), np.cos(a[2]), np.sin(a[2])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    return Rx @ Ry @ Rz
+
+
+class Block:
+    """A box of edge lengths ``size`` (d,) mm centred at ``centre``, rotated by ``R`` (columns: the block axes in
+    world coordinates), its top face (the last block axis, high side) pushed in by ``delta`` mm."""
+
+    def __init__(self, size, R, delta, centre=None):
+        self.size = np.asarray(size, float)
+        self.R = np.asarray(R, float)
+        self.delta = float(delta)
+        self.centre = np.zeros(len(size)) if centre is None else np.asarray(centre, float)
+
+    def local(self, x):
+        """(n, d) block-frame coordinates of world points x (n, d), origin at the box's centre."""
+        return (np.atleast_2d(x) - self.centre) @ self.R
+
+    def inside(self, x):
+        return np.all(np.abs(self.local(x)) <= self.size / 2, axis=1)
+
+    def exact(self, x):
+        """(n, d) mm: the exact displacement at reference points x (n, d) mm."""
+        h = self.local(x)[:, -1] + self.size[-1] / 2
+        return -self.delta * (h / self.size[-1])[:, None] * self.R[:, -1][None, :]
+
+    def faces_near(self, x, distance):
+        """(n,) int: how many faces of the box lie within ``distance`` mm of each point."""
+        gap = self.size / 2 - np.abs(self.local(x))
+        return (gap <= distance).sum(axis=1)
+
+    def top_points(self, step):
+        """(n, d) mm: a grid of points over the top face, ``step`` mm apart."""
+        d = len(self.size)
+        axes = [np.arange(-s / 2, s / 2 + 1e-9, step) for s in self.size[:-1]]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d - 1)
+        local = np.concatenate([grid, np.full((len(grid), 1), self.size[-1] / 2)], axis=1)
+        return local @ self.R.T + self.centre
+
+
+def write_block_case(folder, block: Block, spacing: float, discretisation: dict | None = None,
+                     solver: dict | None = None, match_distance: float | None = None) -> str:
+    """The block as an .npy image (intensity 1 inside, a little texture so the classification has contrast),
+    its top-face CSV and a case file in ``folder``; one tissue class. Returns the case file's path."""
+    d = len(block.size)
+    half = np.abs(block.R) @ (block.size / 2) + 4 * spacing  # the box's world bounding box plus a margin
+    n = np.ceil(2 * half / spacing).astype(int) + 1
+    origin = block.centre - (n - 1) / 2 * spacing
+    grids = np.meshgrid(*[origin[a] + spacing * np.arange(n[a]) for a in range(d)], indexing="ij")
+    x = np.stack(grids, -1).reshape(-1, d)
+    inside = block.inside(x).reshape(tuple(n))
+    rng = np.random.default_rng(0)
+    image = np.where(inside, 1.0 + 0.05 * rng.standard_normal(inside.shape), 0.0)
+    os.makedirs(folder, exist_ok=True)
+    np.save(os.path.join(folder, "block.npy"), image)
+    np.save(os.path.join(folder, "mask.npy"), inside.astype(np.uint8))
+    pts = block.top_points(0.5 * spacing)
+    vec = np.tile(-block.delta * block.R[:, -1], (len(pts), 1))
+    names = ["x", "y", "z"][:d] + ["ux", "uy", "uz"][:d]
+    np.savetxt(os.path.join(folder, "top.csv"), np.concatenate([pts, vec], axis=1), delimiter=",",
+               header=",".join(names), comments="")
+
+    def toml(v):
+        return repr(v) if not isinstance(v, (list, tuple)) else "[" + ", ".join(map(repr, v)) + "]"
+
+    lines = ["[image]", 'path = "block.npy"', 'mask = "mask.npy"', f"spacing = {toml([spacing] * d)}",
+             f"origin = {toml(origin.tolist())}", "", "[classes]", 'names = ["tissue"]', "init = [1.0]", "",
+             "[materials]", "tissue = { E = 3000.0, nu = 0.49 }", "", "[loading]", 'type = "surface-displacements"',
+             'path = "top.csv"']
+    if match_distance is not None:
+        lines.append(f"match_distance = {match_distance!r}")
+    for name, table in (("discretisation", discretisation), ("solver", solver)):
+        if table:
+            lines += ["", f"[{name}]"] + [f"{k} = {toml(v)}" for k, v in table.items()]
+    path = os.path.join(folder, "case.toml")
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,111 @@
+"""Patch tests through the whole pipeline (image -> model -> solve -> result.h5) at the default discretisation:
+blocks drawn in an image at several orientations to the voxel axes, loaded by a surface-displacement CSV.
+
+* Linear (affine) displacement on the whole surface, no skull: the interior reproduces it exactly, because the
+  consistent integration (preprocessing/consistency.py) makes the discrete divergence theorem hold for every
+  shape function. Without it the same models were 0.005-0.009 mm off on average, 0.04-0.06 mm at most.
+* A translation of the whole surface is reproduced to 1e-6 mm.
+* Confined compression (top face pushed in, the other faces on the frictionless skull): see the last tests.
+"""
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from app.case import load_case
+from app.pipeline import prepare
+from app.run import run_case
+from tests.blocks import Block, rotation, write_block_case
+
+# (dimension, rotation angles [deg], box size [mm], voxel [mm]): axis-aligned, rotated in-plane, about oblique axes
+BLOCKS = {
+    "2d-aligned": (2, [0.0], [40.0, 30.0], 1.0),
+    "2d-30deg": (2, [30.0], [40.0, 30.0], 1.0),
+    "2d-52deg": (2, [52.0], [40.0, 30.0], 1.0),
+    "3d-oblique": (3, [20.0, 15.0, 10.0], [24.0, 21.0, 18.0], 1.5),
+}
+AFFINE = {2: np.array([[0.02, -0.01], [0.015, -0.03]]), 3: np.array([[0.02, -0.01, 0.005], [0.01, -0.03, 0.0], [0.0, 0.01, 0.025]])}
+
+
+def _surface_case(tmp_path, name, field, solver=None):
+    """The block ``name`` with ``field`` (n, d) -> (n, d) mm imposed at every surface node (the CSV lists the model's
+    own surface nodes, so the loading is the field itself) and no skull. Returns (case path, block)."""
+    dim, angles, size, voxel = BLOCKS[name]
+    block = Block(size, rotation(dim, angles), 0.0)
+    folder = str(tmp_path / name)
+    path = write_block_case(folder, block, voxel, solver=solver)
+    model = prepare(load_case(path)[0]).model
+    X = model.nodes[model.surface]
+    names = ["x", "y", "z"][:dim] + ["ux", "uy", "uz"][:dim]
+    np.savetxt(os.path.join(folder, "top.csv"), np.concatenate([X, field(X)], axis=1), delimiter=",",
+               header=",".join(names), comments="")
+    with open(path, "a") as f:
+        f.write('\n[contact]\nskull = "none"\n')
+    with open(path) as f:
+        text = f.read().replace('path = "top.csv"', 'path = "top.csv"\nmatch_distance = 1e-6')
+    with open(path, "w") as f:
+        f.write(text)
+    return path, block
+
+
+def _run(path, out):
+    case, text = load_case(path)
+    summary = run_case(case, text, str(out), progress=False)
+    with h5py.File(os.path.join(out, "result.h5")) as f:
+        X, u = f["nodes/position"][:], f["nodes/displacement"][:]
+        converged = bool(f.attrs["converged"])
+    return summary, X, u, converged
+
+
+@pytest.mark.parametrize("name", list(BLOCKS))
+def test_linear_displacement_on_the_surface_is_reproduced_inside(tmp_path, taichi_f64, name):
+    dim = BLOCKS[name][0]
+    A = AFFINE[dim]
+
+    def field(x):
+        return x @ A.T
+
+    path, _ = _surface_case(tmp_path, name, field, solver={"tolerance": 1e-7})
+    summary, X, u, converged = _run(path, tmp_path / f"{name}-out")
+    assert converged
+    err = np.linalg.norm(u - field(X), axis=1)
+    # measured 1e-6-4e-6 mm (the relaxation's own tolerance)
+    assert err.max() <= 2e-5, (err.mean(), err.max())
+
+
+@pytest.mark.parametrize("name", ["2d-30deg", "3d-oblique"])
+def test_a_translation_of_the_whole_surface_is_reproduced(tmp_path, taichi_f64, name):
+    dim = BLOCKS[name][0]
+    t = np.array([0.7, -1.2, 0.4])[:dim]
+    path, _ = _surface_case(tmp_path, name, lambda x: np.broadcast_to(t, x.shape).copy(), solver={"tolerance": 1e-6})
+    _, X, u, converged = _run(path, tmp_path / f"{name}-out")
+    assert converged
+    np.testing.assert_allclose(u, np.broadcast_to(t, u.shape), atol=1e-6, rtol=0)
+
+
+def _confined(tmp_path, angles, size=(80.0, 60.0), voxel=1.0, delta=3.0):
+    """A 2D block whose top face is pushed in by ``delta`` mm, the other faces on the frictionless skull, at the
+    default settings: errors [mm] at the nodes at least two voxels from the block's edges."""
+    block = Block(size, rotation(2, angles), delta)
+    path = write_block_case(str(tmp_path / "confined"), block, voxel)
+    _, X, u, converged = _run(path, tmp_path / "confined-out")
+    far = block.faces_near(X, 2 * voxel) <= 1
+    return converged, np.linalg.norm(u - block.exact(X), axis=1)[far]
+
+
+def test_confined_compression_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
+    """The default settings on the axis-aligned block: measured 0.071 mm mean and 0.31 mm at most, the largest
+    errors on the walls next to the corners. What is left is the contact's fixed point (see the strict xfail
+    below and docs/solver.md)."""
+    converged, err = _confined(tmp_path, [0.0])
+    assert converged
+    assert err.mean() <= 0.09 and err.max() <= 0.45, (err.mean(), err.max())
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known defect (docs/solver.md, Known limitations): the "
+                   "contact's few Gauss-Seidel passes leave the fixed point off the constrained equilibrium by the "
+                   "predictor's push, 0.05-0.17 mm at the held walls")
+def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):
+    converged, err = _confined(tmp_path, [0.0])
+    assert converged and err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
