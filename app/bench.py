@@ -68,7 +68,7 @@ def sample_bandwidth() -> float:
 def step_bytes(system, real_bytes: int) -> int:
     """The fewest bytes one relaxation step must move: every input read once, the new state written once.
 
-    Per support pair: grad phi (d reals) and the node index (4 B). Per integration point: w mu and w kappa
+    Per support pair: the trial and test gradients (2 d reals) and the node index (4 B). Per integration point: w mu and w kappa
     (2 reals, the solver's weighted moduli) and the CSR offset (4 B). Per node: u^n and u^{n-1} read,
     u^{n+1} written (3 d reals) and the mass (1 real). Per contact pair: Phi and the correction share
     (2 reals) and the node index (4 B); per contact point: its position and allowed offset (d + 1 reals)
@@ -78,7 +78,7 @@ def step_bytes(system, real_bytes: int) -> int:
     avoid them)."""
     d, nnz, Q, N = system.dim, len(system.idx), system.n_points, system.n_nodes
     K, nnzK = len(system.kx), len(system.kidx)
-    volume = nnz * (d * real_bytes + 4) + Q * (2 * real_bytes + 4) + N * (3 * d * real_bytes + real_bytes)
+    volume = nnz * (2 * d * real_bytes + 4) + Q * (2 * real_bytes + 4) + N * (3 * d * real_bytes + real_bytes)
     return volume + nnzK * (2 * real_bytes + 4) + K * ((d + 1) * real_bytes + 4)
 
 

@@ -34,6 +34,9 @@ class ShapeFunctions:
     indices: np.ndarray  # (nnz,) int64, node ids, ascending within each point
     phi: np.ndarray  # (nnz,) float64, shape function values [1]
     grad: np.ndarray | None  # (nnz, d) float64 [1/mm], gradients w.r.t. the point position; None if not asked
+    # (nnz, d) float64 [1/mm], the test functions' gradients where they differ (consistent integration,
+    # preprocessing/consistency.py); None: grad
+    test_grad: np.ndarray | None = None
 
     @property
     def n_points(self) -> int:

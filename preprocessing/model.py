@@ -128,7 +128,8 @@ def _rows(sf: mls.ShapeFunctions, keep: np.ndarray) -> mls.ShapeFunctions:
     counts = sf.counts()[keep]
     pairs = np.repeat(keep, sf.counts())
     return mls.ShapeFunctions(indptr=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), indices=sf.indices[pairs],
-                              phi=sf.phi[pairs], grad=None if sf.grad is None else sf.grad[pairs])
+                              phi=sf.phi[pairs], grad=None if sf.grad is None else sf.grad[pairs],
+                              test_grad=None if sf.test_grad is None else sf.test_grad[pairs])
 
 
 # a voxel belongs to the classes to refine around where their memberships sum to at least this
@@ -249,7 +250,7 @@ def build_model(
     if on_loaded.any():
         lnodes = np.flatnonzero(ld.loaded)
         parts.append((_rows(node_sf, ld.loaded), consistency.lumped_boundary(bx[on_loaded], bva[on_loaded], cloud.positions[lnodes])))
-    sf, _ = consistency.consistent_gradients(sf, ip.positions, ip.weights, cloud.positions, parts)
+    sf = consistency.consistent_test_gradients(sf, ip.weights, len(cloud.positions), parts)
     # materials (eq. 12)
     u_inside = classification.memberships[:, mask].T
     if material_sampling == "nearest":

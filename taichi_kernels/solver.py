@@ -232,6 +232,7 @@ class TLEDSolver:
 
         # model (static)
         self.ptr, self.idx, self.grad = field(i32, Q + 1), field(i32, nnz), vfield(r, nnz)
+        self.tgrad = vfield(r, nnz)  # the test functions' gradients (consistent integration): the forces
         # w_q mu_q and w_q kappa_q: the stress comes out already weighted. Holding w apart cost 0.8-1.1 ms of the 3D
         # force pass (same process): fast-math LLVM moved its multiply into the per-pair scatter loop
         self.wmu, self.wkappa = field(r, Q), field(r, Q)
@@ -306,7 +307,7 @@ class TLEDSolver:
         d, Q = self.d, s.n_points
         if self.chunks == 0:
             rows = np.repeat(np.arange(Q, dtype=np.int32), np.diff(s.ptr))
-            self._load(self.gradT, s.grad[s.npair])
+            self._load(self.gradT, s.tgrad[s.npair])
             self._load(self.qT, rows[s.npair])
         self._load(self.ksplit, np.array([0, *s.ksplit], np.int32))
         if self.colours:
@@ -319,7 +320,7 @@ class TLEDSolver:
         self._load(self.sdf_slope, sdf_slopes(grid.astype(self.np_real), s.sdf_spacing))  # of the values as stored
         self._load(self.wmu, s.w * s.mu)
         self._load(self.wkappa, s.w * s.kappa)
-        for name in ("ptr", "idx", "grad", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
+        for name in ("ptr", "idx", "grad", "tgrad", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
                      "cnode", "cptr", "cb", "cphi", "kx", "koff", "kptr", "kidx", "kphi", "kcoef",
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
@@ -451,7 +452,7 @@ class TLEDSolver:
         25.5 ms of the 3D step against 15.8 ms for this (same process). GPU: that gather (massively parallel, no atomics).
         Both sum in a fixed order: bitwise reproducible."""
         d = ti.static(self.d)
-        grad, wP = ti.static(self.grad, self.wP)
+        tgrad, wP = ti.static(self.tgrad, self.wP)
         nptr, gradT, qT, mass, u, f = ti.static(self.nptr, self.gradT, self.qT, self.mass, self.u, self.f)
         if ti.static(self.chunks > 0):
             qcut, nlo, nhi, noff, fbuf = ti.static(self.qcut, self.nlo, self.nhi, self.noff, self.fbuf)
@@ -468,7 +469,7 @@ class TLEDSolver:
                         ti.atomic_max(self.bad[0], q + 1)
                     for k in range(self.ptr[q], self.ptr[q + 1]):
                         r = self.idx[k] - lo + off
-                        fbuf[r] = fbuf[r] - wPq @ grad[k]  # not -=: Taichi makes that an atomic in a parallel loop
+                        fbuf[r] = fbuf[r] - wPq @ tgrad[k]  # not -=: Taichi makes that an atomic in a parallel loop
                 ti.atomic_min(self.jmin[step], jm)
         else:
             for q in range(ti.static(self.sys.n_points)):

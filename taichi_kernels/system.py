@@ -62,7 +62,8 @@ class System:
     mass: np.ndarray  # (N,) fictitious lumped mass, consistent unit Pa s^2 mm^(d-2)
     ptr: np.ndarray  # (Q+1,) int32, CSR of point supports
     idx: np.ndarray  # (nnz,) int32, node of each pair
-    grad: np.ndarray  # (nnz, d) 1/mm, grad phi_j(x_q)
+    grad: np.ndarray  # (nnz, d) 1/mm, grad phi_j(x_q) (the trial functions: F)
+    tgrad: np.ndarray  # (nnz, d) 1/mm, the test functions' gradients (the forces; consistent integration)
     w: np.ndarray  # (Q,) mm^d, quadrature weights
     mu: np.ndarray  # (Q,) Pa
     kappa: np.ndarray  # (Q,) Pa
@@ -289,6 +290,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         ptr=sf.indptr.astype(np.int32),
         idx=sf.indices.astype(np.int32),
         grad=sf.grad,
+        tgrad=sf.grad if sf.test_grad is None else sf.test_grad,
         w=model.weights,
         mu=model.mu,
         kappa=model.kappa,

@@ -19,13 +19,13 @@ KEYS = {"name", "dim", "nodes", "integration_points", "support_pairs", "steps", 
 
 def test_step_bytes_count_each_input_once(tiny):  # noqa: F811
     """The bound's bytes, from the system's own arrays: every pair's gradient and node index, every point's two
-    weighted moduli and CSR offset, the three displacement slots and the mass of every node, every contact pair's
+    weighted moduli and CSR offset (both gradients: trial and test), the three displacement slots and the mass of every node, every contact pair's
     Phi, share and index, every contact point's position, offset and CSR offset; float64 there and in float32
     (the reals halve, the indices do not)."""
     case, _ = load_case(str(tiny / "case.toml"), [])
     s = build_system(prepare(case).model)
     d, N, Q = s.dim, s.n_nodes, s.n_points
-    reals64 = (s.grad.size + 2 * Q + 3 * N * d + s.mass.size + s.kphi.size + s.kcoef.size + s.kx.size + s.koff.size)
+    reals64 = (s.grad.size + s.tgrad.size + 2 * Q + 3 * N * d + s.mass.size + s.kphi.size + s.kcoef.size + s.kx.size + s.koff.size)
     ints = s.idx.size + (s.ptr.size - 1) + s.kidx.size + (s.kptr.size - 1)
     assert s.grad.shape == (len(s.idx), d) and s.kx.shape == (len(s.koff), d)
     assert step_bytes(s, 8) == 8 * reals64 + 4 * ints
