@@ -59,7 +59,7 @@ class Model:
     loading: boundary.Loading
     domain: Domain  # the voxel-union domain and its signed distance field (the rigid skull)
     classification: Classification | None = field(default=None)
-    contact_points: np.ndarray | None = field(default=None)  # (K, d) float64 mm, boundary-face centres held by the skull
+    contact_points: np.ndarray | None = field(default=None)  # (K, d) float64 mm, surface quadrature points held by the skull
     contact_sf: mls.ShapeFunctions | None = field(default=None)  # at contact_points, values only
 
     @property

@@ -14,7 +14,7 @@
   nodal parameters are projected onto that constraint in the metric of M,
   u <- u + M^-1 Phi_B^T (Phi_B M^-1 Phi_B^T)^-1 (ubar - Phi_B u). At a fixed point M^-1 f lies in the
   range of M^-1 Phi_B^T, i.e. the constrained equilibrium (Lagrange multipliers = reactions).
-* **Contact** on approximated positions: every contact point p (the centres of the boundary voxel faces
+* **Contact** on approximated positions: every contact point p (the smooth surface's element midpoints or centroids
   next to contact nodes) must keep x_p = X_p + sum_k Phi_pk u_k inside the skull (signed distance <= its
   initial offset). A penetrating point is moved back along the skull normal by the mass-metric projection
   onto its constraint (see ``contact_rows``), one point after the other (Gauss-Seidel, so a point sees its
@@ -83,7 +83,7 @@ class System:
     cphi: np.ndarray  # (nnzC,) Phi_bj
     # contact
     knode: np.ndarray  # (Kn,) int32, contact nodes
-    kx: np.ndarray  # (Kc, d) mm, reference positions of the contact points (contact nodes, or boundary faces)
+    kx: np.ndarray  # (Kc, d) mm, reference positions of the contact points (contact nodes, or surface points)
     koff: np.ndarray  # (Kc,) mm, allowed signed distance of each contact point (initial value, >= 0)
     kptr: np.ndarray  # (Kc+1,) int32, CSR of the contact points' rows of Phi (approximated positions)
     kidx: np.ndarray  # (nnzK,) int32
@@ -132,7 +132,7 @@ def fictitious_density_scale(dt_points: np.ndarray, dt: float, safety: float) ->
 def contact_rows(model, mass, node_phi, contact):
     """Contact points (K, d) mm, their rows of Phi (CSR) and each entry's share of a correction.
 
-    The points are the model's contact points (boundary-face centres; the contact nodes for a model that
+    The points are the model's contact points (surface quadrature points; the contact nodes for a model that
     has none). A correction of point p's approximated position is spread over its supporting parameters in
     the mass metric, c_pk = (Phi_pk / m_k) / sum_l Phi_pl^2 / m_l: the smallest change of kinetic energy
     that moves the point (an impulse through the shape functions). Then the reactions are Phi_K^T n lambda,

@@ -93,13 +93,16 @@ def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel, ste
         sol.step(0.95, 0.5 * s.dt**2, ramp)
         u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp)[0]
     gap, _ = reference.contact_gaps(s, u)
-    assert (gap > -1e-3).sum() >= 5 and (gap < -2 * CONTACT_MARGIN).sum() >= 5  # in contact, and far from it
+    assert (gap > -1e-3).sum() >= 5  # in contact
+    # the 3D block's rounded top corners part from the skull (the 2D block's walls all stay held)
+    far = shape[2] > 0
+    assert not far or (gap < -2 * CONTACT_MARGIN).sum() >= 5
     np.testing.assert_allclose(sol.displacement(), u, rtol=0, atol=1e-10 * np.abs(u).max())
     # the bound is in use: the next scan leaves out the lookups of points whose bounded gap is below the margin
     K = len(s.kx)
     x = reference.contact_positions(s, sol.displacement())
     bound = sol.kglook.to_numpy()[:K] + np.abs(x - sol.kxlook.to_numpy()[:K]) @ sdf_slopes(s.sdf_grid, s.sdf_spacing)
-    assert (bound < -CONTACT_MARGIN).sum() >= 5
+    assert not far or (bound < -CONTACT_MARGIN).sum() >= 5
 
 
 def test_distance_grid_slopes_bound_the_interpolated_distance():

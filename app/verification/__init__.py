@@ -85,7 +85,7 @@ def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, n
     model = run.model
     dom = model.domain
     ld = model.loading
-    c0 = ld.centre  # the craniotomy's centre on the surface (voxel faces: the same for every node spacing)
+    c0 = ld.centre  # the craniotomy's centre on the surface (its quadrature points: the same for every node spacing)
 
     def loaded(x):
         return np.linalg.norm(x - c0, axis=1) < spec.radius

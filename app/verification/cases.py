@@ -122,7 +122,7 @@ def make_truth(spec: CaseSpec, psf_sigma_mm: float = PSF_SIGMA_MM, noise: float 
     rng = np.random.default_rng(seed)
     s = noise * INTENSITY[PARENCHYMA]
     image = np.hypot(blurred + s * rng.standard_normal(mask.shape), s * rng.standard_normal(mask.shape))
-    # craniotomy over the tumour: the brain-surface voxel face nearest the tumour centre
+    # craniotomy over the tumour: the brain-surface point nearest the tumour centre
     from preprocessing.domain import boundary_points, make_domain
 
     faces, _ = boundary_points(make_domain(mask, spacing, origin))
