@@ -3,8 +3,9 @@ blocks drawn in an image at several orientations to the voxel axes, loaded by a 
 
 * Linear (affine) displacement on the whole surface, no skull: the interior reproduces it exactly, because the
   consistent integration (preprocessing/consistency.py) makes the discrete divergence theorem hold for every
-  shape function. Without it the same models were 0.005-0.009 mm off on average, 0.04-0.06 mm at most.
-* A translation of the whole surface is reproduced to 1e-6 mm.
+  shape function (measured 2e-10-8e-10 mm at a relaxation tolerance of 1e-7 mm). Without it, 80 x 60 mm blocks
+  aligned and at 30 degrees were 0.005 / 0.009 mm off on average, 0.06 / 0.04 mm at most.
+* A translation of the whole surface is reproduced to 1e-6 mm (measured 3e-9 and 1e-8 mm).
 * Confined compression (top face pushed in, the other faces on the frictionless skull): see the last tests.
 """
 import os
@@ -70,8 +71,7 @@ def test_linear_displacement_on_the_surface_is_reproduced_inside(tmp_path, taich
     summary, X, u, converged = _run(path, tmp_path / f"{name}-out")
     assert converged
     err = np.linalg.norm(u - field(X), axis=1)
-    # measured 1e-6-4e-6 mm (the relaxation's own tolerance)
-    assert err.max() <= 2e-5, (err.mean(), err.max())
+    assert err.max() <= 1e-8, (err.mean(), err.max())
 
 
 @pytest.mark.parametrize("name", ["2d-30deg", "3d-oblique"])
@@ -95,9 +95,9 @@ def _confined(tmp_path, angles, size=(80.0, 60.0), voxel=1.0, delta=3.0):
 
 
 def test_confined_compression_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
-    """The default settings on the axis-aligned block: measured 0.071 mm mean and 0.31 mm at most, the largest
-    errors on the walls next to the corners. What is left is the contact's fixed point (see the strict xfail
-    below and docs/solver.md)."""
+    """The default settings on the axis-aligned block: measured 0.071 mm mean and 0.31 mm at most (at 30 degrees
+    0.083 and 0.49 mm), the largest errors on the walls next to the corners. What is left is the contact's fixed
+    point (see the strict xfail below and docs/solver.md)."""
     converged, err = _confined(tmp_path, [0.0])
     assert converged
     assert err.mean() <= 0.09 and err.max() <= 0.45, (err.mean(), err.max())
