@@ -99,14 +99,14 @@ def surface_displacements(nodes, surface, points, vectors, match_distance: float
     return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded)
 
 
-def contact_points(points: np.ndarray, x: np.ndarray, surface: np.ndarray, contact: np.ndarray) -> np.ndarray:
+def nearest_in(points: np.ndarray, x: np.ndarray, surface: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     """(K,) bool over the boundary quadrature points ``points`` (K, d) mm (the smooth surface's element
-    midpoints / centroids): those whose nearest surface node (``x`` (N, d) mm, ``surface`` (N,) bool) is a
-    contact node (``contact`` (N,) bool). The skull holds the approximated position of every one of them, not
-    only of the contact nodes: between nodes a node spacing apart the approximated surface would otherwise
-    bulge through the skull."""
+    midpoints / centroids): those whose nearest surface node (``x`` (N, d) mm, ``surface`` (N,) bool) is one of
+    ``nodes`` (N,) bool. With the contact nodes these are the contact points: the skull holds the approximated
+    position of every one of them, not only of the contact nodes (between nodes a node spacing apart the
+    approximated surface would otherwise bulge through the skull); with the loaded nodes, the loaded surface."""
     surf = np.flatnonzero(surface)
-    if not np.any(contact) or len(surf) == 0 or len(points) == 0:
+    if not np.any(nodes) or len(surf) == 0 or len(points) == 0:
         return np.zeros(len(points), bool)
     _, near = cKDTree(x[surf]).query(points)
-    return np.asarray(contact)[surf[near]]
+    return np.asarray(nodes)[surf[near]]

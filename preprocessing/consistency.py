@@ -31,10 +31,10 @@ def boundary_moments(boundary_sf: ShapeFunctions, vector_areas: np.ndarray, n_no
     return np.stack([np.bincount(boundary_sf.indices, weights=v[:, a], minlength=n_nodes) for a in range(vector_areas.shape[1])], 1)
 
 
-def volume_moments(sf: ShapeFunctions, weights: np.ndarray, n_nodes: int, grad: np.ndarray | None = None) -> np.ndarray:
-    """(N, d) mm^(d-1): sum_q w_q grad phi_j(x_q) (``grad`` (nnz, d), default the shape functions' own)."""
+def volume_moments(sf: ShapeFunctions, weights: np.ndarray, n_nodes: int) -> np.ndarray:
+    """(N, d) mm^(d-1): sum_q w_q grad phi_j(x_q)."""
     rows = sf.rows()
-    v = weights[rows][:, None] * (sf.grad if grad is None else grad)
+    v = weights[rows][:, None] * sf.grad
     return np.stack([np.bincount(sf.indices, weights=v[:, a], minlength=n_nodes) for a in range(v.shape[1])], 1)
 
 

@@ -244,8 +244,8 @@ def build_model(
     bx, bva = surf.points[bkept], (surf.weights[:, None] * surf.normals)[bkept]
     # the loaded part of the surface is integrated on the loaded nodes, where its reactions act (lumped_boundary);
     # the rest on the surface's own points (the contact points among them)
-    on_loaded = boundary.contact_points(bx, cloud.positions, cloud.surface, ld.loaded)
-    held = boundary.contact_points(bx, cloud.positions, cloud.surface, ld.contact)
+    on_loaded = boundary.nearest_in(bx, cloud.positions, cloud.surface, ld.loaded)
+    held = boundary.nearest_in(bx, cloud.positions, cloud.surface, ld.contact)
     parts = [(_rows(bsf, ~on_loaded), bva[~on_loaded])]
     if on_loaded.any():
         lnodes = np.flatnonzero(ld.loaded)
