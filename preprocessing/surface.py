@@ -3,10 +3,18 @@
 The surface is the 0.5 iso-contour of the mask smoothed by a Gaussian of SURFACE_SIGMA voxels (a polyline in 2D
 from ``skimage.measure.find_contours``, a triangle surface in 3D from ``skimage.measure.marching_cubes``), not
 the union of the mask's voxels. Why: a frictionless body pressed against a staircase cannot slide along it
-(every step is a wall), so the voxel union locks the sliding that the skull allows. Smoothing a half-space's
-indicator keeps its 0.5 level on the voxel face (a flat, axis-aligned wall stays exact); on an oblique wall it
-suppresses the staircase's voxel-scale harmonics by exp(-(2 pi sigma)^2 / 2) ~ 3e-9, leaving the slope
-through the voxel centres; convex corners are rounded over about a voxel.
+(every step is a wall), so the voxel union locks the sliding that the skull allows, and a surface whose normals
+still wobble with the staircase locks part of it. Smoothing a half-space's indicator keeps its 0.5 level on the
+voxel face (a flat, axis-aligned wall stays exact). A digitised oblique wall of slope p/q is a staircase of
+period q voxels, whose harmonics the smoothing suppresses by exp(-(2 pi sigma / q)^2 / 2): 0.45 at q = 5 for
+sigma = 1, 0.17 for sigma = 1.5. Curved outlines shrink by about sigma^2 / (2 R) (the heat flow's curvature
+motion) and convex corners are rounded over about 2 sigma.
+
+Measured on digitised discs (4 random sub-voxel offsets each; voxels): the normals' rms error is 5.8-6.4 deg at
+sigma = 1 and 2.8-3.8 deg at 1.5 (radii 6-40), the mean radius 0.03 / 0.06 short at radius 20 and 0.08 / 0.19 at
+radius 6. At sigma = 1 the verification cases' brains slid 0.64-0.72 x as far along the skull as a
+finite-element model of the true smooth outline; at 1.5, 0.95-1.01 x, as far as the same mesh-free model given
+the true outline itself (1.03 x, case 1): what is left is no longer the surface (README, Verification).
 
 Each segment (triangle) is one boundary quadrature point: its midpoint (centroid), outward unit normal and
 length (area). The midpoint rule integrates linear fields exactly on it, so sum_b a_b n_b = 0 and
@@ -21,7 +29,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-SURFACE_SIGMA = 1.0  # voxels: Gaussian smoothing of the mask before its 0.5 iso-contour is taken
+SURFACE_SIGMA = 1.5  # voxels: Gaussian smoothing of the mask before its 0.5 iso-contour is taken (see above)
 EXACT_BAND = 3.0  # voxels: within this distance of the surface the signed distance is exact (point-to-element)
 EXACT_NEIGHBOURS = 8  # elements (by centroid) searched for the nearest one within the band
 

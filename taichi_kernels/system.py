@@ -25,7 +25,7 @@
   (move only while penetrating), which ends the step feasible. Kaczmarz alone lands on *a* feasible point,
   not the nearest, so its fixed point depends on the size of the predictor's push beta M^-1 f: the converged
   state moved 0.013 mm with dt / sqrt(2), and at a 1.65x longer step the contact nodes rattled (a cycle of
-  ~0.015 mm per step that both termination checks missed; session 10). Holding the faces, not only the nodes
+  ~0.015 mm per step that both termination checks missed). Holding the faces, not only the nodes
   a node spacing apart, keeps the approximated surface from
   bulging through the skull between nodes.
 """
@@ -41,7 +41,7 @@ import numpy as np
 # the same step counts (850, 775); one alone leaves the curved-wall test's slow fight
 PROJECTION_SWEEPS = 2
 # passes over the contact points per alternation: projected Gauss-Seidel on the step's corrections, then in the
-# last pass of the last alternation plain Kaczmarz (feasibility). Measured (session 10): one PGS pass per
+# last pass of the last alternation plain Kaczmarz (feasibility). Measured: one PGS pass per
 # alternation (no Kaczmarz) left the phantom and curved-wall tests 0.003-0.015 mm inside the skull; two,
 # ending with Kaczmarz, hold them within 1e-3 mm, as three do, and the verify cases converge in 1150 / 875 /
 # 1175 steps (2000 / 1325 / 1900 with Kaczmarz alone, which needed the point-wise time-step bound). They cost

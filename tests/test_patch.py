@@ -95,8 +95,8 @@ def _confined(tmp_path, angles, size=(80.0, 60.0), voxel=1.0, delta=3.0):
 
 
 def test_confined_compression_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
-    """The default settings on the axis-aligned block: measured 0.071 mm mean and 0.31 mm at most (at 30 degrees
-    0.083 and 0.49 mm), the largest errors on the walls next to the corners. What is left is the contact's fixed
+    """The default settings on the axis-aligned block: measured 0.075 mm mean and 0.42 mm at most (at 30 degrees
+    0.063 and 0.36 mm), the largest errors on the walls next to the corners. What is left is the contact's fixed
     point (see the strict xfail below and docs/solver.md)."""
     converged, err = _confined(tmp_path, [0.0])
     assert converged

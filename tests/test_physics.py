@@ -255,6 +255,6 @@ def test_two_integration_points_per_node_relax_fast_and_eq9_holds(taichi_f64):
     assert tight.steps <= 2500, tight.steps
     _, loose = _demo_relax(0.01)
     err = np.linalg.norm(m.node_sf.interpolate(loose.nodal) - m.node_sf.interpolate(tight.nodal), axis=1)
-    assert err.max() <= 0.01, err.max()  # measured 0.0034 mm (0.0058 before session 10)
+    assert err.max() <= 0.01, err.max()  # measured 0.0034 mm
     with pytest.raises(InputError, match="fewer than 1.5 in 2D"):
         _demo_relax(1e-5, ["discretisation.cell_size=3.0"])

@@ -37,18 +37,19 @@ def test_integration_weights_sum_to_the_enclosed_area_and_first_moments(gauss):
 
 def test_the_smooth_surface_of_a_voxelised_disc():
     """The 0.5 iso-contour of the smoothed mask of a disc of radius 20 mm (1 mm voxels): closed (its vector areas
-    sum to zero), enclosing pi r^2 of its mean radius within 0.5 %, its points within 0.25 mm of that circle and its
-    normals within 15 degrees of the radial direction (measured 0.23 mm and 13.5 degrees: the digital disc's flat
-    runs, which a one-voxel smoothing leaves; docs/solver.md); the signed distance grid is the distance to it."""
+    sum to zero), enclosing pi r^2 of its mean radius within 0.5 %, its points within 0.15 mm of that circle and its
+    normals within 7 degrees of the radial direction (measured 0.135 mm and 5.6 degrees, rms 3.0; with a one-voxel
+    smoothing 0.23 mm and 13.5 degrees: the digital disc's flat runs; docs/solver.md); the signed distance grid is
+    the distance to it."""
     x, y = np.meshgrid(np.arange(50) - 24.5, np.arange(50) - 24.5, indexing="ij")
     dom = make_domain(x**2 + y**2 <= 20.0**2, (1.0, 1.0), (-24.5, -24.5))
     s = dom.surface
     np.testing.assert_allclose((s.weights[:, None] * s.normals).sum(axis=0), 0.0, atol=1e-9)
     r = np.linalg.norm(s.points, axis=1)
-    assert np.abs(r - r.mean()).max() <= 0.25 and abs(r.mean() - 20.0) <= 0.3, (r.min(), r.max())
+    assert np.abs(r - r.mean()).max() <= 0.15 and abs(r.mean() - 20.0) <= 0.3, (r.min(), r.max())
     np.testing.assert_allclose(s.volume, np.pi * r.mean() ** 2, rtol=5e-3)
     radial = s.points / r[:, None]
-    assert np.degrees(np.arccos(np.clip(np.einsum("sd,sd->s", radial, s.normals), -1, 1))).max() <= 15.0
+    assert np.degrees(np.arccos(np.clip(np.einsum("sd,sd->s", radial, s.normals), -1, 1))).max() <= 7.0
     g = np.linalg.norm(np.stack(np.gradient(dom.sdf, *dom.spacing)), axis=0)
     near = np.abs(dom.sdf) < 3.0
     np.testing.assert_allclose(g[near], 1.0, atol=0.05)

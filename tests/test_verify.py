@@ -41,6 +41,80 @@ def test_conforming_mesh_follows_every_label_interface(h_max):
         assert len(mesh.triangles) < 0.8 * 2 * (labels > 0).sum()
 
 
+def _two_tissue_anatomy():
+    """An ellipse (the outline) holding a smaller ellipse (a ventricle) and a disc (a tumour)."""
+    from app.verification.geometry import Anatomy, resample_closed
+
+    a = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
+    outline = resample_closed(np.stack([30 * np.cos(a), 22 * np.sin(a)], 1), 0.5)
+    ventricle = resample_closed(np.stack([-8 + 6 * np.cos(a), 3 * np.sin(a)], 1), 0.5)
+    return Anatomy(brain=outline, ventricles=(ventricle,), tumour_centre=np.array([12.0, 4.0]), tumour_radius=5.0)
+
+
+@pytest.mark.parametrize("h_max, h_curve", [(8.0, 1.0), (4.0, 0.25)])
+def test_curve_mesh_follows_every_true_curve(h_max, h_curve):
+    """Every triangle lies in one tissue, and the triangles of each tissue fill its curve's polygon exactly."""
+    from app.verification.geometry import chords, curve_mesh, polygon_area
+
+    true = _two_tissue_anatomy()
+    mesh = curve_mesh(true, h_max, h_curve)
+    p = mesh.points[mesh.triangles]
+    area2 = (p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1]) - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1])
+    assert np.all(area2 > 0)
+    area = np.bincount(mesh.label, weights=area2 / 2, minlength=4)
+    outline, ventricle, tumour = (polygon_area(chords(c, h_curve)) for c in true.curves())
+    np.testing.assert_allclose(area[1:].sum(), outline, rtol=1e-12)
+    np.testing.assert_allclose([area[2], area[3]], [ventricle, tumour], rtol=1e-12)
+    rng = np.random.default_rng(0)
+    for _ in range(3):  # points spread over each triangle see its label (the true curves, between chords: not tested)
+        x = np.einsum("mk,mkd->md", rng.dirichlet([1, 1, 1], len(p)), p)
+        far = np.min([np.min(np.linalg.norm(x[:, None] - c[None, ::4], axis=2), axis=1) for c in true.curves()], axis=0) > 1.0
+        np.testing.assert_array_equal(true.labels_at(x[far]), mesh.label[far])
+    # the chords along the curves: h_curve long (about), the interior coarser
+    edge = np.linalg.norm(p[:, 1] - p[:, 0], axis=1)
+    assert edge.max() > 2 * h_curve
+
+
+def test_true_skull_is_the_signed_distance_to_the_outline():
+    """The skull's spline of the outline's signed distance: zero on the outline, -r/+r a distance r in/out along
+    the normal, with a unit gradient normal to the outline (an ellipse, its normal known in closed form)."""
+    from app.verification.fe import SplineField
+
+    true = _two_tissue_anatomy()
+    skull = SplineField(*true.skull_grid())
+    a = np.linspace(0.1, 2 * np.pi, 37)
+    x = np.stack([30 * np.cos(a), 22 * np.sin(a)], 1)
+    n = np.stack([np.cos(a) / 30, np.sin(a) / 22], 1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    for r in (0.0, -1.0, 1.5):
+        g, grad, _ = skull.evaluate(x + r * n)
+        np.testing.assert_allclose(g, r, atol=2e-3)  # the 0.5 mm chords' sagitta is < 1.1e-3 mm here
+        np.testing.assert_allclose(grad, n, atol=1e-2)
+
+
+def test_fe_interpolation_takes_points_just_outside_a_chord_to_the_boundary():
+    """Points on a curved outline lie a chord's sagitta outside the mesh of its chords: they take the value at
+    the nearest boundary point (a linear field is reproduced there); points inside are untouched."""
+    from app.verification.fe import FEModel, SplineField
+    from app.verification.geometry import curve_mesh
+
+    true = _two_tissue_anatomy()
+    mesh = curve_mesh(true, 8.0, 2.0)
+    far = SplineField(np.full((20, 20), -100.0), [-60.0, -60.0], [8.0, 8.0])
+    fem = FEModel(mesh, [0.0, 3000.0, 10.0, 6000.0], [0.3, 0.49, 0.1, 0.49], far, lambda x: np.zeros(len(x), bool), lambda x: 0 * x, order=1)
+    a = np.linspace(0.05, 2 * np.pi, 200)
+    on = np.stack([30 * np.cos(a), 22 * np.sin(a)], 1)
+    moved_to, moved = fem.inside(on)
+    assert moved.mean() > 0.5 and np.linalg.norm(moved_to - on, axis=1).max() < 0.05
+    inner = 0.9 * on
+    np.testing.assert_array_equal(fem.inside(inner)[0], inner)
+
+    class Linear:
+        displacement = fem.X @ np.array([[0.01, 0.02], [-0.03, 0.005]]).T
+
+    np.testing.assert_allclose(fem.interpolate(Linear, on), moved_to @ np.array([[0.01, 0.02], [-0.03, 0.005]]).T, atol=1e-12)
+
+
 def test_fe_stress_and_tangent_are_the_derivatives_of_the_energy():
     rng = np.random.default_rng(0)
     F = np.eye(2)[:, :, None] + 0.2 * rng.standard_normal((2, 2, 7))
@@ -91,27 +165,38 @@ def ci_verify(tmp_path_factory):
 
 def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby) at the verify default
-    (1.3 mm nodes, 1 mm cells, FCM fuzziness 1.5): the mesh-free model converges within the paper's 2000 steps;
-    the FE model holds every contact node on the skull; the differences stay at the level measured when this
-    test was written (0.041 mm average, 0.37 mm maximum against the coarsest FE mesh, 1150 steps; 2000 before
-    session 10's time step and contact projection, with the same differences). At the
-    3 mm nodes of the verify default before session 10: 0.104 mm average, 0.70 mm maximum, 700 steps (0.18 /
-    1.07 mm and 1950 steps before contact held the boundary faces)."""
+    (1.3 mm nodes, 1 mm cells, FCM fuzziness 1.5), against the FE model of the true smooth anatomy (1 mm chords):
+    the mesh-free model converges within the paper's 2000 steps, the FE model holds every contact node on the
+    skull, and the differences stay at the level measured when this test was written (0.027 mm average, 0.30 mm
+    maximum, 1400 steps; with the surface smoothed by one voxel instead of 1.5, 0.063 / 0.32 mm)."""
     out, r = ci_verify
-    assert r.run.converged and r.run.steps <= 1500, r.run.steps
+    assert r.run.converged and r.run.steps <= 1800, r.run.steps
     assert r.fe_solution.max_penetration <= 1e-3
-    # the paper's Table II bar; the FE mesh follows the voxel union, the mesh-free model the smooth surface, which
-    # adds their geometric difference (0.048 mm average, 0.389 mm maximum measured)
-    assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.45, (r.diff.mean(), r.diff.max())
-    # the peak enforced displacement reaches both models
-    # the craniotomy's centre is a point of the mesh-free model's smooth surface, not an FE node: the FE peak is
-    # within 1 % of the depth (measured 5.780 mm for 5.75)
+    assert r.diff.mean() <= 0.035 and r.diff.max() <= 0.4, (r.diff.mean(), r.diff.max())
+    # the peak enforced displacement reaches both models (the craniotomy's centre is a point of the mesh-free
+    # model's surface, not an FE node: measured 5.79 mm for 5.75)
     assert np.linalg.norm(r.fe_solution.displacement, axis=1).max() == pytest.approx(r.spec.depth, rel=0.01)
     for name in ("verify.md", "table1.csv", "table2.csv", "figure9.png", "figure10.png", "recording.rrd"):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     with open(os.path.join(out, "table2.csv")) as f:
         row = next(csv.DictReader(f))
     assert float(row["mean_difference_mm"]) == pytest.approx(r.diff.mean(), abs=1e-4)
+    assert float(row["sliding_ratio"]) == pytest.approx(r.sliding["meshfree"] / r.sliding["fe"], abs=1e-3)
+
+
+def test_ci_verify_boundary_slides_along_the_skull_as_far_as_in_the_fe_model(ci_verify):
+    """The mean tangential displacement along the skull (outside the craniotomy) is within 10 % of the true-geometry
+    FE model's (measured 0.95 x: 0.182 against 0.191 mm; 0.64 x with the surface smoothed by one voxel). The FE
+    model meshed on the voxel union of the same mask (on the mesh-free model's smooth skull) slides less, its
+    staircase catching on the skull (measured 0.171 mm), and lies 0.029 mm (average) / 0.26 mm (maximum) from
+    the true-geometry FE model, about as far as the mesh-free model."""
+    out, r = ci_verify
+    sl = r.sliding
+    assert sl["fe"] > 0.1  # mm: the craniotomy makes the brain slide
+    assert 0.9 <= sl["meshfree"] / sl["fe"] <= 1.1, sl
+    assert sl["fe_voxel"] < 0.95 * sl["fe"], sl
+    assert 0.01 < r.fe_voxel_difference[0] < 0.05, r.fe_voxel_difference
+    assert "FE on the voxel union" in open(os.path.join(out, "verify.md")).read()
 
 
 def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
@@ -173,7 +258,8 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
 
 
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
-    """The paper's Table II bar (average <= 0.05 mm, maximum <= 0.6 mm over every FE node) and its 2000 steps."""
+    """The paper's Table II bar (average <= 0.05 mm, maximum <= 0.6 mm over every FE node of the true-geometry
+    FE model) and its 2000 steps."""
     _, r = ci_verify
     assert r.run.steps <= 2000
     assert r.diff.mean() <= 0.05 and r.diff.max() <= 0.6

@@ -1,11 +1,14 @@
-"""`mtled verify`: the fuzzy mesh-free model against a finite-element model built from a hard segmentation
-of the same case (paper §5: Tables I and II, Figures 9 and 10), plus the studies that explain the numbers.
+"""`mtled verify`: the fuzzy mesh-free model against a finite-element model of the true geometry and labels
+(paper §5: Tables I and II, Figures 9 and 10), plus the studies that explain the numbers.
 
-Per case (``cases.CASES``): render the image from known labels, run the mesh-free model through the normal
-pipeline (``run_case``, so DIR/<case>/ holds the usual result.h5 and recording.rrd), solve the FE model on
-the true labels with h-refinement until the strain energy changes by < 1 % (Table I), and compare the two
-displacements at every FE node (Table II). Writes DIR/verify.md (all tables), table1.csv, table2.csv, budget.csv,
-studies.csv, figure9.png, figure10.png and recording.rrd.
+Per case (``cases.CASES``): render the image from a known anatomy of smooth curves (geometry.py), run the
+mesh-free model through the normal pipeline (``run_case``, so DIR/<case>/ holds the usual result.h5 and
+recording.rrd), solve the FE model meshed on the true curves with h-refinement until the strain energy changes
+by < 1 % (Table I), and compare the two displacements at every FE node (Table II), with the tangential sliding
+of the boundary along the skull in both. An FE model on the voxel union of the mask (the staircase a
+segmentation gives) is solved too, and its difference from the true-geometry FE model reported: what meshing a
+segmentation costs. Writes DIR/verify.md (all tables), table1.csv, table2.csv, budget.csv, studies.csv,
+figure9.png, figure10.png and recording.rrd.
 """
 from __future__ import annotations
 
@@ -22,11 +25,15 @@ from preprocessing.mls import shape_functions
 
 from . import cases as vc
 from .fe import FEModel, SplineField, TriMesh, conforming_mesh
+from .geometry import SEGMENT_MM, curve_mesh
 
 J_PER_M = 1e-6  # Pa mm^2 per mm of thickness -> J per metre of thickness (the unit of the paper's Table I)
 E_LABEL = np.array([0.0, 3000.0, 10.0, 6000.0])  # Pa, by label (outside, parenchyma, ventricles, tumour)
 NU_LABEL = np.array([0.3, 0.49, 0.1, 0.49])
 SHARP_PSF_MM = 0.5  # mm, the image-blur study's point-spread function (the cases use vc.PSF_SIGMA_MM)
+# mm, the FE mesh's chord length along the true curves at the first refinement level (halved at each level):
+# every second vertex of the true polygons, which lie within 0.025 mm of a 5 mm radius (geometry.chords)
+FE_CURVE_MM = 2 * SEGMENT_MM
 
 
 @dataclass
@@ -34,7 +41,7 @@ class CaseResult:
     spec: vc.CaseSpec
     truth: vc.Truth
     run: object  # app.run.RunSummary of the mesh-free model
-    fe_levels: list = field(default_factory=list)  # [(h_max mm, elements, nodes, energy J/m, s, Newton its, penetration mm)]
+    fe_levels: list = field(default_factory=list)  # [(h_max mm, h_curve mm, elements, nodes, energy J/m, s, Newton its, penetration mm)]
     fe: object = None  # the finest FEModel
     fe_solution: object = None
     diff: np.ndarray = None  # (n_fe_nodes,) mm, |u_meshfree - u_fe| at every FE node
@@ -43,6 +50,9 @@ class CaseResult:
     area_mean: float = None  # mm, mean of diff_map over the voxels (area-weighted)
     fe_coarse_error: tuple = None  # (mean, max) mm, coarsest FE level against the finest, at its nodes
     area_change: dict = None  # {"fe", "meshfree"}: (4,) mm^2 per label (outside, parenchyma, ventricles, tumour), see area_budget
+    sliding: dict = None  # {"fe", "meshfree", "fe_voxel"}: mm, mean |u . t| along the skull (boundary_sliding)
+    fe_voxel: tuple = None  # (FEModel, FESolution) on the voxel union of the mask
+    fe_voxel_difference: tuple = None  # (mean, max) mm, |u_fe_voxel - u_fe| at the voxel centres
 
 
 def meshfree_at(run, x: np.ndarray) -> np.ndarray:
@@ -62,12 +72,11 @@ def meshfree_at(run, x: np.ndarray) -> np.ndarray:
 
 
 def meshfree_area_change(run, truth: vc.Truth) -> np.ndarray:
-    """(4,) mm^2 per true label: sum_q w_q (J_q - 1) over the integration points lying in that label's voxels
-    (the voxel that contains the point, as for the materials), J_q = det(I + grad u^h) at the point."""
+    """(4,) mm^2 per true label: sum_q w_q (J_q - 1) over the integration points in that label (the true anatomy
+    at the point; 0: points of the mesh-free domain outside the true outline), J_q = det(I + grad u^h)."""
     m = run.model
     F = np.eye(m.dim) + m.sf.gradient(run.nodal)
-    onehot = (truth.labels[truth.mask][:, None] == np.arange(4)[None, :]).astype(np.float64)
-    label = np.argmax(memberships_at_points(m.domain, onehot, m.points), axis=1)
+    label = truth.anatomy.labels_at(m.points)
     return np.bincount(label, weights=m.weights * (np.linalg.det(F) - 1.0), minlength=4)
 
 
@@ -80,12 +89,11 @@ def area_budget(res: CaseResult) -> dict:
 
 
 def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL) -> FEModel:
-    """The FE model of a case on ``mesh``, with the mesh-free model's skull, craniotomy centre and normals,
-    so both solve the same boundary-value problem."""
+    """The FE model of a case on a voxel-union ``mesh``, with the mesh-free model's skull, craniotomy centre and
+    normals, so both solve the same boundary-value problem on the geometry the mask gives."""
     model = run.model
     dom = model.domain
-    ld = model.loading
-    c0 = ld.centre  # the craniotomy's centre on the surface (its quadrature points: the same for every node spacing)
+    c0 = model.loading.centre  # the craniotomy's centre on the surface (its quadrature points: the same for every node spacing)
 
     def loaded(x):
         return np.linalg.norm(x - c0, axis=1) < spec.radius
@@ -98,24 +106,47 @@ def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, n
     return FEModel(mesh, E, nu, skull, loaded, prescribe, order=order)
 
 
-def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float = 0.01, min_levels: int = 3, log=print):
-    """Table I: h-refinement of the FE mesh (largest interior edge h_max, h_max/2, ...; the boundary and
-    the tissue interfaces stay at voxel resolution, the geometry's own) until the strain energy changes by
-    less than ``energy_tol`` (at least ``min_levels`` meshes, so the table shows a sequence). (Uniform refinement of the boundary layer is not used: half-voxel elements on
-    the staircase invert where the boundary slides along the smooth skull.)"""
+def true_skull(truth: vc.Truth) -> SplineField:
+    """The rigid skull of the true geometry: the signed distance to the true brain outline (a cubic spline)."""
+    return SplineField(*truth.anatomy.skull_grid())
+
+
+def true_fe_model(mesh: TriMesh, truth: vc.Truth, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL) -> FEModel:
+    """The FE model of a case on a ``mesh`` of the true anatomy (geometry.curve_mesh), on the true skull (the
+    outline). The enforced craniotomy displacement is the mesh-free model's field, the same function of position
+    (its centre, profile and normal directions), evaluated at the FE model's boundary nodes within the radius:
+    the two models get the same loading data, as both would from a measured craniotomy."""
+    model = run.model
+    dom = model.domain
+    c0 = model.loading.centre
+
+    def loaded(x):
+        return np.linalg.norm(x - c0, axis=1) < spec.radius
+
+    def prescribe(x):
+        s = np.linalg.norm(x - c0, axis=1)
+        return -loading_normals(dom, x) * craniotomy_profile(s, spec.radius, spec.depth)[:, None]
+
+    return FEModel(mesh, E, nu, true_skull(truth), loaded, prescribe, order=order)
+
+
+def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float = 0.01, min_levels: int = 2, log=print):
+    """Table I: h-refinement of the FE mesh of the true anatomy (chords FE_CURVE_MM along the curves and
+    elements up to h_max inside, both halved at each level) until the strain energy changes by less than
+    ``energy_tol`` (at least ``min_levels`` meshes, so the table shows a sequence)."""
     prev = None
     first = None
     for level in range(max_levels):
-        h = h_max / 2**level
-        mesh = conforming_mesh(res.truth.labels, res.truth.spacing, res.truth.origin, h)
+        h, hc = h_max / 2**level, FE_CURVE_MM / 2**level
+        mesh = curve_mesh(res.truth.anatomy, h, hc)
         t0 = time.perf_counter()
-        fem = fe_model(mesh, res.run, res.spec)
+        fem = true_fe_model(mesh, res.truth, res.run, res.spec)
         sol = fem.solve()
         dt = time.perf_counter() - t0
         W = sol.strain_energy * J_PER_M
-        res.fe_levels.append((h, len(mesh.triangles), len(sol.nodes), W, dt, sol.newton_iterations, sol.max_penetration))
-        log(f"  FE h_max {h:g} mm: {len(mesh.triangles)} quadratic triangles, {len(sol.nodes)} nodes, strain energy {W:.5f} J/m, "
-            f"{sol.load_steps} load steps, {sol.newton_iterations} Newton iterations, {dt:.1f} s")
+        res.fe_levels.append((h, hc, len(mesh.triangles), len(sol.nodes), W, dt, sol.newton_iterations, sol.max_penetration))
+        log(f"  FE h_max {h:g} mm, chords {hc:g} mm: {len(mesh.triangles)} quadratic triangles, {len(sol.nodes)} nodes, "
+            f"strain energy {W:.5f} J/m, {sol.load_steps} load steps, {sol.newton_iterations} Newton iterations, {dt:.1f} s")
         if first is None:
             first = (fem, sol)
         res.fe, res.fe_solution = fem, sol
@@ -125,6 +156,44 @@ def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float =
     if first[0] is not res.fe:  # the FE model's own discretisation error: coarsest level vs finest
         e = np.linalg.norm(first[1].displacement - res.fe.interpolate(res.fe_solution, first[1].nodes), axis=1)
         res.fe_coarse_error = (float(e.mean()), float(e.max()))
+
+
+def solve_voxel_fe(res: CaseResult, h_max: float, log=print):
+    """The FE model on the voxel union of the mask (edges along the voxel faces, fe.conforming_mesh), and its
+    difference from the true-geometry FE model at the voxel centres: what a segmentation's staircase costs."""
+    t0 = time.perf_counter()
+    mesh = conforming_mesh(res.truth.labels, res.truth.spacing, res.truth.origin, h_max)
+    fem = fe_model(mesh, res.run, res.spec)
+    sol = fem.solve()
+    res.fe_voxel = (fem, sol)
+    vox = res.truth.origin + np.argwhere(res.truth.mask) * res.truth.spacing
+    d = np.linalg.norm(fem.interpolate(sol, vox) - res.fe.interpolate(res.fe_solution, vox), axis=1)
+    res.fe_voxel_difference = (float(d.mean()), float(d.max()))
+    log(f"  FE on the voxel union (h_max {h_max:g} mm, {len(mesh.triangles)} triangles, {time.perf_counter() - t0:.1f} s) against "
+        f"the true geometry's, at the voxel centres: average {d.mean():.4f} mm, maximum {d.max():.4f} mm")
+
+
+def boundary_sliding(res: CaseResult) -> dict:
+    """Mean tangential displacement |u . t| [mm] along the skull (the boundary outside the craniotomy) in each model:
+    at the true-geometry FE model's contact nodes for it and for the mesh-free model, at the voxel-union FE model's
+    own contact nodes for that one; t is the true outline's tangent (from the true skull's gradient)."""
+    skull = true_skull(res.truth)
+
+    def tangent(x):
+        n = skull.evaluate(x)[1]
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        return np.stack([-n[:, 1], n[:, 0]], axis=1)
+
+    fe, sol = res.fe, res.fe_solution
+    x = fe.X[fe.contact]
+    t = tangent(x)
+    out = {"fe": float(np.mean(np.abs(np.sum(sol.displacement[fe.contact] * t, axis=1)))),
+           "meshfree": float(np.mean(np.abs(np.sum(meshfree_at(res.run, x) * t, axis=1))))}
+    if res.fe_voxel is not None:
+        vf, vs = res.fe_voxel
+        xv = vf.X[vf.contact]
+        out["fe_voxel"] = float(np.mean(np.abs(np.sum(vs.displacement[vf.contact] * tangent(xv), axis=1))))
+    return out
 
 
 def compare(res: CaseResult):
@@ -140,6 +209,7 @@ def compare(res: CaseResult):
     res.fe_field, res.diff_map = fe_field, dmap
     res.area_mean = float(np.nanmean(dmap))  # area-weighted: the FE nodes crowd at interfaces
     res.area_change = area_budget(res)
+    res.sliding = boundary_sliding(res)
 
 
 def prepare_case(spec: vc.CaseSpec, case_dir: str, psf_sigma_mm: float = vc.PSF_SIGMA_MM):
@@ -170,7 +240,7 @@ def run_meshfree(case_path: str, case_dir: str, overrides=(), write=True, member
 
 
 def run_verify(out: str, specs=vc.CASES, h_max: float = 16.0, max_levels: int = 3, studies: bool = True, log=print,
-               overrides=()) -> list:
+               overrides=(), voxel_fe: bool = True) -> list:
     """Tables I and II (and the studies) for ``specs``; ``overrides`` (KEY=VALUE) change the mesh-free cases."""
     os.makedirs(out, exist_ok=True)
     results = []
@@ -183,9 +253,14 @@ def run_verify(out: str, specs=vc.CASES, h_max: float = 16.0, max_levels: int = 
             f"converged {run.converged}, {time.perf_counter() - t0:.1f} s")
         res = CaseResult(spec=spec, truth=truth, run=run)
         solve_fe(res, h_max, max_levels, log=log)
+        if voxel_fe:
+            solve_voxel_fe(res, h_max, log=log)
         compare(res)
+        sl = res.sliding
         log(f"  difference at {len(res.diff)} FE nodes: average {res.diff.mean():.4f} mm, maximum {res.diff.max():.4f} mm "
-            f"(area-weighted average {res.area_mean:.4f} mm)")
+            f"(area-weighted average {res.area_mean:.4f} mm); sliding along the skull: FE {sl['fe']:.3f} mm, "
+            f"mesh-free {sl['meshfree']:.3f} mm ({sl['meshfree'] / sl['fe']:.2f} x)"
+            + (f", FE on the voxel union {sl['fe_voxel']:.3f} mm" if "fe_voxel" in sl else ""))
         results.append(res)
     study_rows = run_studies(results[0], out, log) if studies else []
     from .report import write_reports
@@ -222,7 +297,7 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     def spacing(h, cell):
         return [f"discretisation.node_spacing={h}", f"discretisation.cell_size={cell}"]
 
-    coarse = spacing(3.0, 2.0)  # DESIGN's 3 mm nodes (cells of 2 mm: ~2 points per node), the verify default until session 10
+    coarse = spacing(3.0, 2.0)  # DESIGN's 3 mm nodes (cells of 2 mm: ~2 points per node)
     grid = [  # (study, overrides per value)
         ("resolution", {f"{h} (cell {c})": spacing(h, c) for h, c in ((4.0, 2.6667), (3.0, 2.0), (2.0, 1.3333), (1.5, 1.0), (1.2, 1.0))}),
         # one point per node: rank-poor (README, Known limitations); capped, it ran all of 20 000 steps
@@ -263,7 +338,7 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     E, nu = E_LABEL.copy(), NU_LABEL.copy()
     E[vc.VENTRICLES], nu[vc.VENTRICLES] = E[vc.PARENCHYMA], nu[vc.PARENCHYMA]
     stiff = run_with(["materials.ventricles.E=3000.0", "materials.ventricles.nu=0.49"])
-    h = res.fe_levels[0][0]
-    fem = fe_model(conforming_mesh(res.truth.labels, res.truth.spacing, res.truth.origin, h), stiff, res.spec, E=E, nu=nu)
+    h, hc = res.fe_levels[0][:2]
+    fem = true_fe_model(curve_mesh(res.truth.anatomy, h, hc), res.truth, stiff, res.spec, E=E, nu=nu)
     record("ventricles", "parenchyma properties in both models", stiff, fe=(fem, fem.solve()))
     return rows

@@ -1,12 +1,13 @@
-"""The verification cases (paper §5, Figure 8): a brain image whose true labels are known.
+"""The verification cases (paper §5, Figure 8): a brain image whose true anatomy is known.
 
-The brain outline and the ventricles come from the demo's MNI ICBM152 axial slice (z = +18 mm); a
-synthetic tumour is placed in three places, with the paper's three loading depths. The "MRI" is rendered
-from those true labels (T1-like contrast: dark ventricles, bright enhancing tumour), then blurred by a
-Gaussian point-spread function and given Rician noise, so the fuzzy classification sees partial volumes
-and noise the way it would on a scan. The finite-element model uses the true labels (a perfect hard
-segmentation); the mesh-free model sees only the image (and the brain mask, which both models share so
-that they solve on the same domain).
+The true anatomy is a set of smooth curves (geometry.py): the brain outline and the ventricles' walls drawn
+from the demo's MNI ICBM152 axial slice (z = +18 mm), and a synthetic tumour disc placed in three places, with
+the paper's three loading depths. The "MRI" is rendered from it (T1-like contrast: dark ventricles, bright
+enhancing tumour) with the partial volumes of the voxels the curves cross, then blurred by a Gaussian
+point-spread function and given Rician noise, so the fuzzy classification sees partial volumes and noise the
+way it would on a scan. The brain mask is the true outline at the voxel centres. The finite-element model is
+meshed on the true curves (a perfect segmentation of the true geometry); the mesh-free model sees only the
+image and the mask.
 """
 from __future__ import annotations
 
@@ -27,8 +28,7 @@ PSF_SIGMA_MM = 1.0  # mm, the rendered image's Gaussian point-spread function
 # The nodes must be fine enough for their MLS supports (2 x the spacing) to resolve the lateral ventricles,
 # 3-8 mm wide, which the craniotomy collapses: at DESIGN's 3 mm nodes the 10 Pa ventricles take 0.78 of the FE
 # model's area change and the difference is 0.095-0.123 mm. 1.3 mm is the coarsest spacing measured at which all
-# three cases met the paper's bars (1.35 mm: case 2 0.051 mm; 1.2 mm: cases 1 and 3 needed 2100 and 2350 steps
-# before session 10's time step and contact projection; now 1275 on case 1, and no more accurate).
+# three cases met the paper's bars against the FE model of the voxel union (1.35 mm: case 2 0.051 mm).
 # Cells of one voxel (1.7 points per node). FCM fuzziness 1.5 instead of the usual 2: the paper's eq. 10 gives no
 # exponent, and with m = 2 eq. 12's blend of partial memberships leaves the ventricles stiffer than the voxels the
 # FCM assigns to them (0.060 against 0.043 mm at 1.5 mm nodes, case 1); m = 1.3 is no better (case 2: 0.054 mm).
@@ -62,7 +62,8 @@ class Truth:
     spacing: np.ndarray  # (2,) mm
     origin: np.ndarray  # (2,) mm, centre of voxel 0
     affine: np.ndarray  # (4, 4), NIfTI affine (the MNI slice's)
-    craniotomy_centre: np.ndarray  # (2,) mm, the point of the brain surface nearest the tumour
+    craniotomy_centre: np.ndarray  # (2,) mm, the point of the true brain outline nearest the tumour
+    anatomy: object = None  # geometry.Anatomy, the true curves the labels and the image are sampled from
 
     @property
     def mask(self) -> np.ndarray:
@@ -96,39 +97,58 @@ def anatomy(csf_fraction: float = 0.3, min_voxels: int = 30, band: int = 4):
     return mask, ventricles, affine
 
 
-def make_truth(spec: CaseSpec, psf_sigma_mm: float = PSF_SIGMA_MM, noise: float = 0.03, seed: int = 0) -> Truth:
-    """True labels and the rendered image for ``spec``. ``noise`` is the Rician noise level as a fraction
-    of the parenchyma intensity; the blur is a Gaussian PSF of ``psf_sigma_mm``."""
+def true_anatomy(spec: CaseSpec):
+    """The case's true anatomy (geometry.Anatomy): the MNI slice's brain outline and ventricles as smooth curves
+    (geometry.smooth_outlines), the tumour a disc."""
+    from . import geometry
+
     mask, ventricles, affine = anatomy()
     spacing = np.abs(np.diag(affine)[:2]).astype(np.float64)
     origin = affine[:2, 3].astype(np.float64)
-    X = origin + np.indices(mask.shape).transpose(1, 2, 0) * spacing
-    ball = np.linalg.norm(X - np.asarray(spec.tumour_centre), axis=-1) <= spec.tumour_radius
-    labels = np.where(mask, PARENCHYMA, 0)
-    labels[mask & ventricles] = VENTRICLES
-    labels[mask & ball] = TUMOUR
-    if not (ball & mask).sum() == ball.sum():
-        raise ValueError(f"{spec.name}: the tumour leaves the brain")
-    clean = np.zeros(mask.shape)
-    for k, v in INTENSITY.items():
-        clean[labels == k] = v
+    brain = geometry.smooth_outlines(mask, spacing, origin, geometry.BRAIN_SMOOTHING_MM)[0]
+    walls = tuple(geometry.smooth_outlines(ventricles, spacing, origin, geometry.VENTRICLE_SMOOTHING_MM, min_area=10.0))
+    a = geometry.Anatomy(brain=brain, ventricles=walls, tumour_centre=np.asarray(spec.tumour_centre, float),
+                         tumour_radius=float(spec.tumour_radius))
+    geometry.check_separated(a, spec.name)  # also: the tumour stays inside the brain
+    return a, spacing, origin, affine, mask.shape
+
+
+def make_truth(spec: CaseSpec, psf_sigma_mm: float = PSF_SIGMA_MM, noise: float = 0.03, seed: int = 0) -> Truth:
+    """True anatomy, labels and the rendered image for ``spec``. The labels and the brain mask are the true
+    anatomy at the voxel centres; the image is its partial volumes (geometry.PARTIAL_VOLUME_SAMPLES^2 samples per
+    voxel), blurred by a Gaussian PSF of ``psf_sigma_mm``, with Rician noise of ``noise`` x the parenchyma
+    intensity."""
+    from .geometry import PARTIAL_VOLUME_SAMPLES as S
+
+    true, spacing, origin, affine, shape = true_anatomy(spec)
+    X = (origin + np.indices(shape).transpose(1, 2, 0) * spacing).reshape(-1, 2)
+    labels = true.labels_at(X).reshape(shape)
+    mask = labels > 0
+    # partial volumes among the tissues: each voxel's intensity is the mean over its samples inside the brain
+    offsets = ((np.arange(S) + 0.5) / S - 0.5)
+    total, count = np.zeros(len(X)), np.zeros(len(X))
+    for dx in offsets:
+        for dy in offsets:
+            lab = true.labels_at(X + np.array([dx, dy]) * spacing)
+            for k, v in INTENSITY.items():
+                total += np.where(lab == k, v, 0.0)
+            count += lab > 0
+    clean = np.where(count > 0, total / np.maximum(count, 1), INTENSITY[PARENCHYMA]).reshape(shape)
+    clean[~mask] = 0.0
     # the PSF mixes the tissues inside the brain (normalised convolution over the mask): blurring the black
     # outside in as well would darken a rim along the whole brain surface, which the classification reads as
-    # partly ventricle (soft), a layer the true labels and the FE model do not have (session 7: at 1.5 mm
-    # nodes it doubled the difference, 0.062 -> 0.124 mm)
+    # partly ventricle (soft), a layer the true anatomy and the FE model do not have (at 1.5 mm nodes it doubled
+    # the difference, 0.062 -> 0.124 mm)
     s = psf_sigma_mm / spacing
     inside = mask.astype(np.float64)
     blurred = np.where(mask, ndimage.gaussian_filter(clean * inside, s) / np.maximum(ndimage.gaussian_filter(inside, s), 1e-12), 0.0)
     rng = np.random.default_rng(seed)
     s = noise * INTENSITY[PARENCHYMA]
     image = np.hypot(blurred + s * rng.standard_normal(mask.shape), s * rng.standard_normal(mask.shape))
-    # craniotomy over the tumour: the brain-surface point nearest the tumour centre
-    from preprocessing.domain import boundary_points, make_domain
-
-    faces, _ = boundary_points(make_domain(mask, spacing, origin))
-    centre = faces[np.argmin(np.linalg.norm(faces - np.asarray(spec.tumour_centre), axis=1))]
+    # craniotomy over the tumour: the point of the true brain outline nearest the tumour centre
+    centre = true.brain[np.argmin(np.linalg.norm(true.brain - true.tumour_centre, axis=1))]
     return Truth(labels=labels.astype(np.int64), image=image.astype(np.float32), spacing=spacing, origin=origin, affine=affine,
-                 craniotomy_centre=centre)
+                 craniotomy_centre=centre.copy(), anatomy=true)
 
 
 def case_toml(spec: CaseSpec, truth: Truth, init) -> str:

@@ -398,13 +398,43 @@ class FEModel:
                 self.trace(f"    Newton {it}: residual {rel:.2e}, step {t:.3g}, min J {np.min(F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]):.3f}")
         return False, u0, max_iter, rel
 
+    def inside(self, x: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+        """(points (n, 2) mm, moved (n,) bool): x with every point outside the mesh, or within ``tol`` mm of its
+        boundary, moved onto the nearest boundary edge and ``tol`` inside it. A mesh of chords lies inside a convex
+        stretch of the curve it follows (by the chords' sagitta, h^2 / (8 R)): points on the curve are outside it."""
+        if not hasattr(self, "_edges"):
+            f = self.mesh.boundary_facets()
+            a, b = self.mesh.p[:, self.mesh.facets[0, f]].T, self.mesh.p[:, self.mesh.facets[1, f]].T
+            t = self.mesh.f2t[0, f]
+            third = self.mesh.p[:, self.mesh.t[:, t]].T.reshape(len(f), 3, 2).mean(axis=1)  # the owning triangle's centroid
+            n = np.stack([b[:, 1] - a[:, 1], a[:, 0] - b[:, 0]], axis=1)
+            n /= np.linalg.norm(n, axis=1, keepdims=True)
+            n *= np.where(np.sum((third - a) * n, axis=1) > 0, -1.0, 1.0)[:, None]  # outward
+            from scipy.spatial import cKDTree
+
+            self._edges = (a, b, n, cKDTree(0.5 * (a + b)))
+        a, b, n, tree = self._edges
+        x = np.asarray(x, float).copy()
+        _, idx = tree.query(x, k=min(8, len(a)))
+        idx = idx.reshape(len(x), -1)
+        ab = b[idx] - a[idx]
+        t = np.clip(np.einsum("nkd,nkd->nk", x[:, None] - a[idx], ab) / np.einsum("nkd,nkd->nk", ab, ab), 0.0, 1.0)
+        proj = a[idx] + t[..., None] * ab
+        k = np.argmin(np.linalg.norm(x[:, None] - proj, axis=2), axis=1)
+        rows = np.arange(len(x))
+        p, nn = proj[rows, k], n[idx[rows, k]]
+        moved = np.sum((x - p) * nn, axis=1) > -tol
+        x[moved] = p[moved] - tol * nn[moved]
+        return x, moved
+
     def interpolate(self, sol: FESolution, x: np.ndarray, chunk: int = PROBE_CHUNK) -> np.ndarray:
-        """(n, 2) mm: the FE displacement at points x (n, 2) mm inside the mesh.
+        """(n, 2) mm: the FE displacement at points x (n, 2) mm in the mesh; a point outside it (within a chord's
+        sagitta of a curved boundary) takes the value at the nearest boundary point (``inside``).
 
         In chunks of ``chunk`` points: scikit-fem's probes (its element finder) took ~3 GB for the 15.7 k FE
         nodes of verify case 1 at once and ~5 GB for its voxel centres, the peak of ``mtled verify`` (measured
         here); each point's value is its own, so the chunks change nothing."""
-        x = np.asarray(x, float)
+        x = self.inside(x)[0]
         out = np.zeros((len(x), 2))
         for s in range(0, len(x), chunk):
             M = self.scalar_basis.probes(x[s:s + chunk].T)  # (n, n_dofnodes), same node order

@@ -8,19 +8,36 @@ import numpy as np
 from ..results import write_csv, write_text
 
 TABLE2_COLUMNS = ["case", "fe_nodes", "fe_elements", "meshfree_nodes", "integration_points", "max_loading_mm", "steps",
-                  "converged", "mean_difference_mm", "max_difference_mm", "area_mean_difference_mm"]
+                  "converged", "mean_difference_mm", "max_difference_mm", "area_mean_difference_mm", "fe_sliding_mm",
+                  "meshfree_sliding_mm", "sliding_ratio"]
+VOXEL_COLUMNS = ["case", "fe_voxel_elements", "fe_voxel_vs_true_mean_mm", "fe_voxel_vs_true_max_mm", "fe_voxel_sliding_mm",
+                 "fe_sliding_mm"]
 
 
 def table2_rows(results) -> list:
     rows = []
     for r in results:
-        n_el = r.fe_levels[-1][1]
+        n_el = r.fe_levels[-1][2]
+        sl = r.sliding
         rows.append(dict(
             case=r.spec.name, fe_nodes=len(r.fe_solution.nodes), fe_elements=n_el, meshfree_nodes=r.run.nodes,
             integration_points=r.run.integration_points, max_loading_mm=r.spec.depth, steps=r.run.steps, converged=r.run.converged,
             mean_difference_mm=round(float(r.diff.mean()), 4), max_difference_mm=round(float(r.diff.max()), 4),
-            area_mean_difference_mm=round(r.area_mean, 4),
+            area_mean_difference_mm=round(r.area_mean, 4), fe_sliding_mm=round(sl["fe"], 4),
+            meshfree_sliding_mm=round(sl["meshfree"], 4), sliding_ratio=round(sl["meshfree"] / sl["fe"], 3),
         ))
+    return rows
+
+
+def voxel_rows(results) -> list:
+    """The FE model on the voxel union of the mask against the FE model of the true geometry."""
+    rows = []
+    for r in results:
+        if r.fe_voxel is None:
+            continue
+        rows.append(dict(case=r.spec.name, fe_voxel_elements=len(r.fe_voxel[0].label), fe_voxel_vs_true_mean_mm=round(r.fe_voxel_difference[0], 4),
+                         fe_voxel_vs_true_max_mm=round(r.fe_voxel_difference[1], 4), fe_voxel_sliding_mm=round(r.sliding["fe_voxel"], 4),
+                         fe_sliding_mm=round(r.sliding["fe"], 4)))
     return rows
 
 
@@ -43,8 +60,8 @@ def budget_rows(results) -> list:
 def table1_rows(results) -> list:
     rows = []
     for r in results:
-        for h, n_el, n_nodes, W, secs, its, pen in r.fe_levels:
-            rows.append(dict(case=r.spec.name, h_max_mm=h, elements=n_el, nodes=n_nodes, strain_energy_J_per_m=round(W, 6),
+        for h, hc, n_el, n_nodes, W, secs, its, pen in r.fe_levels:
+            rows.append(dict(case=r.spec.name, h_max_mm=h, chord_mm=hc, elements=n_el, nodes=n_nodes, strain_energy_J_per_m=round(W, 6),
                              newton_iterations=its, max_penetration_mm=float(f"{pen:.2g}"), seconds=round(secs, 1)))
     return rows
 
@@ -67,10 +84,13 @@ def write_reports(out: str, results, study_rows) -> str:
     fe_err = [f"- {r.spec.name}: coarsest FE level against the finest, at its nodes: average {r.fe_coarse_error[0]:.4f} mm, "
               f"maximum {r.fe_coarse_error[1]:.4f} mm" for r in results if r.fe_coarse_error]
     text = (
-        "# mtled verify: fuzzy mesh-free model against a finite-element model from the true labels\n\n"
-        "## Table I analogue: FE h-refinement (quadratic triangles)\n\n" + markdown(t1)
+        "# mtled verify: fuzzy mesh-free model against a finite-element model of the true geometry and labels\n\n"
+        "## Table I analogue: FE h-refinement (quadratic triangles on the true curves)\n\n" + markdown(t1)
         + ("\n" + "\n".join(fe_err) + "\n" if fe_err else "")
         + "\n## Table II analogue: differences at every FE node\n\n" + markdown(t2, TABLE2_COLUMNS)
+        + "\nSliding: mean |u . t| along the skull (the boundary outside the craniotomy, t the true outline's tangent).\n"
+        + ("\n## FE on the voxel union of the mask against FE on the true geometry (at the voxel centres)\n\n"
+           + markdown(voxel_rows(results), VOXEL_COLUMNS) if voxel_rows(results) else "")
         + "\n## Area budget: integral of J - 1 per tissue [mm^2 per mm of thickness]\n\n"
         "The area the craniotomy pushes in must be taken by the soft ventricles (parenchyma and tumour have nu = 0.49); "
         "where the mesh-free ventricles take less, the parenchyma around them is compressed instead.\n\n" + markdown(budget)
@@ -97,7 +117,7 @@ def figures(out: str, results):
     for i, r in enumerate(results):
         lab = display_slice(r.truth.labels.astype(float), 2)
         ax[i, 0].imshow(lab, cmap="gray", interpolation="nearest")
-        ax[i, 0].set_title(f"{r.spec.name}: true labels (FE, {r.fe_levels[-1][1]} P2 triangles)", fontsize=9)
+        ax[i, 0].set_title(f"{r.spec.name}: true labels (FE, {r.fe_levels[-1][2]} P2 triangles)", fontsize=9)
         mem = r.run.model.classification.memberships
         rgb = np.stack([display_slice(mem[2], 2), display_slice(0.6 * mem[1], 2), display_slice(mem[0], 2)], -1)
         ax[i, 1].imshow(np.clip(rgb, 0, 1), interpolation="nearest")
