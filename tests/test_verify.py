@@ -201,9 +201,9 @@ def test_ci_verify_boundary_slides_along_the_skull_as_far_as_in_the_fe_model(ci_
 
 def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
     """The craniotomy pushes the same area into both models (the skull holds the rest of the surface), and
-    with nu = 0.49 tissue the FE model's 10 Pa ventricles take most of it. The mesh-free ventricles take nearly
-    as much (0.94 of the FE model's when this test was written; 0.78 at 3 mm nodes, whose 6 mm supports span the
-    narrow ventricles: the gap that kept the verify cases off the paper's bar until session 10)."""
+    with nu = 0.49 tissue the FE model's 10 Pa ventricles take most of it (0.77: 117 of 152 mm^2). The mesh-free
+    ventricles take nearly as much (0.96 of the FE model's when this test was written; 0.80 at 3 mm nodes with
+    the true labels, whose 6 mm supports span the narrow ventricles)."""
     from app.verification.cases import VENTRICLES
 
     out, r = ci_verify
@@ -218,11 +218,10 @@ def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
 
 
 def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_verify):
-    """Classification removed (one-hot memberships from the true labels, as the FE model has): halving the
-    node spacing from 3 to 1.5 mm halves the difference (measured 0.123 -> 0.059 mm average, 0.87 -> 0.42 mm
-    maximum, against the coarsest FE mesh), and the mesh-free ventricles collapse nearly as far as the FE
-    ones (0.83 -> 0.93 of their area change). At 1.2 mm nodes it meets the paper's bar (README: 0.030 / 0.55
-    mm); the fuzzy model levels off at ~0.06 mm (eq. 12's blend of partial memberships)."""
+    """Classification removed (one-hot memberships from the true labels at the voxel centres): halving the node
+    spacing from 3 to 1.5 mm cuts the difference from the true-geometry FE model by two thirds (measured 0.113 ->
+    0.038 mm average, 0.78 -> 0.36 mm maximum, against the coarsest FE mesh), and the mesh-free ventricles collapse
+    nearly as far as the FE ones (0.80 -> 0.96 of their area change; 1.2 mm nodes: 0.033 / 0.38 mm, 0.97)."""
     from app.case import load_case
     from app.run import run_case
     from app.verification import meshfree_area_change, meshfree_at
@@ -240,9 +239,9 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
         mean.append(d.mean())
         top.append(d.max())
         share.append(meshfree_area_change(run, r.truth)[VENTRICLES] / r.area_change["fe"][VENTRICLES])
-    assert mean[1] <= 0.6 * mean[0] and mean[1] <= 0.07, mean
-    assert top[1] <= 0.5, top
-    assert share[1] > share[0] and share[1] > 0.88, share
+    assert mean[1] <= 0.5 * mean[0] and mean[1] <= 0.05, mean
+    assert top[1] <= 0.45, top
+    assert share[1] > share[0] and share[1] > 0.9, share
     # the termination is honest at 1.5 mm: the default-tolerance result lies within the tolerance of a
     # 1e-5 mm one. Eq. 9 alone stopped at 1433 steps, 0.016 mm away (a slow sliding mode it does not see);
     # with the windowed check it stopped at 1750 steps, 0.005 mm away, and with the Ritz damping at 1550 steps,
