@@ -60,10 +60,11 @@ def test_quartic_spline_is_c1_at_the_support_edge():
 
 
 def test_visibility_c_shaped_domain():
-    """Two arms of a C separated by a 2-voxel slot: no point takes support from the other arm."""
+    """Two arms of a C separated by a 3-voxel slot: no point takes support from the other arm. (A 2-voxel slot
+    closes: the surface's smoothing of 1.5 voxels lifts its middle to 0.505, preprocessing/surface.py.)"""
     mask = np.zeros((40, 30), bool)
     mask[2:38, 2:28] = True
-    mask[10:38, 13:15] = False  # the slot: arms x in [2, 13) and [15, 28) below y < 10 are joined
+    mask[10:38, 13:16] = False  # the slot: arms x in [2, 13) and [16, 28) below y < 10 are joined
     dom = make_domain(mask, [1.0, 1.0], [0.0, 0.0])
     g = np.stack(np.meshgrid(np.arange(2, 38, 1.5), np.arange(2, 28, 1.5), indexing="ij"), -1).reshape(-1, 2)
     nodes = g[dom.contains(g)]
@@ -71,12 +72,12 @@ def test_visibility_c_shaped_domain():
     pts = np.stack(np.meshgrid(np.arange(16.0, 36.0, 1.0), np.concatenate([np.arange(3, 12.0), np.arange(16, 27.0)]), indexing="ij"), -1).reshape(-1, 2)
     pts = pts[dom.contains(pts)]
     sf = shape_functions(pts, nodes, radii, domain=dom)
-    side_p = pts[sf.rows(), 1] < 13.5
-    side_n = nodes[sf.indices, 1] < 13.5
+    side_p = pts[sf.rows(), 1] < 14.0
+    side_n = nodes[sf.indices, 1] < 14.0
     assert np.all(side_p == side_n)
     # without visibility the slot is bridged (the check above is not vacuous)
     sf0 = shape_functions(pts, nodes, radii)
-    assert np.any((pts[sf0.rows(), 1] < 13.5) != (nodes[sf0.indices, 1] < 13.5))
+    assert np.any((pts[sf0.rows(), 1] < 14.0) != (nodes[sf0.indices, 1] < 14.0))
     np.testing.assert_allclose(np.bincount(sf.rows(), sf.phi), 1.0, atol=1e-10)
 
 
