@@ -20,7 +20,6 @@ import numpy as np
 
 from preprocessing import InputError, fcm
 from preprocessing.boundary import craniotomy_profile, loading_normals
-from preprocessing.materials import memberships_at_points
 from preprocessing.mls import shape_functions
 
 from . import cases as vc

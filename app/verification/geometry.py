@@ -182,9 +182,7 @@ def curve_mesh(anatomy: Anatomy, h_max: float, h_curve: float = SEGMENT_MM):
             break
         s, first = 2 * s, False
     interior = np.concatenate(lattice) if lattice else np.zeros((0, 2))
-    segments = []  # per curve, its vertex chain; chords are consecutive vertices (closed)
-    for c in curves:
-        segments.append(c)
+    segments = list(curves)  # per curve, its vertex chain; chords are consecutive vertices (closed)
     for _ in range(20):  # Gabriel splitting
         pts = np.concatenate(segments + [interior])
         tree = cKDTree(pts)
@@ -192,8 +190,8 @@ def curve_mesh(anatomy: Anatomy, h_max: float, h_curve: float = SEGMENT_MM):
         for ci, c in enumerate(segments):
             a, b = c, np.roll(c, -1, axis=0)
             mid, r = 0.5 * (a + b), 0.5 * np.linalg.norm(b - a, axis=1)
-            crowded = np.array([len(h) > 0 for h in tree.query_ball_point(mid, r * (1 - 1e-6))]) if len(c) else np.zeros(0, bool)
-            # the chord's own end points lie on the circle, not inside it
+            # the chord's own end points lie on its diametral circle, not inside it
+            crowded = np.array([len(h) > 0 for h in tree.query_ball_point(mid, r * (1 - 1e-6))])
             if crowded.any():
                 split_any = True
                 out = []
