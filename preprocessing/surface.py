@@ -14,7 +14,7 @@ Measured on digitised discs (4 random sub-voxel offsets each; voxels): the norma
 sigma = 1 and 2.8-3.8 deg at 1.5 (radii 6-40), the mean radius 0.03 / 0.06 short at radius 20 and 0.08 / 0.19 at
 radius 6. At sigma = 1 the verification cases' brains slid 0.64-0.72 x as far along the skull as a
 finite-element model of the true smooth outline; at 1.5, 0.95-1.01 x, as far as the same mesh-free model given
-the true outline itself (1.03 x, case 1): what is left is no longer the surface (README, Verification).
+the true outline itself (1.03 x, case 1): what is left is not the surface (README, Verification).
 
 Each segment (triangle) is one boundary quadrature point: its midpoint (centroid), outward unit normal and
 length (area). The midpoint rule integrates linear fields exactly on it, so sum_b a_b n_b = 0 and
