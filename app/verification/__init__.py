@@ -87,9 +87,11 @@ def area_budget(res: CaseResult) -> dict:
     return {"fe": res.fe.area_change(res.fe_solution, 4), "meshfree": meshfree_area_change(res.run, res.truth)}
 
 
-def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL) -> FEModel:
-    """The FE model of a case on a voxel-union ``mesh``, with the mesh-free model's skull, craniotomy centre and
-    normals, so both solve the same boundary-value problem on the geometry the mask gives."""
+def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL, skull: SplineField | None = None) -> FEModel:
+    """The FE model of a case on ``mesh``. The enforced craniotomy displacement is the mesh-free model's field,
+    the same function of position (its centre, profile and normal directions), evaluated at the FE model's
+    boundary nodes within the radius: the two models get the same loading data, as both would from a measured
+    craniotomy. ``skull``: the rigid skull (default: the mesh-free model's, for a mesh of the voxel union)."""
     model = run.model
     dom = model.domain
     c0 = model.loading.centre  # the craniotomy's centre on the surface (its quadrature points: the same for every node spacing)
@@ -101,7 +103,8 @@ def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, n
         s = np.linalg.norm(x - c0, axis=1)
         return -loading_normals(dom, x) * craniotomy_profile(s, spec.radius, spec.depth)[:, None]
 
-    skull = SplineField(dom.skull, dom.sdf_origin, dom.spacing)
+    if skull is None:
+        skull = SplineField(dom.skull, dom.sdf_origin, dom.spacing)
     return FEModel(mesh, E, nu, skull, loaded, prescribe, order=order)
 
 
@@ -112,21 +115,8 @@ def true_skull(truth: vc.Truth) -> SplineField:
 
 def true_fe_model(mesh: TriMesh, truth: vc.Truth, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL) -> FEModel:
     """The FE model of a case on a ``mesh`` of the true anatomy (geometry.curve_mesh), on the true skull (the
-    outline). The enforced craniotomy displacement is the mesh-free model's field, the same function of position
-    (its centre, profile and normal directions), evaluated at the FE model's boundary nodes within the radius:
-    the two models get the same loading data, as both would from a measured craniotomy."""
-    model = run.model
-    dom = model.domain
-    c0 = model.loading.centre
-
-    def loaded(x):
-        return np.linalg.norm(x - c0, axis=1) < spec.radius
-
-    def prescribe(x):
-        s = np.linalg.norm(x - c0, axis=1)
-        return -loading_normals(dom, x) * craniotomy_profile(s, spec.radius, spec.depth)[:, None]
-
-    return FEModel(mesh, E, nu, true_skull(truth), loaded, prescribe, order=order)
+    outline), loaded as ``fe_model``."""
+    return fe_model(mesh, run, spec, order=order, E=E, nu=nu, skull=true_skull(truth))
 
 
 def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float = 0.01, min_levels: int = 2, log=print):
@@ -176,7 +166,7 @@ def boundary_sliding(res: CaseResult) -> dict:
     """Mean tangential displacement |u . t| [mm] along the skull (the boundary outside the craniotomy) in each model:
     at the true-geometry FE model's contact nodes for it and for the mesh-free model, at the voxel-union FE model's
     own contact nodes for that one; t is the true outline's tangent (from the true skull's gradient)."""
-    skull = true_skull(res.truth)
+    skull = res.fe.skull  # the true outline's (true_fe_model)
 
     def tangent(x):
         n = skull.evaluate(x)[1]
