@@ -13,7 +13,9 @@ from importlib import resources
 
 from preprocessing import InputError
 
+from . import outputs
 from .case import load_case
+from .outputs import OutputError
 from .solve import SolveFailed
 
 DEMO_CASE = "demo.toml"
@@ -182,10 +184,13 @@ def main(argv=None) -> int:
             traceback.print_exc()
         print(f"error: simulation failed: {exc}", file=sys.stderr)
         return 1
+    except OutputError as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except RuntimeError as exc:
-        from .verification.fe import FEFailed
-
-        if not isinstance(exc, FEFailed):
+        if type(exc).__name__ != "FEFailed":  # app.verification.fe.FEFailed, not imported: verify is an extra
             raise
         if args.debug:
             traceback.print_exc()
@@ -193,7 +198,8 @@ def main(argv=None) -> int:
         return 1
     except KeyboardInterrupt as exc:
         # the recording is flushed and closed by run_case; result files only ever appear complete
-        print("error: interrupted; no result written", file=sys.stderr)
+        what = "interrupted after its results were written" if outputs.PUBLISHED else "interrupted; no result written"
+        print(f"error: {what}", file=sys.stderr)
         return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
     return 0
 

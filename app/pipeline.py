@@ -6,6 +6,7 @@ import csv
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from preprocessing import Image, InputError, Model, build_model, classify, load_image
 from preprocessing.image import load_channel_like
@@ -17,6 +18,9 @@ class Prepared:
     image: Image
     mask: np.ndarray  # (*shape,) bool
     model: Model
+
+
+DUPLICATE_MM = 1e-6  # mm: listed points this close are one point
 
 
 def read_surface_displacements(path: str, d: int):
@@ -50,6 +54,11 @@ def read_surface_displacements(path: str, d: int):
     if not vals:
         raise InputError(f"{path}: no data rows")
     a = np.asarray(vals)
+    lines = np.array([ln for ln, r in enumerate(rows[1:], start=2) if r and any(c.strip() for c in r)])
+    for i, j in sorted(cKDTree(a[:, :d]).query_pairs(DUPLICATE_MM)):  # one place, two displacements: refuse
+        if not np.allclose(a[i, d:], a[j, d:], rtol=0, atol=DUPLICATE_MM):
+            raise InputError(f"{path}: lines {lines[i]} and {lines[j]} give the same point {a[i, :d].tolist()} "
+                             f"different displacements ({a[i, d:].tolist()} and {a[j, d:].tolist()} mm)")
     return a[:, :d], a[:, d:]
 
 

@@ -45,6 +45,7 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
             f.attrs["steps"] = int(run.steps)
             f.attrs["wall_seconds"] = float(run.seconds)
             f.attrs["version"] = VERSION
+            f.attrs["strain_ratio"] = float(run.strain_ratio)  # app.solve.strain_sampling_ratio of the result
 
             def ds(name, data, unit):
                 d = f.create_dataset(name, data=data, compression="gzip" if np.asarray(data).size > 4096 else None)

@@ -13,9 +13,10 @@ from preprocessing.fields import approximated_at_nodes, displacement_field, warp
 
 from . import results
 from .pipeline import prepare
+from .outputs import OutputFolder
 from .recording import Recorder
 from .runtime import generation, init_taichi, on_gpu
-from .solve import SolveFailed, relax
+from .solve import SolveFailed, check_strain_sampling, relax
 
 OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz")
 
@@ -36,6 +37,7 @@ class RunSummary:
     nodal: np.ndarray  # (N, d) mm, MLS nodal parameters (evaluate elsewhere with the model's shape functions)
     max_change: np.ndarray  # (steps,) mm, max |u^{n+1} - u^n| per step (paper Figure 10)
     model: object  # the preprocessing Model the run solved
+    strain_ratio: float = float("nan")  # app.solve.strain_sampling_ratio of the result (about 1; > 1.5 fails)
 
 
 class _Progress:
@@ -65,12 +67,10 @@ class _Progress:
             self.bar.stop()
 
 
-def clean_outputs(out_dir: str) -> None:
-    """Remove a previous run's outputs so a new run never mixes with them."""
-    for name in OUTPUTS:
-        p = os.path.join(out_dir, name)
-        if os.path.exists(p):
-            os.remove(p)
+def case_inputs(case: dict) -> list:
+    """The files a resolved case reads (image, channels, mask, loading CSV): an output must never replace one."""
+    img = case["image"]
+    return [img["path"], *img["channels"], img.get("mask") or "", case["loading"].get("path") or ""]
 
 
 _POOL: dict = {}  # the last run's solver and the Taichi generation it lives in (solver_for)
@@ -95,7 +95,7 @@ def solver_for(system, max_steps: int, precision: str):
     return solver
 
 
-def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
+def _solve(case, case_text, folder, prepared, rec, bar, t0):
     """The part of :func:`run_case` that runs with the recording open."""
     from taichi_kernels.system import build_system
 
@@ -129,6 +129,7 @@ def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
     try:
         run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"], progress=report,
                     points=model.points)
+        check_strain_sampling(run, model)
     except SolveFailed as exc:
         if rec is not None:  # keep the last state beside the convergence curve
             r = exc.result
@@ -141,12 +142,15 @@ def _solve(case, case_text, out_dir, prepared, rec, bar, write, t0):
     if rec is not None:
         rec.model(run.steps, model.nodes, u_nodes, peak)
         rec.finish(run.steps, field, warped)
-    if write:
+    if folder is not None:  # all result files appear together, or none does (outputs.OutputFolder.publish)
+        writers = {}
         if model.dim == 3:
-            results.write_nifti(os.path.join(out_dir, "displacement.nii.gz"), np.nan_to_num(field), prepared.image.affine)
-            results.write_nifti(os.path.join(out_dir, "warped.nii.gz"), warped, prepared.image.affine)
+            affine = prepared.image.affine
+            writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, np.nan_to_num(field), affine)
+            writers["warped.nii.gz"] = lambda p: results.write_nifti(p, warped, affine)
         run.seconds = time.perf_counter() - t0
-        results.write_results(os.path.join(out_dir, "result.h5"), case_text, model, run, u_nodes, field, warped)
+        writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped)
+        folder.publish(writers)
     return run, t_solve, u_nodes, field, warped
 
 
@@ -159,19 +163,26 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
     is written).
     """
     t0 = time.perf_counter()
+    if not write:
+        return _run(case, case_text, None, progress, recorder, memberships, t0)
+    folder = OutputFolder(out_dir, OUTPUTS, case_inputs(case))
+    with folder.claim():  # checked and locked before any work; released however the run ends
+        return _run(case, case_text, folder, progress, recorder, memberships, t0)
+
+
+def _run(case, case_text, folder, progress, recorder, memberships, t0) -> RunSummary:
     sol_cfg = case["solver"]
     prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
     init_taichi(sol_cfg["arch"], sol_cfg["precision"])
     model = prepared.model
     t_pre = time.perf_counter() - t0
-    if write:
-        os.makedirs(out_dir, exist_ok=True)
-        clean_outputs(out_dir)
-    own = recorder is None and write
-    rec = Recorder(os.path.join(out_dir, "recording.rrd"), model.dim) if own else recorder
+    if folder is not None:
+        folder.clean()
+    own = recorder is None and folder is not None
+    rec = Recorder(folder.file("recording.rrd"), model.dim) if own else recorder
     bar = _Progress(sol_cfg["max_steps"], progress)
     try:  # whatever ends the run (failure, Ctrl-C, SIGTERM), the recording is flushed and closed
-        run, t_solve, u_nodes, field, warped = _solve(case, case_text, out_dir, prepared, rec, bar, write, t0)
+        run, t_solve, u_nodes, field, warped = _solve(case, case_text, folder, prepared, rec, bar, t0)
     finally:
         bar.close()
         if rec is not None:
@@ -194,4 +205,5 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
         nodal=run.nodal,
         max_change=run.max_change,
         model=model,
+        strain_ratio=run.strain_ratio,
     )

@@ -34,6 +34,11 @@ GROWTH_LIMIT = 10.0
 # the contact nodes rattled at this step.
 LAMBDA_MARGIN = 1.2
 PROBE_MM = 1e-3  # mm, largest nodal displacement of a Lanczos probe: K v by a difference of internal forces
+# A converged state whose strain sampled at the nodes exceeds the strain at the integration points by this factor
+# (strain_sampling_ratio) is a failure, not a result. Measured at the defaults: 0.99-1.00 (verify cases), 1.07
+# (2D demo), 1.10 (3D MNI), 1.01-1.04 (confined blocks); 3.7 for a 3D block at one integration point per node
+# (check off) that relaxation stopped on with a 7.5 mm nodal pattern (docs/solver.md)
+STRAIN_RATIO_LIMIT = 1.5
 
 
 class Snapshots:
@@ -99,6 +104,34 @@ def largest_eigenvalue(solver) -> float:
     return lam
 
 
+def green_strain_norm(G: np.ndarray) -> np.ndarray:
+    """|E|^2 (n,) [1] of the Green-Lagrange strain E = (F^T F - I) / 2, F = I + G, for displacement gradients
+    G (n, d, d) [1]: zero for any rigid motion, however large."""
+    F = np.eye(G.shape[-1])[None] + G
+    E = 0.5 * (np.einsum("nki,nkj->nij", F, F) - np.eye(G.shape[-1])[None])
+    return np.einsum("nij,nij->n", E, E)
+
+
+def strain_sampling_ratio(sf, node_sf, weights: np.ndarray, n_nodes: int, nodal: np.ndarray) -> float:
+    """The strain of nodal parameters ``nodal`` (N, d) mm integrated with the nodes as quadrature points over the
+    strain integrated with the integration points: sum_j V_j |E(x_j)|^2 / sum_q w_q |E(x_q)|^2, with the node
+    volumes V_j = sum_q w_q phi_j(x_q) [mm^d] (they sum to the domain's volume: partition of unity). ``sf``,
+    ``node_sf``: the shape functions at the points and at the nodes, with gradients; ``weights`` (Q,) mm^d.
+
+    A displacement smooth on the scale of the node spacing gives about 1 (a linear one exactly 1, both rules
+    being exact for it); a pattern of the nodes that the integration points do not strain (a near-zero-energy
+    mode of the quadrature, which relaxation neither restores nor sees moving) strains the nodes and raises it.
+    1 where the body is unstrained (rms strain under 1e-6)."""
+    rows = np.repeat(np.arange(sf.n_points), sf.counts())
+    V = np.bincount(sf.indices, weights=sf.phi * weights[rows], minlength=n_nodes)
+    at_points = float(np.sum(weights * green_strain_norm(sf.gradient(nodal))))
+    at_nodes = float(np.sum(V * green_strain_norm(node_sf.gradient(nodal))))
+    floor = 1e-12 * float(weights.sum())
+    if at_points <= floor and at_nodes <= floor:
+        return 1.0
+    return at_nodes / max(at_points, floor)
+
+
 class SolveFailed(RuntimeError):
     """The solve diverged or did not converge; ``result`` keeps the diagnostics so far."""
 
@@ -122,6 +155,7 @@ class Relaxation:
     window_damping: bool = True  # False where the run fell back to the increment's estimate (GROWTH_LIMIT)
     dt: float = math.nan  # s, the (fictitious) time step the run used
     lambda_max: float = math.nan  # 1/s^2, the largest-eigenvalue bound the time step was set for
+    strain_ratio: float = math.nan  # strain_sampling_ratio of the final state (set by check_strain_sampling)
 
 
 def relax(
@@ -238,4 +272,19 @@ def relax(
             res,
         )
     return res
+
+
+def check_strain_sampling(run: Relaxation, model) -> Relaxation:
+    """Set ``run.strain_ratio`` (:func:`strain_sampling_ratio` of the final state of ``model``, a preprocessing
+    Model) and raise :class:`SolveFailed` (not converged) if it exceeds STRAIN_RATIO_LIMIT: the termination
+    tests watch the state change, and a mode that the quadrature does not strain neither changes nor resists."""
+    run.strain_ratio = strain_sampling_ratio(model.sf, model.node_sf, model.weights, model.n_nodes, run.nodal)
+    if run.strain_ratio > STRAIN_RATIO_LIMIT:
+        run.converged = False
+        raise SolveFailed(
+            f"spurious mode: at step {run.steps} the strain sampled at the nodes is {run.strain_ratio:.2f} times the "
+            f"strain at the integration points (a smooth displacement gives about 1, the limit is {STRAIN_RATIO_LIMIT}): "
+            "the quadrature leaves a nodal pattern unstrained; use a smaller [discretisation] cell_size or a larger "
+            "gauss_per_cell", run)
+    return run
 

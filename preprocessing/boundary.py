@@ -68,6 +68,9 @@ def craniotomy(nodes, surface, normals, centre, radius: float, depth: float, anc
     prescribed = np.zeros_like(nodes)
     prescribed[sidx] = -normals[sidx] * mag[:, None]
     prescribed[~loaded] = 0.0
+    if not loaded.any():
+        raise InputError(f"[loading] the craniotomy (radius = {radius} mm) loads no surface node: the nearest lies "
+                         f"{s.min():.1f} mm from its centre; increase radius or decrease node_spacing")
     return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded, centre=c0.copy())
 
 
@@ -96,6 +99,8 @@ def surface_displacements(nodes, surface, points, vectors, match_distance: float
     loaded[sidx[hit]] = True
     prescribed = np.zeros_like(nodes)
     prescribed[sidx[hit]] = u
+    if not np.abs(u).max() > 0:
+        raise InputError(f"{path}: every listed displacement is zero: the loading moves nothing")
     return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded)
 
 

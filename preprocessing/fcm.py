@@ -26,8 +26,12 @@ def memberships_from_centroids(x: np.ndarray, v: np.ndarray, m: float) -> np.nda
     d2 = ((x[:, None, :] - v[None, :, :]) ** 2).sum(axis=2)  # (n, C) squared distances
     p = 1.0 / (m - 1.0)
     zero = d2 <= 1e-300
+    # in logarithms, shifted by each row's largest term: d^(-2p) under- or overflows for a fuzziness near 1
+    # (m = 1.001: p = 1000), where the memberships tend to the hard nearest-centroid labels
     with np.errstate(divide="ignore"):
-        inv = np.where(zero, 0.0, d2 ** (-p))
+        log_inv = np.where(zero, -np.inf, -p * np.log(np.where(zero, 1.0, d2)))
+    top = log_inv.max(axis=1, keepdims=True)
+    inv = np.exp(log_inv - np.where(np.isfinite(top), top, 0.0))
     u = inv / np.maximum(inv.sum(axis=1, keepdims=True), 1e-300)
     hit = zero.any(axis=1)
     if hit.any():

@@ -52,7 +52,7 @@ class Model:
     kappa: np.ndarray  # (Q,) float64 Pa, initial bulk modulus
     density: float  # kg/m^3
     sf: mls.ShapeFunctions  # at the integration points, with gradients [1/mm]
-    node_sf: mls.ShapeFunctions  # at the nodes, values only (approximated nodal displacements, EBCs)
+    node_sf: mls.ShapeFunctions  # at the nodes, with gradients [1/mm] (approximated nodal displacements, EBCs, the strain check)
     mass: np.ndarray  # (N,) float64 kg (d=3) or kg/mm (d=2), lumped mass
     dt_points: np.ndarray  # (Q,) float64 s, critical time step per integration point
     dt: float  # s, stable global time step
@@ -150,8 +150,11 @@ def refinement_region(classification: Classification, classes, band: float, mask
 def classify(image: Image, channels: list, mask: np.ndarray, names, init, m: float = 2.0, tol: float = 1e-6) -> Classification:
     """Fuzzy c-means on the voxels inside ``mask`` (one or several channels, normalised to [0, 1])."""
     stack = np.stack([image.data] + list(channels))
-    x = fcm.normalise_intensities(stack, mask)
     C = len(names)
+    if C > 1 and all(np.ptp(ch[mask]) <= 1e-12 * max(float(np.abs(ch[mask]).max()), 1e-300) for ch in stack):
+        raise InputError(f"{image.path}: no contrast inside the mask (every voxel is {float(stack[0][mask][0]):.6g}): "
+                         f"{C} tissue classes cannot be told apart")
+    x = fcm.normalise_intensities(stack, mask)
     if init is None or len(init) == 0:
         v0 = fcm.default_init(x, C)
     else:
@@ -219,7 +222,7 @@ def build_model(
     sf, kept = mls.shape_functions(ip.positions, cloud.positions, radii, domain=vis, gradients=True, drop_singular=True)
     if len(kept) < len(ip.weights):
         ip = _drop_points(ip, kept)
-    node_sf = mls.shape_functions(cloud.positions, cloud.positions, radii, domain=vis, gradients=False)
+    node_sf = mls.shape_functions(cloud.positions, cloud.positions, radii, domain=vis, gradients=True)
     loading = loading or {"type": "none"}
     kind = "given" if isinstance(loading, boundary.Loading) else loading.get("type")
     if kind == "given":  # node sets built by the caller (tests: rollers, symmetry planes)

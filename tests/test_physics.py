@@ -258,3 +258,56 @@ def test_two_integration_points_per_node_relax_fast_and_eq9_holds(taichi_f64):
     assert err.max() <= 0.01, err.max()  # measured 0.0034 mm
     with pytest.raises(InputError, match="fewer than 1.5 in 2D"):
         _demo_relax(1e-5, ["discretisation.cell_size=3.0"])
+
+
+def _point_strain_operator(m):
+    """(Q d d, N d): the small strain at the integration points of nodal parameters, sym(sum_j u_j (x) grad phi_j)."""
+    d, Q, N = m.dim, m.n_points, m.n_nodes
+    rows = m.sf.rows()
+    B = np.zeros((Q, d, d, N, d))
+    for a in range(d):
+        for b in range(d):
+            np.add.at(B, (rows, a, b, m.sf.indices, a), 0.5 * m.sf.grad[:, b])
+            np.add.at(B, (rows, a, b, m.sf.indices, b), 0.5 * m.sf.grad[:, a])
+    return B.reshape(Q * d * d, N * d)
+
+
+def test_the_strain_check_passes_smooth_fields_and_flags_patterns_the_points_do_not_strain():
+    """strain_sampling_ratio: 1 for a linear field (both rules exact), about 1 for a quadratic one; above the limit
+    for the least-strained pattern of a one-point-per-node quadrature (measured 3.8: its strain is at the nodes)."""
+    from app.solve import STRAIN_RATIO_LIMIT, strain_sampling_ratio
+
+    def ratio(m, u):
+        return strain_sampling_ratio(m.sf, m.node_sf, m.weights, m.n_nodes, u)
+
+    m = block_model(shape=(15, 10, 0), spacing=2.0, node_spacing=3.0, cell_size=2.0)
+    X = m.nodes
+    np.testing.assert_allclose(ratio(m, X @ np.array([[0.02, -0.01], [0.015, -0.03]]).T), 1.0, rtol=0, atol=1e-9)
+    assert abs(ratio(m, 1e-3 * np.stack([X[:, 0] ** 2, X[:, 0] * X[:, 1]], 1)) - 1.0) <= 0.05
+    assert ratio(m, np.broadcast_to([0.3, -0.2], X.shape)) == 1.0  # a translation strains nothing
+    one = block_model(shape=(15, 10, 0), spacing=2.0, node_spacing=3.0, cell_size=3.0)
+    assert one.n_points <= 1.05 * one.n_nodes
+    _, s, Vt = np.linalg.svd(_point_strain_operator(one), full_matrices=False)
+    assert s[-3:].max() <= 1e-9 * s[0] < s[-4]  # three rigid motions, then the least-strained pattern
+    assert ratio(one, 1e-3 * Vt[-4].reshape(one.n_nodes, 2) / np.abs(Vt[-4]).max()) > 2 * STRAIN_RATIO_LIMIT
+
+
+def test_a_state_over_the_strain_limit_fails_and_writes_nothing(tmp_path, taichi_f64, monkeypatch):
+    """The check runs after termination in every run: with the limit below the tiny phantom's own ratio (about 1)
+    the run fails as not converged, naming the ratio, and leaves no result file."""
+    import app.solve as solve
+    from app.case import load_case
+    from app.run import run_case
+    from tests.phantoms import brain_phantom
+    from tests.test_cli import CASE
+
+    img, _, _ = brain_phantom(shape=(70, 56))
+    np.save(tmp_path / "img.npy", img)
+    (tmp_path / "case.toml").write_text(CASE)
+    case, text = load_case(str(tmp_path / "case.toml"), ["solver.tolerance=0.05"])
+    ok = run_case(case, text, str(tmp_path / "ok"), progress=False)
+    assert 0.9 <= ok.strain_ratio <= 1.2
+    monkeypatch.setattr(solve, "STRAIN_RATIO_LIMIT", 0.5 * ok.strain_ratio)
+    with pytest.raises(solve.SolveFailed, match="spurious mode: .* the strain sampled at the nodes is"):
+        run_case(case, text, str(tmp_path / "bad"), progress=False)
+    assert not (tmp_path / "bad" / "result.h5").exists()
