@@ -17,6 +17,9 @@ PAPER_MATERIALS = {
     "tumour": {"E": 6000.0, "nu": 0.49},
 }
 
+# steps a run may ask for: the solver keeps two numbers per step (the convergence curves), 0.16 GB at this limit
+MAX_STEPS = 10_000_000
+
 # key -> (type(s), default); None default = optional/absent; REQUIRED must be given
 REQUIRED = object()
 SCHEMA = {
@@ -113,7 +116,7 @@ def load_case(path: str, overrides=()) -> tuple[dict, str]:
     """Read, override and validate a case file. Returns (resolved case dict, its TOML text)."""
     try:
         with open(path, "rb") as f:
-            text = f.read().decode("utf-8")
+            text = f.read().decode("utf-8-sig")  # a byte-order mark (some Windows editors write one) is not TOML
     except FileNotFoundError:
         raise InputError(f"{path}: no such case file") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -122,16 +125,38 @@ def load_case(path: str, overrides=()) -> tuple[dict, str]:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: TOML syntax error: {exc}") from None
+    if not overrides:
+        case = resolve(raw, path)
+        return case, dumps(case)
+    resolve(raw, path)  # the file alone first: its own faults are blamed on it
     for o in overrides:
         apply_set(raw, o)
-    case = resolve(raw, path)
+    try:
+        case = resolve(raw, path)
+    except InputError as exc:  # the file was fine, so an override is at fault
+        given = "; ".join(f"--set {o}" for o in overrides)
+        raise InputError(f"{given}: " + str(exc).removeprefix(f"{path}: ")) from None
     return case, dumps(case)
+
+
+def _finite(where: str, value) -> None:
+    """Refuse inf and nan anywhere (TOML has literals for both): no key of a case means either."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise InputError(f"{where} = {value}: must be a finite number")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _finite(f"{where}{' ' if where.endswith(']') else '.'}{k}", v)
+    elif isinstance(value, list):
+        for v in value:
+            _finite(where, v)
 
 
 def resolve(raw: dict, path: str) -> dict:
     """Fill defaults and validate ``raw`` (a parsed case); relative paths become relative to ``path``."""
     raw = copy.deepcopy(raw)
     base = os.path.dirname(os.path.abspath(path))
+    for section, body in raw.items():
+        _finite(f"{path}: [{section}]", body)
     for section in raw:
         if section not in SCHEMA:
             raise InputError(f"{path}: unknown section [{section}]")
@@ -223,6 +248,9 @@ def _validate(case, path, names):
         )
         if not shape_ok:
             raise InputError(f"{path}: [classes] init: expected {C} centroid(s) of {nch} channel value(s) (one per class in names)")
+        if not all(0.0 <= x <= 1.0 for x in flat):
+            raise InputError(f"{path}: [classes] init = {init}: centroids are in the normalised intensity unit, [0, 1] "
+                             "(each channel's range inside the mask)")
     if not cls["fuzziness"] > 1:
         raise InputError(f"{path}: [classes] fuzziness = {cls['fuzziness']}: must be > 1")
     dis = case["discretisation"]
@@ -247,8 +275,8 @@ def _validate(case, path, names):
         _numbers(f"{path}: [loading] centre", ld["centre"], (2, 3))
         if not ld["radius"] > 0:
             raise InputError(f"{path}: [loading] radius = {ld['radius']}: must be > 0")
-        if not math.isfinite(ld["depth"]):
-            raise InputError(f"{path}: [loading] depth = {ld['depth']}: must be finite")
+        if not (math.isfinite(ld["depth"]) and ld["depth"] > 0):
+            raise InputError(f"{path}: [loading] depth = {ld['depth']}: must be > 0 mm (the craniotomy pushes the surface inward)")
         for k in ("path", "match_distance"):
             ld.pop(k, None)
     elif ld["type"] == "surface-displacements":
@@ -272,8 +300,13 @@ def _validate(case, path, names):
     for key in ("consecutive", "max_steps", "log_every"):
         if not sol[key] >= 1:
             raise InputError(f"{path}: [solver] {key} = {sol[key]}: must be >= 1")
+    if sol["max_steps"] > MAX_STEPS:
+        raise InputError(f"{path}: [solver] max_steps = {sol['max_steps']}: must be <= {MAX_STEPS}")
     if sol["ramp_steps"] < 0:
         raise InputError(f"{path}: [solver] ramp_steps = {sol['ramp_steps']}: must be >= 0")
+    if sol["ramp_steps"] >= sol["max_steps"]:
+        raise InputError(f"{path}: [solver] ramp_steps = {sol['ramp_steps']}: must be below max_steps = {sol['max_steps']} "
+                         "(the load is in full only after the ramp)")
 
 
 def dumps(case: dict) -> str:

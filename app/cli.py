@@ -89,13 +89,10 @@ def cmd_verify(args):
         from .verification import prepare_case
 
         with tempfile.TemporaryDirectory() as tmp:  # bad keys or values fail here, before anything is written
-            path = prepare_case(specs[0], tmp)[1]
-            try:
-                load_case(path, overrides)
-            except InputError as e:
-                raise InputError("--set: " + str(e).removeprefix(path + ": ")) from None
+            load_case(prepare_case(specs[0], tmp)[1], overrides)  # an error names the override
     out = args.out or os.path.join("out", "verify")
-    run_verify(out, specs, h_max=args.h_max, max_levels=args.fe_levels, studies=not args.no_studies, overrides=overrides)
+    with outputs.OutputFolder(out, ()).claim():  # one run of mtled per folder at a time; checked before any work
+        run_verify(out, specs, h_max=args.h_max, max_levels=args.fe_levels, studies=not args.no_studies, overrides=overrides)
     studies = "" if args.no_studies else " studies.csv,"
     print(f"wrote {os.path.join(out, 'verify.md')}, table1.csv, table2.csv, budget.csv,{studies} figure9.png, figure10.png and recording.rrd")
     return 0

@@ -8,7 +8,7 @@ published together.
   holder dies, however it dies, so a killed run never leaves the folder stuck; the file itself is removed when the
   run ends.
 * **Published together**: the result files are written under temporary names, then renamed into place with
-  SIGINT and SIGTERM held back, so an interrupt leaves either all of them or none.
+  SIGINT and SIGTERM held back until the last is in place, so an interrupt leaves either all of them or none.
 * **Out of space**: a write that fails for want of space removes what it had written and ends the run with an
   :class:`OutputError` (exit 1) naming the file.
 """
@@ -17,6 +17,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+import shutil
 import signal
 import tempfile
 from contextlib import contextmanager
@@ -25,7 +26,7 @@ from preprocessing import InputError
 
 LOCK = ".mtled.lock"
 _SPACE = (errno.ENOSPC, errno.EDQUOT)
-PUBLISHED: list = []  # result files this process has put in place (the interrupt message says whether any were)
+PUBLISHED: list = []  # result files the current run has put in place (the interrupt message says whether any were)
 
 
 class OutputError(RuntimeError):
@@ -64,11 +65,15 @@ class OutputFolder:
             base = os.path.dirname(base)
         try:  # the real test: os.access says yes to root on a read-only file system
             fd, probe = tempfile.mkstemp(prefix=".mtled-probe-", dir=base)
-            os.close(fd)
-            os.remove(probe)
+            try:
+                os.write(fd, b"0")
+            finally:
+                os.close(fd)
+                os.remove(probe)
         except OSError as exc:
-            why = "no space left on device" if no_space(exc) else (exc.strerror or str(exc)).lower()
-            raise InputError(f"--out {p}: cannot write in {base} ({why})") from None
+            if no_space(exc):
+                raise OutputError(f"--out {p}: no space left on device") from None
+            raise InputError(f"--out {p}: cannot write in {base} ({(exc.strerror or str(exc)).lower()})") from None
         for name in self.names:
             for target in (os.path.join(p, name), _partial(os.path.join(p, name))):
                 for src in self.inputs:
@@ -95,6 +100,7 @@ class OutputFolder:
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
         self._fd = fd
+        PUBLISHED.clear()  # this run's results, not an earlier run's in the same process
 
     def release(self) -> None:
         """Drop the lock (and its file); remove the folders this run created if it left them empty."""
@@ -121,6 +127,14 @@ class OutputFolder:
         finally:
             self.release()
 
+    def require(self, nbytes: int) -> None:
+        """OutputError unless the folder's file system has ``nbytes`` free: rerun's file sink blocks for good if
+        the disk is full while a recording opens, so a run that could not even write its first frames stops here."""
+        free = shutil.disk_usage(self.path).free
+        if free < nbytes:
+            raise OutputError(f"--out {self.path}: no space left on device ({free // 1024} KiB free, the run's first "
+                              f"outputs need {nbytes // 1024 + 1} KiB)")
+
     def file(self, name: str) -> str:
         return os.path.join(self.path, name)
 
@@ -133,7 +147,7 @@ class OutputFolder:
 
     def publish(self, writers: dict) -> None:
         """Write every result {name: writer(path)} under a temporary name, then rename them all into place with
-        SIGINT and SIGTERM held back until the last is in place: all of them appear, or none."""
+        SIGINT and SIGTERM held back until the last is in place (:func:`_signals_held`): all appear, or none."""
         written = []
         try:
             for name, write in writers.items():
@@ -150,11 +164,32 @@ class OutputFolder:
             if isinstance(exc, OSError):
                 raise OutputError(f"cannot write {self.file(name)}: {exc}; nothing written") from None
             raise
-        held = {signal.SIGINT, signal.SIGTERM}
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
-        try:
+        with _signals_held():
             for name, tmp in zip(writers, written):
                 os.replace(tmp, self.file(name))
                 PUBLISHED.append(self.file(name))
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+@contextmanager
+def _signals_held():
+    """SIGINT and SIGTERM recorded, not acted on, inside the block; the first one received is then handed to the
+    handler it would have met. (A signal mask would not do: the process's other threads, Taichi's and rerun's,
+    take a process-directed signal a masked main thread refuses.) Outside the main thread: no holding."""
+    got = []
+    old = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, lambda signum, frame: got.append(signum))
+    except ValueError:  # not the main thread: signal handlers cannot be set
+        pass
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if got:
+            handler = old.get(got[0])
+            if callable(handler):
+                handler(got[0], None)
+            elif handler != signal.SIG_IGN:
+                raise KeyboardInterrupt

@@ -6,9 +6,19 @@ cloud and arrows every ``log_every`` steps; images at the start (preoperative, m
 """
 from __future__ import annotations
 
+import os
+import shutil
+
 import numpy as np
-import rerun as rr
-import rerun.blueprint as rrb
+
+# rerun's Rust side logs its own failures (a full disk) to stderr, around the one error: line a run ends with;
+# the failure reaches Python as an exception (Recorder.flush). A user's own RUST_LOG is kept
+os.environ.setdefault("RUST_LOG", "off")
+
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
+
+from .outputs import OutputError, no_space  # noqa: E402
 
 _TURBO = np.array(
     [[48, 18, 59], [70, 107, 227], [40, 188, 235], [50, 241, 152], [164, 252, 60], [238, 208, 51], [248, 122, 23], [202, 42, 4], [122, 4, 3]],
@@ -52,12 +62,21 @@ def blueprint(prefix: str, dim: int) -> rrb.Blueprint:
     )
 
 
+# Streams whose file writer died (a full disk). Releasing one, or moving it to another sink, can wait for the
+# dead writer for good (rerun 0.41; seen in about one run in four), so they are kept until the process ends, and
+# the command line ends without releasing them (app/entry.py)
+UNRELEASABLE: list = []
+
+
 class Recorder:
     """One recording stream, saved to ``path``; entity paths under ``prefix`` ("" or "sweep/<id>/")."""
 
     def __init__(self, path: str, dim: int, prefix: str = "", app_id: str = "fuzzy-mtled", stream=None):
         self.prefix = prefix
         self.dim = dim
+        self.path = path if stream is None else ""
+        self.complete = 0  # bytes of the file after the last successful flush: whole frames only
+        self.broken = False
         if stream is None:
             self.rec = rr.RecordingStream(app_id, recording_id=app_id)
             self.rec.save(path, default_blueprint=blueprint(prefix, dim))
@@ -107,8 +126,24 @@ class Recorder:
         self.flush()
 
     def flush(self):
-        self.rec.flush(timeout_sec=10.0)
+        """Push what is logged to the file. If the file cannot take it (a full disk), cut it back to its last
+        complete frame, so that it stays readable, and raise OutputError; later calls do nothing."""
+        if self.broken:
+            return
+        try:
+            self.rec.flush(timeout_sec=10.0)
+        except RuntimeError as exc:
+            self.broken = True
+            UNRELEASABLE.append(self.rec)
+            if self.path and os.path.exists(self.path):  # no whole frame at all: no file
+                os.truncate(self.path, self.complete) if self.complete else os.remove(self.path)
+            full = no_space(exc) or (self.path and shutil.disk_usage(os.path.dirname(os.path.abspath(self.path))).free < 1 << 16)
+            why = "no space left on device" if full else str(exc)
+            raise OutputError(f"cannot write {self.path or 'the recording'}: {why}; it keeps the steps logged before") from None
+        if self.path:
+            self.complete = os.path.getsize(self.path)
 
     def close(self):
         self.flush()
-        self.rec.disconnect()
+        if not self.broken:
+            self.rec.disconnect()

@@ -1,6 +1,7 @@
 """Results file (DESIGN §5, HDF5) and NIfTI outputs, written atomically (temporary name, then rename)."""
 from __future__ import annotations
 
+import io
 import os
 
 import h5py
@@ -36,10 +37,12 @@ def write_text(path: str, text: str) -> None:
 
 
 def write_results(path: str, case_text: str, model, run, node_displacement, field, warped) -> None:
-    """Write result.h5; ``run`` is an app.solve.Relaxation."""
+    """Write result.h5; ``run`` is an app.solve.Relaxation. The file is built in memory and written in one
+    piece: HDF5 meeting a full disk mid-file raised from its flush and crashed the process on close."""
     tmp = _tmp(path)
+    buf = io.BytesIO()
     try:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(buf, "w") as f:
             f.attrs["case"] = case_text
             f.attrs["converged"] = bool(run.converged)
             f.attrs["steps"] = int(run.steps)
@@ -66,6 +69,8 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
             ds("field/warped_image", warped, "image intensity")
             ds("convergence/max_displacement_change", run.max_change, "mm")
             ds("convergence/estimated_error", run.estimated_error, "mm")
+        with open(tmp, "wb") as out:
+            out.write(buf.getbuffer())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -178,6 +178,10 @@ def _run(case, case_text, folder, progress, recorder, memberships, t0) -> RunSum
     t_pre = time.perf_counter() - t0
     if folder is not None:
         folder.clean()
+        # the recording's opening frames (the preoperative image and one per class, float32 slices) and the
+        # blueprint's room: recording.Recorder.start
+        plane = int(np.prod(prepared.image.data.shape[:2]))
+        folder.require(4 * plane * (1 + len(model.classification.names)) + (64 << 10))
     own = recorder is None and folder is not None
     rec = Recorder(folder.file("recording.rrd"), model.dim) if own else recorder
     bar = _Progress(sol_cfg["max_steps"], progress)

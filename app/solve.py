@@ -266,12 +266,23 @@ def relax(
                 break
     res = snapshot(n)
     if not converged:
-        raise SolveFailed(
-            f"did not converge within max_steps = {max_steps} (estimated error {res.estimated_error[-1]:.3g} mm"
-            + (f", windowed estimate {werr:.3g} mm" if math.isfinite(werr) else "") + f" > tolerance {tolerance} mm)",
-            res,
-        )
+        raise SolveFailed(f"did not converge within max_steps = {max_steps}: "
+                          + _why_not(res.estimated_error[-1], werr, run, consecutive, tolerance), res)
     return res
+
+
+def _why_not(est: float, werr: float, run: int, consecutive: int, tolerance: float) -> str:
+    """Which of the two termination tests held the run back, with its number and the tolerance [mm]."""
+    if run >= consecutive and math.isfinite(werr):
+        return (f"the windowed estimate {werr:.3g} mm > tolerance {tolerance} mm (eq. 9's estimate {est:.3g} mm held "
+                f"for the last {consecutive} steps, but the state still creeps over the last half of the run)")
+    if run >= consecutive:
+        return (f"eq. 9's estimate {est:.3g} mm held for the last {consecutive} steps, but the run is too short for the "
+                f"windowed check (two windows of a quarter of the run, at least {MIN_WINDOW} steps each)")
+    if est < tolerance:
+        return (f"eq. 9's estimated error {est:.3g} mm was below the tolerance {tolerance} mm for only the last {run} "
+                f"of the consecutive = {consecutive} steps it needs")
+    return f"eq. 9's estimated error {est:.3g} mm > tolerance {tolerance} mm"
 
 
 def check_strain_sampling(run: Relaxation, model) -> Relaxation:

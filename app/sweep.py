@@ -11,7 +11,8 @@ from preprocessing import InputError
 from .case import load_case, parse_value
 from .recording import Recorder
 from .results import write_csv
-from .run import run_case
+from .outputs import OutputFolder
+from .run import case_inputs, run_case
 
 
 def parse_vary(items):
@@ -34,7 +35,12 @@ def run_sweep(case_path: str, vary, out_dir: str, overrides=(), progress=True):
     for combo in combos:  # validate every combination before running any
         sets = list(overrides) + [f"{k}={v}" for (k, _), v in zip(axes, combo)]
         resolved.append((combo, *load_case(case_path, sets)))
-    os.makedirs(out_dir, exist_ok=True)
+    folder = OutputFolder(out_dir, ("sweep.csv", "recording.rrd"), [case_path] + case_inputs(resolved[0][1]))
+    with folder.claim():  # one run of mtled per folder at a time; checked before any work
+        return _sweep(axes, resolved, out_dir, progress)
+
+
+def _sweep(axes, resolved, out_dir, progress):
     rec = None
     rows = []
     first = None

@@ -33,7 +33,7 @@ def _surface_case(tmp_path, name, field, solver=None):
     """The block ``name`` with ``field`` (n, d) -> (n, d) mm imposed at every surface node (the CSV lists the model's
     own surface nodes, so the loading is the field itself) and no skull. Returns (case path, block)."""
     dim, angles, size, voxel = BLOCKS[name]
-    block = Block(size, rotation(dim, angles), 0.0)
+    block = Block(size, rotation(dim, angles), 1.0)  # its top-face CSV only makes the model whose surface is listed
     folder = str(tmp_path / name)
     path = write_block_case(folder, block, voxel, solver=solver)
     model = prepare(load_case(path)[0]).model

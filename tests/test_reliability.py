@@ -1,5 +1,6 @@
-"""Reliability (issue 7): every bad input is one `error:` line with exit 2 and no result; failed and
-interrupted solves keep their diagnostics and write no result; same case, bitwise-same results."""
+"""Reliability: every bad input or fault is one `error:` line with its exit status, no traceback, no result and
+every input file unchanged; failed and interrupted solves keep their diagnostics and write no result; an output
+folder is used by one run at a time; a full disk ends a run cleanly; same case, bitwise-same results."""
 import gzip
 import os
 import signal
@@ -67,6 +68,16 @@ def _shifted_mask(img, mask):
     return _nifti_bytes(mask, aff)
 
 
+def _mask_h5(img, mask):
+    """The mask as an HDF5 file's only dataset (bytes)."""
+    import io
+
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        f["mask"] = mask.astype(np.uint8)
+    return buf.getvalue()
+
+
 PATH = ('path = "img.npy"',)
 SURFACE = ('type = "craniotomy"\ncentre = [64.0, 28.0]\nradius = 15.0\ndepth = 3.0', 'type = "surface-displacements"\npath = "u.csv"')
 BAD_INPUTS = {
@@ -108,24 +119,65 @@ BAD_INPUTS = {
     "csv header": ([SURFACE], {"u.csv": "x,y,dx,dy\n64,28,-2,0\n"}, "header"),
     "csv value": ([SURFACE], {"u.csv": "x,y,ux,uy\n64,28,-2,zero\n"}, "line 2: not a number"),
     "csv matches no node": ([SURFACE], {"u.csv": "x,y,ux,uy\n300,300,-2,0\n"}, "within match_distance"),
+    "csv all zero": ([SURFACE], {"u.csv": "x,y,ux,uy\n64,28,0,0\n60,30,0.0,-0.0\n"}, "every listed displacement is zero"),
+    "csv contradicts itself": ([SURFACE], {"u.csv": "x,y,ux,uy\n64,28,-2,0\n60,30,-1,0\n64.0,28.0,2,0\n"},
+                               "lines 2 and 4 give the same point [64.0, 28.0] different displacements"),
+    "craniotomy depth < 0": ([("depth = 3.0", "depth = -3.0")], {}, "depth = -3.0: must be > 0 mm"),
+    "craniotomy depth 0": ([("depth = 3.0", "depth = 0.0")], {}, "depth = 0.0: must be > 0 mm"),
+    # a boundary point 1.8 mm from the nearest surface node (4 mm nodes): a 1 mm craniotomy there loads none
+    "craniotomy loads no node": ([("centre = [64.0, 28.0]", "centre = [41.5, 4.59]"), ("radius = 15.0", "radius = 1.0")], {},
+                                 "loads no surface node"),
+    # classification
+    "no contrast in the mask": ([(*PATH, 'path = "flat.npy"')], {"flat.npy": lambda i, m: np.where(m, 0.5, 0.0)},
+                                "no contrast inside the mask"),
+    "init above 1": ([("init = [0.5, 0.1, 0.9]", "init = [0.5, 0.1, 1.9]")], {}, "[0, 1]"),
+    "init below 0": ([("init = [0.5, 0.1, 0.9]", "init = [0.5, -0.1, 0.9]")], {}, "[0, 1]"),
+    # non-finite numbers (TOML spells them inf and nan)
+    "tolerance inf": ([("max_steps = 4000", "max_steps = 4000\ntolerance = inf")], {}, "[solver] tolerance = inf: must be a finite number"),
+    "E nan": ([("[solver]", "[materials]\ntumour = { E = nan, nu = 0.49 }\n\n[solver]")], {}, "[materials] tumour.E = nan: must be a finite"),
+    "centre -inf": ([("centre = [64.0, 28.0]", "centre = [-inf, 28.0]")], {}, "centre = -inf: must be a finite number"),
+    "spacing nan": ([("spacing = [1.0, 1.0]", "spacing = [nan, 1.0]")], {}, "spacing = nan: must be a finite number"),
     # solver settings
     "unknown arch": ([("[solver]", '[solver]\narch = "tpu"')], {}, "arch = 'tpu'"),
     "tolerance <= 0": ([("max_steps = 4000", "max_steps = 4000\ntolerance = 0.0")], {}, "tolerance = 0.0: must be > 0"),
+    "max_steps too large": ([("max_steps = 4000", "max_steps = 100000000000")], {}, "max_steps = 100000000000: must be <= 10000000"),
+    "ramp beyond max_steps": ([("max_steps = 4000", "max_steps = 4000\nramp_steps = 4000")], {}, "ramp_steps = 4000: must be below max_steps = 4000"),
+    # output locations (checked before any work)
+    "out is a file": ([], {"taken": "a file, not a folder"}, "exists and is not a folder", "taken"),
+    "out under a file": ([], {"taken": "a file, not a folder"}, "taken is not a folder", "taken/out"),
+    # an output's name is one of the inputs' in the output folder: refused, the input kept
+    "out replaces the image": ([(*PATH, 'path = "warped.nii.gz"'), ("spacing = [1.0, 1.0]", "")],
+                               {"warped.nii.gz": lambda i, m: _nifti_bytes(i)}, "the output warped.nii.gz would replace the input", "."),
+    "out replaces the mask": ([(*PATH, 'path = "img.npy"\nmask = "result.h5"')], {"result.h5": _mask_h5},
+                              "the output result.h5 would replace the input", "."),
+    "out replaces the CSV": ([SURFACE, ('path = "u.csv"', 'path = "recording.rrd"')], {"recording.rrd": CSV_OK},
+                             "the output recording.rrd would replace the input", "."),
 }
+
+
+def _files(folder):
+    """{relative path: bytes} of every file under ``folder``."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 @pytest.mark.parametrize("name", list(BAD_INPUTS))
 def test_bad_input_table(tmp_path, capsys, name):
-    edits, files, message = BAD_INPUTS[name]
+    edits, files, message, *where = BAD_INPUTS[name]
     case = _setup(tmp_path, edits, files)
-    out = tmp_path / "out"
+    out = tmp_path / (where[0] if where else "out")
+    before = _files(tmp_path)
     code = main(["run", str(case), "--out", str(out), "--quiet"])
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
     assert code == 2, err
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], err
     assert "Traceback" not in err
-    assert not out.exists() or not any(out.iterdir()), list(out.iterdir())
+    assert _files(tmp_path) == before  # every input byte for byte, nothing written, nothing left behind
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_table_covers_forty_bad_inputs():
+    assert len(BAD_INPUTS) >= 40
 
 
 def test_bad_input_in_a_real_process_has_no_traceback_unless_debug(tmp_path):
@@ -223,3 +275,229 @@ def test_same_case_gives_bitwise_identical_results(tmp_path, taichi_f64):
             assert a.dtype == b.dtype and a.shape == b.shape, n
             assert a.tobytes() == b.tobytes(), n  # bitwise, NaN included
         assert fa.attrs["steps"] == fb.attrs["steps"] and fa.attrs["case"] == fb.attrs["case"]
+
+
+def test_a_bad_override_is_blamed_on_set_not_on_the_case_file(tmp_path, capsys):
+    case = _setup(tmp_path)
+    assert main(["run", str(case), "--out", str(tmp_path / "out"), "--quiet", "--set", "solver.tolerance=-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --set solver.tolerance=-1: [solver] tolerance = -1: must be > 0 mm"], err
+
+
+def test_a_case_file_with_a_byte_order_mark_reads_as_without(tmp_path):
+    from app.case import load_case
+
+    case = _setup(tmp_path)
+    plain = load_case(str(case))
+    case.write_bytes(b"\xef\xbb\xbf" + case.read_bytes())
+    assert load_case(str(case)) == plain
+
+
+def test_a_fuzziness_near_one_gives_the_hard_labels():
+    """u_jk = 1 / sum_l (d_jk / d_jl)^(2 / (m - 1)) overflows in floating point for m near 1 (it raised a
+    LinAlgError downstream); in logarithms it tends to the nearest-centroid labels."""
+    from preprocessing.fcm import fuzzy_c_means
+
+    x = np.concatenate([np.full(50, 0.1), np.full(50, 0.5), np.full(50, 0.9)]) + 0.01 * np.random.default_rng(0).standard_normal(150)
+    res = fuzzy_c_means(x, np.array([[0.2], [0.45], [0.8]]), m=1.001)
+    assert np.isfinite(res.memberships).all()
+    np.testing.assert_allclose(res.memberships.sum(axis=1), 1.0, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(res.memberships.argmax(axis=1), np.repeat([0, 1, 2], 50))
+    assert res.memberships.max(axis=1).min() > 0.999
+    np.testing.assert_allclose(res.centroids.ravel(), [0.1, 0.5, 0.9], atol=0.01)
+
+
+def test_the_non_convergence_message_names_the_test_that_held_the_run():
+    from app.solve import _why_not
+
+    assert "windowed estimate 0.02 mm > tolerance 0.01 mm" in _why_not(0.008, 0.02, 50, 50, 0.01)
+    assert "below the tolerance 0.01 mm for only the last 12 of the consecutive = 50 steps" in _why_not(0.00838, float("nan"), 12, 50, 0.01)
+    assert "too short for the windowed check" in _why_not(0.008, float("inf"), 60, 50, 0.01)
+    assert "estimated error 0.03 mm > tolerance 0.01 mm" in _why_not(0.03, float("nan"), 0, 50, 0.01)
+
+
+def _env():
+    return dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="0")
+
+
+def _endless(tmp):
+    """A case that cannot end by itself (see the kill test below)."""
+    return _setup(tmp, [("max_steps = 4000", "max_steps = 1000000\nconsecutive = 1000000")])
+
+
+def _wait_for_solve(p, rec):
+    deadline = time.time() + 120
+    while time.time() < deadline and p.poll() is None:
+        if rec.exists() and len(_recorded_steps_so_far(rec)) >= 25:
+            return
+        time.sleep(0.2)
+    raise AssertionError("the run ended before it was seen solving")
+
+
+def test_an_output_folder_in_use_is_refused_at_once_and_freed_when_its_run_is_killed(tmp_path):
+    case = _endless(tmp_path)
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "app", "run", str(case), "--out", str(out), "--quiet"],
+                         stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        _wait_for_solve(p, out / "recording.rrd")
+        t = time.time()
+        second = mtled("run", str(tmp_path / "case.toml"), "--out", str(out), "--quiet")
+        assert second.returncode == 2, second.stderr
+        lines = second.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"error: --out {out}: in use by another mtled run (pid {p.pid})"), lines
+        assert time.time() - t < 30  # refused before any work (the first run still solving)
+        assert p.poll() is None
+        p.kill()  # SIGKILL: no clean-up runs, the lock file stays, the kernel drops the lock
+        p.wait(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    (tmp_path / "short").mkdir()
+    short = _setup(tmp_path / "short")
+    third = mtled("run", str(short), "--out", str(out), "--quiet", "--set", "solver.tolerance=0.05")
+    assert third.returncode == 0, third.stderr
+    assert sorted(os.listdir(out)) == ["recording.rrd", "result.h5"]  # the stale lock file is gone too
+
+
+def test_an_interrupt_during_startup_is_one_line(tmp_path):
+    case = _setup(tmp_path)
+    p = subprocess.Popen([sys.executable, "-m", "app", "run", str(case), "--out", str(tmp_path / "out")], stderr=subprocess.PIPE,
+                         text=True, env=_env(), preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    time.sleep(0.6)  # importing NumPy, SciPy and the app
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + signal.SIGINT, err
+    assert err.strip().splitlines() == ["error: interrupted; no result written"], err
+    assert not (tmp_path / "out" / "result.h5").exists()
+
+
+def test_results_appear_together_or_not_at_all(tmp_path, monkeypatch):
+    """OutputFolder.publish: a writer interrupted (or failing) leaves no file of the set; an interrupt while the
+    files are renamed into place waits until the last is in place."""
+    from app import outputs
+
+    folder = outputs.OutputFolder(str(tmp_path / "out"), ("a.h5", "b.nii.gz"))
+    with folder.claim():
+        def interrupted(path):
+            raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            folder.publish({"a.h5": lambda p: open(p, "w").write("a"), "b.nii.gz": interrupted})
+        assert sorted(os.listdir(folder.path)) == [outputs.LOCK]
+        replace = os.replace
+        seen = []
+
+        def replace_then_signal(src, dst):  # SIGINT arrives while the first file goes into place
+            replace(src, dst)
+            seen.append(sorted(f for f in os.listdir(folder.path) if not f.startswith(".")))
+            if len(seen) == 1:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        monkeypatch.setattr(outputs.os, "replace", replace_then_signal)
+        with pytest.raises(KeyboardInterrupt):
+            folder.publish({"a.h5": lambda p: open(p, "w").write("a"), "b.nii.gz": lambda p: open(p, "w").write("b")})
+        assert seen == [["a.h5"], ["a.h5", "b.nii.gz"]]  # the interrupt was held until both were in place
+    assert sorted(os.listdir(folder.path)) == ["a.h5", "b.nii.gz"]
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A function size -> a fresh tmpfs of that size mounted in tmp_path (root and mount needed, else skipped)."""
+    mounted = []
+
+    def mount(size, readonly=False):
+        d = tmp_path / f"disk{len(mounted)}"
+        d.mkdir()
+        opts = f"size={size}" + (",ro" if readonly else "")
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(d)], capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip() or 'mount failed'})")
+        mounted.append(d)
+        return d
+
+    yield mount
+    for d in mounted:
+        subprocess.run(["umount", "-l", str(d)], capture_output=True)
+
+
+@pytest.mark.parametrize("size, fails", [("8k", "first outputs"), ("150k", "recording.rrd"), ("300k", "result.h5")])
+def test_a_full_disk_ends_the_run_with_one_line_and_no_partial_result(tmp_path, small_disk, size, fails):
+    """Too little room for the recording's first frames (refused before the solve), for the recording mid-run, or
+    for the results file: exit 1, one error line naming the lack of space, no result, no partial file, and a
+    recording that reads back whole where one was started."""
+    case = _setup(tmp_path)
+    out = small_disk(size) / "out"
+    p = mtled("run", str(case), "--out", str(out), "--quiet")
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 1, p.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "no space left on device" in lines[0] and fails in lines[0], lines
+    left = sorted(os.listdir(out)) if out.exists() else []
+    assert left in ([], ["recording.rrd"]), left
+    if left:
+        assert len(_recorded_steps(out / "recording.rrd")) > 0
+
+
+def test_a_read_only_output_location_is_refused_before_any_work(tmp_path, small_disk):
+    case = _setup(tmp_path)
+    disk = small_disk("64k", readonly=True)
+    for out in (disk, disk / "new" / "deeper"):
+        assert main(["run", str(case), "--out", str(out), "--quiet"]) == 2
+    p = mtled("run", str(case), "--out", str(disk / "new"), "--quiet")
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "cannot write in" in lines[0] and "read-only file system" in lines[0], lines
+    assert os.listdir(disk) == []
+
+
+@pytest.mark.parametrize("writing", ["displacement.nii.gz", "result.h5"])
+def test_a_3d_run_terminated_while_writing_its_results_leaves_none(tmp_path, capsys, monkeypatch, taichi_f64, writing):
+    """SIGTERM arrives while the NIfTI files or result.h5 are being written: no result file of the run is left,
+    none half-written, and the previous run's results are gone (a folder never mixes two runs)."""
+    import nibabel as nib
+
+    from app import results
+    from tests.test_cli import CASE3D
+
+    n = (24, 22, 20)
+    x, y, z = np.meshgrid(*[(np.arange(k) - (k - 1) / 2) / k for k in n], indexing="ij")
+    inside = (x / 0.45) ** 2 + (y / 0.42) ** 2 + (z / 0.4) ** 2 <= 1
+    img = np.where(inside, np.where((x / 0.1) ** 2 + (y / 0.2) ** 2 + (z / 0.15) ** 2 <= 1, 0.1, 0.5), 0.0)
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    nib.save(nib.Nifti1Image(img.astype(np.float32), affine), str(tmp_path / "vol.nii.gz"))
+    top = affine[:3, :3] @ np.array([(n[0] - 1) / 2 + 0.45 * n[0], (n[1] - 1) / 2, (n[2] - 1) / 2]) + affine[:3, 3]
+    (tmp_path / "case.toml").write_text(CASE3D.format(cx=top[0], cy=top[1], cz=top[2]))
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("displacement.nii.gz", "warped.nii.gz", "result.h5"):
+        (out / name).write_text("a previous run's output")
+    inputs = _files(tmp_path)
+    real = {"displacement.nii.gz": results.write_nifti, "result.h5": results.write_results}[writing]
+
+    def write_then_terminate(path, *args):
+        real(path, *args)  # the file is written (under its temporary name), then SIGTERM arrives
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(1.0)  # the handler raises here
+
+    monkeypatch.setattr(results, "write_nifti" if writing.endswith(".nii.gz") else "write_results", write_then_terminate)
+    code = main(["run", str(tmp_path / "case.toml"), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 128 + signal.SIGTERM, err
+    assert err == ["error: interrupted; no result written"], err
+    assert sorted(os.listdir(out)) == ["recording.rrd"]
+    assert len(_recorded_steps(out / "recording.rrd")) > 0
+    after = _files(tmp_path)
+    assert {k: v for k, v in after.items() if not k.startswith("out/")} == {k: v for k, v in inputs.items() if not k.startswith("out/")}
+
+
+def test_the_distribution_lists_every_package():
+    """`pip install .` (not editable) installs what pyproject.toml lists: every folder of the three stages that
+    is a package must be there (app.verification was not, and `mtled verify` failed once installed)."""
+    import pathlib
+    import tomllib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(root).parts) for top in ("app", "preprocessing", "taichi_kernels")
+             for p in (root / top).rglob("__init__.py")}
+    assert listed == found

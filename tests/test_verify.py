@@ -269,7 +269,7 @@ def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     (["verify", "--h-max", "0"], "--h-max 0.0: must be > 0 mm"),
     (["verify", "--fe-levels", "0"], "--fe-levels 0: must be >= 1"),
     (["verify", "--set", "discretisation.node_spacing=1.2"], "--set needs --no-studies (the studies vary the default discretisation)"),
-    (["verify", "--no-studies", "--set", "discretisation.node_spacing=-1"], "--set: [discretisation] node_spacing = -1: must be > 0"),
+    (["verify", "--no-studies", "--set", "discretisation.node_spacing=-1"], "--set discretisation.node_spacing=-1: [discretisation] node_spacing = -1: must be > 0"),
 ])
 def test_verify_bad_options_exit_2_with_one_error_line(argv, message, tmp_path, capsys):
     from app.cli import main
