@@ -1,4 +1,4 @@
-"""``mtled bench``: performance figures (issue 6), written to DIR/bench.json and printed.
+"""``mtled bench``: performance figures, written to DIR/bench.json and printed.
 
 Every figure is measured on this machine in the same run as the figures it is compared with: the Taichi
 step against the NumPy reference step on the same model, and the step against a bandwidth bound from a

@@ -1,4 +1,4 @@
-"""Case files (TOML, DESIGN §4): parsing, defaults, validation and ``--set KEY=VALUE`` overrides.
+"""Case files (TOML, docs/case-file.md): parsing, defaults, validation and ``--set KEY=VALUE`` overrides.
 
 Every error is an :class:`preprocessing.InputError` naming the file and key at fault.
 """

@@ -16,6 +16,7 @@ from preprocessing import InputError
 from . import outputs
 from .case import load_case
 from .outputs import OutputError
+from .results import VERSION
 from .solve import SolveFailed
 
 DEMO_CASE = "demo.toml"
@@ -109,29 +110,38 @@ def cmd_view(args):
 def build_parser():
     p = _Parser(prog="mtled", description="Fuzzy mesh-free TLED brain-shift simulation (no segmentation, no meshing).")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--version", action="version", version=f"mtled {VERSION}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    d = sub.add_parser("demo", help="the embedded default case (MNI slice with a tumour)")
-    d.add_argument("--out", help="output directory (default out/demo)")
-    d.add_argument("--set", action="append", metavar="KEY=VALUE")
-    d.add_argument("--quiet", action="store_true")
-    r = sub.add_parser("run", help="one simulation")
-    r.add_argument("case")
-    r.add_argument("--out")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE")
-    r.add_argument("--quiet", action="store_true")
-    s = sub.add_parser("sweep", help="a parameter study over every combination of --vary values")
-    s.add_argument("case")
-    s.add_argument("--vary", action="append", required=True, metavar="KEY=V1,V2,...")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE")
-    s.add_argument("--out")
-    s.add_argument("--quiet", action="store_true")
+    SET = dict(action="append", metavar="SECTION.KEY=VALUE",
+               help="override a case-file key, VALUE in TOML syntax (e.g. materials.tumour.E=6000, "
+                    "solver.tolerance=0.005, 'classes.names=[\"a\", \"b\"]'); repeatable; see docs/case-file.md")
+    QUIET = dict(action="store_true", help="no progress on stderr")
+    d = sub.add_parser("demo", help="the embedded default case (MNI slice with a tumour)",
+                       description="Run the embedded case (app/data/demo.toml): an axial MNI slice with a synthetic tumour.")
+    d.add_argument("--out", metavar="DIR", help="output folder (default out/demo)")
+    d.add_argument("--set", **SET)
+    d.add_argument("--quiet", **QUIET)
+    r = sub.add_parser("run", help="one simulation",
+                       description="One simulation: DIR/result.h5 and DIR/recording.rrd (3D: also displacement.nii.gz and warped.nii.gz).")
+    r.add_argument("case", metavar="CASE.toml", help="the case file (docs/case-file.md)")
+    r.add_argument("--out", metavar="DIR", help="output folder (default out/<case name>); one run at a time")
+    r.add_argument("--set", **SET)
+    r.add_argument("--quiet", **QUIET)
+    s = sub.add_parser("sweep", help="a parameter study over every combination of --vary values",
+                       description="Every combination of the --vary values: DIR/sweep.csv and one recording.")
+    s.add_argument("case", metavar="CASE.toml", help="the case file")
+    s.add_argument("--vary", action="append", required=True, metavar="SECTION.KEY=V1,V2,...",
+                   help="values of one key (e.g. materials.tumour.E=3000,6000,12000); repeatable: every combination runs")
+    s.add_argument("--set", **SET)
+    s.add_argument("--out", metavar="DIR", help="output folder (default out/<case name>-sweep)")
+    s.add_argument("--quiet", **QUIET)
     v = sub.add_parser("verify", help="fuzzy mesh-free model against a finite-element model")
     v.add_argument("--out", help="output directory (default out/verify)")
     v.add_argument("--case", action="append", help="run only this case (case1, case2, case3); repeatable")
     v.add_argument("--h-max", type=float, default=16.0, help="largest interior FE edge of the coarsest mesh [mm] (default 16)")
     v.add_argument("--fe-levels", type=int, default=3, help="most FE meshes, halving h each time (default 3)")
     v.add_argument("--no-studies", action="store_true", help="skip the mesh-free convergence and materials studies")
-    v.add_argument("--set", action="append", metavar="KEY=VALUE",
+    v.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override the mesh-free cases, e.g. discretisation.node_spacing=1.2 (needs --no-studies)")
     b = sub.add_parser("bench", help="performance report: DIR/bench.json and a summary table")
     b.add_argument("--out", help="output directory (default out/bench)")

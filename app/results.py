@@ -7,7 +7,12 @@ import os
 import h5py
 import numpy as np
 
-VERSION = "0.1.0"
+try:  # one source: the distribution's metadata (pyproject.toml)
+    from importlib.metadata import PackageNotFoundError, version
+
+    VERSION = version("fuzzy-mtled")
+except PackageNotFoundError:  # run from a source tree that was never installed
+    VERSION = "unknown"
 
 
 def _tmp(path):

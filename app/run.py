@@ -41,10 +41,15 @@ class RunSummary:
 
 
 class _Progress:
-    """A progress bar on stderr (silent when stderr is not a terminal)."""
+    """Progress on stderr: a bar on a terminal; in a log (stderr not a terminal) a line every LOG_SECONDS."""
+
+    LOG_SECONDS = 5.0
 
     def __init__(self, total: int, enabled: bool):
         self.bar = None
+        self.log = enabled and not sys.stderr.isatty()
+        self.total = total
+        self.t0 = self.last = time.perf_counter()
         if enabled and sys.stderr.isatty():
             from rich.console import Console
             from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -58,9 +63,12 @@ class _Progress:
 
     def update(self, step: int, est: float, window: float = math.nan):
         """``est`` eq. 9 [mm]; ``window`` the windowed estimate [mm], which decides the stop once eq. 9 holds."""
+        err = f"eq. 9 {est:.3g} mm" + (f", windowed {window:.3g} mm" if math.isfinite(window) else "")
         if self.bar is not None:
-            err = f"eq. 9 {est:.3g} mm" + (f", windowed {window:.3g} mm" if math.isfinite(window) else "")
             self.bar.update(self.task, completed=step, err=err)
+        elif self.log and time.perf_counter() - self.last >= self.LOG_SECONDS:
+            self.last = time.perf_counter()
+            print(f"relaxing: step {step} of at most {self.total}, {err}, {self.last - self.t0:.0f} s", file=sys.stderr, flush=True)
 
     def close(self):
         if self.bar is not None:

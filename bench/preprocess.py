@@ -1,4 +1,4 @@
-"""Preprocessing speed (issue 2): the 2D demo slice at 3 mm and the 2 mm MNI volume at 4 mm.
+"""Preprocessing speed: the 2D demo slice at 3 mm and the 2 mm MNI volume at 4 mm.
 
     .venv/bin/python bench/preprocess.py
 """

@@ -14,7 +14,7 @@ from .image import Image
 # that strain no integration point cost almost no energy, so dynamic relaxation barely damps them. Measured in
 # 2D on the demo: 11 370 steps to 1e-5 mm at 1.0 points per node, 1 533 at 2.2. In 3D (MNI case) a nodal
 # checkerboard costs half as much relative to dt as in 2D: at 1.45 the nodal parameters drift for 20 000
-# steps, at 2.2 the default tolerance takes 2585 steps, at 3.8 775 (README, Known limitations). The paper's
+# steps, at 2.2 the default tolerance takes 2585 steps, at 3.8 775 (docs/solver.md, Quadrature). The paper's
 # (2D) models have 1.2-1.4 (Table II).
 MIN_POINTS_PER_NODE = {2: 1.5, 3: 3.0}
 # The default cell size as a fraction of the node spacing: about 2.25 integration points per interior node in 2D and

@@ -3,7 +3,7 @@
 * **Fictitious mass** (adaptive DR, Joldes et al. 2011): in dynamic relaxation the mass only shapes the
   path to the static solution, so each integration point's density is scaled so that its critical time
   step equals ``dt * safety``. Every point then runs at its own stability limit; very soft regions
-  (ventricles, E = 10 Pa) no longer hold back convergence.
+  (ventricles, E = 10 Pa) do not hold back convergence.
 * **Gather lists** (node -> its pairs, ``nptr``/``npair``): the GPU's force pass writes w_q P_q per point and
   node j sums its own pairs in a fixed order, so forces are bitwise reproducible (no atomics); the CPU's
   scatters per chunk of points instead (taichi_kernels/solver.py).
@@ -137,8 +137,8 @@ def contact_rows(model, mass, node_phi, contact):
     the mass metric, c_pk = (Phi_pk / m_k) / sum_l Phi_pl^2 / m_l: the smallest change of kinetic energy
     that moves the point (an impulse through the shape functions). Then the reactions are Phi_K^T n lambda,
     the Lagrange multipliers of the constraint on approximated positions, and a constrained equilibrium is a
-    fixed point of predictor and projection. (Correcting each node through its own parameter alone, as
-    before, was not: its fixed points moved with the damping.)"""
+    fixed point of predictor and projection. (Correcting each node through its own parameter alone is
+    not: its fixed points move with the damping.)"""
     csf = getattr(model, "contact_sf", None)
     if csf is not None:
         Phi, kx = csf.matrix(model.n_nodes).tocsr(), model.contact_points

@@ -194,7 +194,7 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
 
 def test_float32_agrees_with_float64_within_1e_3_of_the_peak(tmp_path):
     """The demo case in float32 (forces in float32, state in float64) against float64, both at the default
-    tolerance: the approximated nodal displacements differ by <= 1e-3 of the peak (issue 3)."""
+    tolerance: the approximated nodal displacements differ by <= 1e-3 of the peak."""
     from app.cli import demo_case_path
 
     disp = {}
@@ -223,3 +223,28 @@ def test_runs_of_one_layout_share_a_solver_and_others_free_it(taichi_f64):
     other = solver_for(build_system(block_model(shape=(12, 8, 0), node_spacing=3.0)), 50, "f64")
     assert other is not first and first._tree is None  # closed
     assert solver_for(soft, 60, "f64") is not other  # max_steps sizes the history: a new solver
+
+
+def test_progress_in_a_log_is_a_line_every_few_seconds(capsys, monkeypatch):
+    """stderr not a terminal (a log, a batch job): a line per LOG_SECONDS with the step and both estimates."""
+    from app.run import _Progress
+
+    monkeypatch.setattr(_Progress, "LOG_SECONDS", 0.0)
+    bar = _Progress(20000, True)
+    bar.update(1200, 0.0123, 0.009)
+    bar.close()
+    quiet = _Progress(20000, False)
+    quiet.update(1300, 0.01)
+    quiet.close()
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("relaxing: step 1200 of at most 20000, eq. 9 0.0123 mm, windowed 0.009 mm"), lines
+
+
+def test_version_is_the_distribution_s(capsys):
+    from importlib.metadata import version
+
+    from app.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"mtled {version('fuzzy-mtled')}"

@@ -103,7 +103,7 @@ def test_confined_compression_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
     assert err.mean() <= 0.09 and err.max() <= 0.45, (err.mean(), err.max())
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known defect (docs/solver.md, Known limitations): the "
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known defect (docs/solver.md, Contact): the "
                    "contact's few Gauss-Seidel passes leave the fixed point off the constrained equilibrium by the "
                    "predictor's push, 0.05-0.17 mm at the held walls")
 def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):

@@ -378,6 +378,15 @@ def test_results_appear_together_or_not_at_all(tmp_path, monkeypatch):
     files are renamed into place waits until the last is in place."""
     from app import outputs
 
+    # Python's own Ctrl-C handler, whatever this process inherited (a background job starts with SIGINT ignored)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _publish_checks(tmp_path, monkeypatch, outputs)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _publish_checks(tmp_path, monkeypatch, outputs):
     folder = outputs.OutputFolder(str(tmp_path / "out"), ("a.h5", "b.nii.gz"))
     with folder.claim():
         def interrupted(path):

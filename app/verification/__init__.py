@@ -289,7 +289,7 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     coarse = spacing(3.0, 2.0)  # DESIGN's 3 mm nodes (cells of 2 mm: ~2 points per node)
     grid = [  # (study, overrides per value)
         ("resolution", {f"{h} (cell {c})": spacing(h, c) for h, c in ((4.0, 2.6667), (3.0, 2.0), (2.0, 1.3333), (1.5, 1.0), (1.2, 1.0))}),
-        # one point per node: rank-poor (README, Known limitations); capped, it ran all of 20 000 steps
+        # one point per node: rank-poor (docs/solver.md, Quadrature); capped, it ran all of 20 000 steps
         ("cell_size", {"1.3 (one point per node)": ["discretisation.cell_size=1.3", "solver.max_steps=5000"]}),
         ("cell_size at 3 mm nodes", {v: coarse[:1] + [f"discretisation.cell_size={v}"] for v in ("3.0", "1.5")}),
         ("dilatation", {v: [f"discretisation.dilatation={v}"] for v in ("1.8", "2.5")}),

@@ -173,7 +173,7 @@ density = 1000.0
 
 [discretisation]
 node_spacing = {NODE_SPACING_MM}   # fine enough for the narrow ventricles (app/verification/cases.py)
-cell_size = {CELL_SIZE_MM}      # one voxel: 1.7 integration points per node (README, Known limitations)
+cell_size = {CELL_SIZE_MM}      # one voxel: 1.7 integration points per node (docs/solver.md, Quadrature)
 
 [loading]
 type = "craniotomy"
