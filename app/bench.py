@@ -28,7 +28,7 @@ from .solve import relax
 
 CASES = (
     ("2d-demo", ("app", "data/demo.toml")),
-    ("3d-mni", ("examples", "mni3d.toml")),
+    ("3d-mni", ("app", "data/demo3d.toml")),
 )
 SCALING_SPACINGS = (10.0, 8.0, 6.0, 5.0, 4.0)  # mm, 3D MNI node spacing (cell size in the case's ratio): ~13x in integration points
 

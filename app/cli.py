@@ -20,6 +20,7 @@ from .results import VERSION
 from .solve import SolveFailed
 
 DEMO_CASE = "demo.toml"
+DEMO_3D_CASE = "demo3d.toml"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -28,8 +29,8 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def demo_case_path() -> str:
-    return str(resources.files("app") / "data" / DEMO_CASE)
+def demo_case_path(three_d: bool = False) -> str:
+    return str(resources.files("app") / "data" / (DEMO_3D_CASE if three_d else DEMO_CASE))
 
 
 def _summary(s, out):
@@ -118,7 +119,9 @@ def build_parser():
     QUIET = dict(action="store_true", help="no progress on stderr")
     d = sub.add_parser("demo", help="the embedded default case (MNI slice with a tumour)",
                        description="Run the embedded case (app/data/demo.toml): an axial MNI slice with a synthetic tumour.")
-    d.add_argument("--out", metavar="DIR", help="output folder (default out/demo)")
+    d.add_argument("--3d", dest="three_d", action="store_true",
+                   help="the 3D case instead: the MNI152 volume at 2 mm (app/data/demo3d.toml; about 90 s on 2 cores)")
+    d.add_argument("--out", metavar="DIR", help="output folder (default out/demo, with --3d out/demo3d)")
     d.add_argument("--set", **SET)
     d.add_argument("--quiet", **QUIET)
     r = sub.add_parser("run", help="one simulation",
@@ -167,7 +170,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _on_term)
     try:
         if args.command == "demo":
-            return cmd_run(args, demo_case_path(), os.path.join("out", "demo"))
+            return cmd_run(args, demo_case_path(args.three_d), os.path.join("out", "demo3d" if args.three_d else "demo"))
         if args.command == "run":
             return cmd_run(args, args.case, os.path.join("out", os.path.splitext(os.path.basename(args.case))[0]))
         if args.command == "sweep":

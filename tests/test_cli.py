@@ -248,3 +248,14 @@ def test_version_is_the_distribution_s(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0 and capsys.readouterr().out.strip() == f"mtled {version('fuzzy-mtled')}"
+
+
+def test_the_embedded_cases_resolve_from_the_package():
+    """`mtled demo` and `mtled demo --3d` read their case files and images from the installed package's data."""
+    from app.case import load_case
+    from app.cli import demo_case_path
+
+    for three_d in (False, True):
+        case, _ = load_case(demo_case_path(three_d))
+        assert os.path.isfile(case["image"]["path"]) and os.path.dirname(case["image"]["path"]) == os.path.dirname(demo_case_path(three_d))
+    assert load_case(demo_case_path(True))[0]["discretisation"]["node_spacing"] == 4.0
