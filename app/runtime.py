@@ -14,13 +14,14 @@ _state = {"key": None, "arch": None, "generation": 0}  # generation: how many ti
 OFFLINE_CACHE_BYTES = 1 << 30
 
 
-def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -> str:
-    """Initialise Taichi once per (arch, precision); returns the arch actually used.
+def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True, threads: int | None = None) -> str:
+    """Initialise Taichi once per (arch, precision, threads); returns the arch actually used. ``threads``: the
+    CPU backend's thread count (default: Taichi's, all cores).
 
     ``gpu`` tries cuda, then vulkan, then cpu with a warning (never ``ti.gpu``: it segfaults on machines
     without a GPU). Kernel compilation is cached across runs (Taichi's offline cache).
     """
-    key = (arch, precision)
+    key = (arch, precision, threads)
     if _state["key"] == key:
         return _state["arch"]
     import io
@@ -40,7 +41,8 @@ def init_taichi(arch: str = "cpu", precision: str = "f64", quiet: bool = True) -
         cache = os.environ.get("TI_OFFLINE_CACHE_FILE_PATH") or os.path.join(
             os.path.expanduser("~"), ".cache", "taichi", "ticache-fuzzy-mtled")
         ti.init(arch=targets, default_fp=fp, offline_cache=True, offline_cache_file_path=cache, log_level=ti.ERROR,
-                random_seed=0, make_cpu_multithreading_loop=False, offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES)
+                random_seed=0, make_cpu_multithreading_loop=False, offline_cache_max_size_of_files=OFFLINE_CACHE_BYTES,
+                **({} if threads is None else {"cpu_max_num_threads": int(threads)}))
     used = str(ti.lang.impl.current_cfg().arch).split(".")[-1]
     if arch == "gpu" and used in ("x64", "arm64"):
         print("warning: no CUDA or Vulkan device found; running on the CPU", file=sys.stderr)

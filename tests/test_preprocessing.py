@@ -123,10 +123,20 @@ def phantom_model(**kw):
     return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, **args)
 
 
-def test_lumped_mass_conserves_total_mass():
+def test_the_solver_mass_is_the_lumped_mass_scaled_point_by_point():
+    """The mass the solver steps with (System.mass): unscaled, the body's mass (rho * 1e-6 per mm^d in the
+    solver's consistent unit, Pa s^2 mm^(d-2)); scaled (adaptive DR), each point's share is multiplied by
+    (dt safety / dt_q)^2, so every point's critical step becomes dt * safety."""
+    from taichi_kernels.system import build_system, fictitious_density_scale
+
     m = phantom_model()
-    # kg per mm thickness: rho [kg/m^3] * area [mm^2] * 1e-9
-    np.testing.assert_allclose(m.mass.sum(), 1000.0 * m.weights.sum() * 1e-9, rtol=1e-12)
+    plain = build_system(m, mass_scaling=False)
+    np.testing.assert_allclose(plain.mass.sum(), 1000.0 * 1e-6 * m.weights.sum(), rtol=1e-12)
+    scaled = build_system(m, safety=1.1)
+    scale = fictitious_density_scale(m.dt_points, m.dt, 1.1)
+    # dt = min dt_q / safety: the point that sets it keeps its mass, the others (softer) are lighter
+    assert abs(scale.max() - 1.0) <= 1e-12 and scale.min() < 0.01
+    np.testing.assert_allclose(scaled.mass.sum(), 1000.0 * 1e-6 * (scale * m.weights).sum(), rtol=1e-12)
 
 
 def test_stable_time_step_bounds_the_largest_eigenvalue():

@@ -40,6 +40,26 @@ def test_resolve_accepts_or_gives_an_input_error(raw):
     assert resolve(tomllib.loads(dumps(case)), "/data/case.toml") == case
 
 
+@settings(max_examples=100, deadline=None)
+@given(
+    node_spacing=st.floats(0.5, 10.0), dilatation=st.floats(1.0, 4.0), gauss=st.integers(1, 5),
+    tolerance=st.floats(1e-6, 1.0), max_steps=st.integers(2, 10**6), depth=st.floats(0.01, 20.0),
+    fuzziness=st.floats(1.001, 5.0), precision=st.sampled_from(["f32", "f64"]), E=st.floats(1e-3, 1e7),
+    init=st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3),
+)
+def test_a_valid_case_survives_the_trip_through_its_own_toml(node_spacing, dilatation, gauss, tolerance, max_steps,
+                                                              depth, fuzziness, precision, E, init):
+    raw = _valid_base()
+    raw["discretisation"] = {"node_spacing": node_spacing, "dilatation": dilatation, "gauss_per_cell": gauss}
+    raw["solver"] = {"tolerance": tolerance, "max_steps": max_steps, "ramp_steps": max_steps // 2, "precision": precision}
+    raw["loading"]["depth"] = depth
+    raw["classes"] = {"fuzziness": fuzziness, "init": init}
+    raw["materials"] = {"tumour": {"E": E, "nu": 0.45}}
+    case = resolve(raw, "/data/case.toml")  # every value drawn is valid: this must not raise
+    assert case["materials"]["tumour"]["E"] == E and case["discretisation"]["node_spacing"] == node_spacing
+    assert resolve(tomllib.loads(dumps(case)), "/data/case.toml") == case
+
+
 @settings(max_examples=200, deadline=None)
 @given(
     section=st.sampled_from(["discretisation", "solver", "loading", "classes"]),

@@ -510,3 +510,35 @@ def test_the_distribution_lists_every_package():
     found = {".".join(p.parent.relative_to(root).parts) for top in ("app", "preprocessing", "taichi_kernels")
              for p in (root / top).rglob("__init__.py")}
     assert listed == found
+
+
+_PARALLEL_RUN = """
+import hashlib, sys
+import numpy as np
+from app.case import load_case
+from app.pipeline import prepare
+from app.runtime import init_taichi
+from app.solve import relax
+from taichi_kernels.solver import TLEDSolver
+from taichi_kernels.system import build_system
+
+init_taichi("cpu", "f64", threads=int(sys.argv[2]))
+model = prepare(load_case(sys.argv[1])[0]).model
+solver = TLEDSolver(build_system(model), 4000, serial_pairs=0)  # every loop parallel, whatever the model's size
+assert not solver.serial_volume and not solver.serial_contact and solver.chunks > 1
+run = relax(solver, 0.02, 50, 4000)
+print(run.steps, hashlib.sha256(np.ascontiguousarray(run.nodal).tobytes()).hexdigest())
+"""
+
+
+def test_parallel_runs_are_bitwise_the_same_on_one_and_two_threads(tmp_path):
+    """The determinism claim where it can fail: every loop parallel (force chunks, the contact's two-block
+    sweep), on one thread and on two, in fresh processes: the same steps and bitwise the same nodal state."""
+    case = _setup(tmp_path)
+    out = []
+    for threads in (1, 2):
+        p = subprocess.run([sys.executable, "-c", _PARALLEL_RUN, str(case), str(threads)], capture_output=True,
+                           text=True, env=_env(), timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        assert p.returncode == 0, p.stderr
+        out.append(p.stdout.strip().splitlines()[-1])
+    assert out[0] == out[1], out
