@@ -41,8 +41,10 @@ def write_text(path: str, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_results(path: str, case_text: str, model, run, node_displacement, field, warped) -> None:
-    """Write result.h5; ``run`` is an app.solve.Relaxation. The file is built in memory and written in one
+def write_results(path: str, case_text: str, model, run, node_displacement, field, warped, image=None) -> None:
+    """Write result.h5; ``run`` is an app.solve.Relaxation; ``field``, ``warped`` and the memberships on the
+    canonical grid, written in the voxel order of ``image`` (a preprocessing Image: its ``to_input``), whose
+    affine and axes ``/field`` carries. The file is built in memory and written in one
     piece: HDF5 meeting a full disk mid-file raised from its flush and crashed the process on close."""
     tmp = _tmp(path)
     buf = io.BytesIO()
@@ -68,10 +70,14 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
             ds("integration/weight", model.weights, f"mm^{model.dim}")
             ds("integration/E", model.E, "Pa")
             ds("integration/nu", model.nu, "1")
-            m = ds("classification/membership", model.classification.memberships, "1")
+            own = (lambda a, lead=0: a) if image is None else image.to_input
+            m = ds("classification/membership", own(model.classification.memberships, lead=1), "1")
             m.attrs["classes"] = np.array(model.classification.names, dtype=h5py.string_dtype())
-            ds("field/displacement", field, "mm")
-            ds("field/warped_image", warped, "image intensity")
+            ds("field/displacement", own(field), "mm")
+            ds("field/warped_image", own(warped), "image intensity")
+            if image is not None:
+                f["field"].attrs["affine"] = image.output_affine  # voxel index -> world mm, the input's own
+                f["field"].attrs["axes"] = image.axes  # the input's voxel axes, kept
             ds("convergence/max_displacement_change", run.max_change, "mm")
             ds("convergence/estimated_error", run.estimated_error, "mm")
         with open(tmp, "wb") as out:

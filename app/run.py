@@ -152,12 +152,13 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
         rec.finish(run.steps, field, warped)
     if folder is not None:  # all result files appear together, or none does (outputs.OutputFolder.publish)
         writers = {}
+        image = prepared.image  # the outputs keep the input's voxel order and affine (Image.to_input)
         if model.dim == 3:
-            affine = prepared.image.affine
-            writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, np.nan_to_num(field), affine)
-            writers["warped.nii.gz"] = lambda p: results.write_nifti(p, warped, affine)
+            affine = image.output_affine
+            writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, np.nan_to_num(image.to_input(field)), affine)
+            writers["warped.nii.gz"] = lambda p: results.write_nifti(p, image.to_input(warped), affine)
         run.seconds = time.perf_counter() - t0
-        writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped)
+        writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image)
         folder.publish(writers)
     return run, t_solve, u_nodes, field, warped
 

@@ -2,8 +2,9 @@
 
 Everything downstream works on an axis-aligned grid: voxel ``i`` has its centre at world position
 ``origin + spacing * i`` [mm]. NIfTI images are reoriented to the closest canonical (RAS+) orientation
-first, so a flipped or permuted affine gives the same world-space model; oblique affines are refused
-(a rotated grid would need resampling, which changes the data).
+first, so a flipped or permuted affine gives the same world-space model; :meth:`Image.to_input` takes a
+result back to the file's own voxel order, whose affine is ``Image.input_affine``: outputs are never
+reoriented. Oblique affines are refused (a rotated grid would need resampling, which changes the data).
 """
 from __future__ import annotations
 
@@ -25,10 +26,33 @@ class Image:
     origin: np.ndarray  # (d,) float64, mm, world position of voxel (0, ..., 0)'s centre
     affine: np.ndarray  # (d+1, d+1) float64, canonical voxel index -> world mm (diagonal here)
     path: str  # where it came from, for messages
+    input_affine: np.ndarray | None = None  # (4, 4) float64, the NIfTI file's own voxel index -> world mm; None: affine
+    to_input_ornt: np.ndarray | None = None  # (3, 2) nibabel orientation, canonical -> the file's voxel order; None: same
+    axes: str = ""  # the file's voxel axes ("LAS", ...; "xy"/"xyz" for arrays, whose axes are the world's)
 
     @property
     def dim(self) -> int:
         return self.data.ndim
+
+    @property
+    def output_affine(self) -> np.ndarray:
+        """The affine the outputs carry: the file's own (NIfTI) or the array grid's."""
+        return self.affine if self.input_affine is None else self.input_affine
+
+    def to_input(self, a: np.ndarray, lead: int = 0) -> np.ndarray:
+        """``a`` (lead axes, *shape, components...) on the canonical grid -> the same values in the file's own
+        voxel order (the grid of ``input_affine``). World vectors (displacements in mm) are unchanged: only the
+        voxels move."""
+        if self.to_input_ornt is None:
+            return a
+        from nibabel.orientations import apply_orientation
+
+        a = np.moveaxis(np.asarray(a), list(range(lead)), list(range(-lead, 0))) if lead else np.asarray(a)
+        if self.dim == 2:  # the third, singleton axis the reader added
+            out = apply_orientation(a[:, :, None], self.to_input_ornt)[:, :, 0]
+        else:
+            out = apply_orientation(a, self.to_input_ornt)
+        return np.moveaxis(out, list(range(-lead, 0)), list(range(lead))) if lead else out
 
     def voxel_centres(self) -> np.ndarray:
         """(n_voxels, d) float64 mm: every voxel centre, C order."""
@@ -60,6 +84,7 @@ def _nifti(path: str, slice_axis: int | None, slice_index: int | None):
         zooms = _raw_zooms(path, img)
         if img.ndim == 2:  # nibabel keeps 2D images; give them a third axis to reorient
             img = nib.Nifti1Image(np.asarray(img.dataobj)[..., None], img.affine, img.header)
+        own = np.asarray(img.affine, dtype=np.float64)
         img = nib.as_closest_canonical(img)
         data = np.asarray(img.dataobj, dtype=np.float64)
     except FileNotFoundError:
@@ -80,11 +105,25 @@ def _nifti(path: str, slice_axis: int | None, slice_index: int | None):
         raise InputError(f"{path}: oblique affine (rotated voxel grid) is not supported; resample to an axis-aligned grid")
     spacing = np.diag(R).copy()
     origin = A[:3, 3].copy()
-    if slice_axis is not None:
+    back = _to_input_ornt(own)
+    if slice_axis is not None:  # a slice is a new 2D image: it is written in the canonical orientation
         data, spacing, origin = _take_slice(path, data, spacing, origin, slice_axis, slice_index)
+        own, back = None, None
     elif data.shape[2] == 1:
         data, spacing, origin = data[:, :, 0], spacing[:2], origin[:2]
-    return data, spacing, origin
+        if back is not None and int(back[2, 0]) != 2:  # the singleton axis moved: no 2D order to go back to
+            own, back = None, None
+    return data, spacing, origin, own, back
+
+
+def _to_input_ornt(affine: np.ndarray):
+    """The nibabel orientation from the canonical (RAS+) grid back to the voxel order of ``affine``; None if they
+    are the same."""
+    from nibabel.orientations import axcodes2ornt, io_orientation, ornt_transform
+
+    ornt = io_orientation(affine)
+    back = ornt_transform(axcodes2ornt(("R", "A", "S")), ornt)
+    return None if np.array_equal(back, [[0, 1], [1, 1], [2, 1]]) else back
 
 
 def _take_slice(path, data, spacing, origin, axis, index):
@@ -135,8 +174,9 @@ def load_image(
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
     low = path.lower()
+    own, back = None, None
     if low.endswith((".nii", ".nii.gz")):
-        data, sp, org = _nifti(path, slice_axis, slice_index)
+        data, sp, org, own, back = _nifti(path, slice_axis, slice_index)
     elif low.endswith((".npy", ".h5", ".hdf5")):
         data = _array(path, dataset)
         if data.ndim not in (2, 3):
@@ -161,7 +201,14 @@ def load_image(
     affine = np.eye(d + 1)
     affine[:d, :d] = np.diag(sp)
     affine[:d, d] = org
-    return Image(data=data, spacing=np.asarray(sp, float), origin=np.asarray(org, float), affine=affine, path=path)
+    if own is not None:
+        import nibabel as nib
+
+        axes = "".join(nib.aff2axcodes(own))[:d]
+    else:
+        axes = "xyz"[:d]
+    return Image(data=data, spacing=np.asarray(sp, float), origin=np.asarray(org, float), affine=affine, path=path,
+                 input_affine=own, to_input_ornt=back, axes=axes)
 
 
 def load_channel_like(reference: Image, path: str, **kw) -> np.ndarray:

@@ -259,3 +259,54 @@ def test_the_embedded_cases_resolve_from_the_package():
         case, _ = load_case(demo_case_path(three_d))
         assert os.path.isfile(case["image"]["path"]) and os.path.dirname(case["image"]["path"]) == os.path.dirname(demo_case_path(three_d))
     assert load_case(demo_case_path(True))[0]["discretisation"]["node_spacing"] == 4.0
+
+
+def _ellipsoid(folder, las: bool):
+    """The small 3D brain of the 3D test (24 x 22 x 20 voxels of 2 mm), stored RAS or LAS (x flipped, as scanners
+    often write it): the same image in world space. Returns the case path and the affine."""
+    import nibabel as nib
+
+    n = (24, 22, 20)
+    x, y, z = np.meshgrid(*[(np.arange(k) - (k - 1) / 2) / k for k in n], indexing="ij")
+    inside = (x / 0.45) ** 2 + (y / 0.42) ** 2 + (z / 0.4) ** 2 <= 1
+    img = np.where(inside, np.where((x / 0.1) ** 2 + (y / 0.2) ** 2 + (z / 0.15) ** 2 <= 1, 0.1, 0.5), 0.0)
+    img = img + 0.01 * np.random.default_rng(2).standard_normal(n) * inside
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    affine[:3, 3] = [-23.0, -21.0, -19.0]
+    if las:  # voxel i holds what the RAS file holds at n - 1 - i; the affine maps it to the same world point
+        img = img[::-1]
+        affine = affine @ np.array([[-1.0, 0, 0, n[0] - 1], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    folder.mkdir()
+    nib.save(nib.Nifti1Image(img.astype(np.float32), affine), str(folder / "vol.nii.gz"))
+    (folder / "case.toml").write_text(CASE3D.format(cx=23.0, cy=0.0, cz=0.0))
+    return folder / "case.toml", affine
+
+
+def test_outputs_keep_the_input_s_voxel_order_and_affine(tmp_path, taichi_f64):
+    """An LAS input gives LAS outputs: displacement.nii.gz, warped.nii.gz and result.h5's /field carry the input's
+    affine and its voxel order, and hold the RAS input's results mirrored back, voxel for voxel (the model, in
+    world space, is the same)."""
+    import nibabel as nib
+
+    from app.cli import main
+
+    out = {}
+    for las in (False, True):
+        case, affine = _ellipsoid(tmp_path / ("las" if las else "ras"), las)
+        o = case.parent / "out"
+        assert main(["run", str(case), "--out", str(o), "--quiet"]) == 0
+        disp, warped = nib.load(str(o / "displacement.nii.gz")), nib.load(str(o / "warped.nii.gz"))
+        np.testing.assert_allclose(disp.affine, affine)
+        np.testing.assert_allclose(warped.affine, affine)
+        with h5py.File(o / "result.h5") as f:
+            field = f["field/displacement"][()]
+            np.testing.assert_allclose(f["field"].attrs["affine"], affine)
+            assert f["field"].attrs["axes"] == ("LAS" if las else "RAS")
+            membership = f["classification/membership"][()]
+        np.testing.assert_array_equal(np.asarray(disp.dataobj), np.nan_to_num(field).astype(np.float32))
+        out[las] = field, np.asarray(warped.dataobj), membership
+    f_ras, w_ras, m_ras = out[False]
+    f_las, w_las, m_las = out[True]
+    np.testing.assert_allclose(f_las, f_ras[::-1], rtol=0, atol=1e-9)  # mm, world vectors: only the voxels moved
+    np.testing.assert_allclose(w_las, w_ras[::-1], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(m_las, m_ras[:, ::-1], rtol=0, atol=1e-9)
