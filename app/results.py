@@ -104,3 +104,31 @@ def write_nifti(path: str, data: np.ndarray, affine: np.ndarray) -> None:
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def write_itk_displacement(path: str, pullback: np.ndarray, affine: np.ndarray) -> None:
+    """``transform_itk.nii.gz``: the deformation as an ITK displacement-field transform, for SimpleITK's
+    ``DisplacementFieldTransform``, ANTs' ``antsApplyTransforms`` and 3D Slicer (a grid transform).
+
+    ITK resamples an image by pulling values back: the output at a point y is the input at y + d(y). So d is the
+    pull-back from the predicted intraoperative configuration to the preoperative one (``pullback`` (*shape, 3)
+    mm, :func:`preprocessing.fields.pullback_field`, in the voxel order of ``affine``), and resampling the
+    preoperative image with it gives ``warped.nii.gz``. ITK's vectors are in LPS (x and y negated from the RAS of
+    NIfTI's world), stored as a 5D NIfTI (x, y, z, 1, 3) with the vector intent, as ITK writes them."""
+    import nibabel as nib
+
+    d = np.asarray(pullback, dtype=np.float64) * np.array([-1.0, -1.0, 1.0])  # RAS -> LPS
+    tmp = _tmp(path)
+    if tmp.endswith(".gz.partial"):
+        tmp = tmp[: -len(".gz.partial")] + ".partial.nii.gz"
+    try:
+        img = nib.Nifti1Image(d[:, :, :, None, :].astype(np.float32), affine)
+        img.header.set_intent("vector")
+        img.set_qform(affine, code=1)
+        img.set_sform(affine, code=1)
+        nib.save(img, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from preprocessing.fields import approximated_at_nodes, displacement_field, warp_image
+from preprocessing.fields import approximated_at_nodes, displacement_field, pullback_field, warp_image
 
 from . import results
 from .pipeline import prepare
@@ -18,7 +18,7 @@ from .recording import Recorder
 from .runtime import generation, init_taichi, on_gpu
 from .solve import SolveFailed, check_strain_sampling, relax
 
-OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz")
+OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz", "transform_itk.nii.gz")
 
 
 @dataclass
@@ -146,7 +146,8 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
     t_solve = time.perf_counter() - t1
     u_nodes = approximated_at_nodes(model, run.nodal)
     field = displacement_field(model, run.nodal)
-    warped = warp_image(prepared.image.data, prepared.image.spacing, field)
+    back = pullback_field(prepared.image.spacing, field)  # mm, deformed voxel centre -> its reference point
+    warped = warp_image(prepared.image.data, prepared.image.spacing, field, pullback=back)
     if rec is not None:
         rec.model(run.steps, model.nodes, u_nodes, peak)
         rec.finish(run.steps, field, warped)
@@ -157,6 +158,7 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
             affine = image.output_affine
             writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, np.nan_to_num(image.to_input(field)), affine)
             writers["warped.nii.gz"] = lambda p: results.write_nifti(p, image.to_input(warped), affine)
+            writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, image.to_input(back), affine)
         run.seconds = time.perf_counter() - t0
         writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image)
         folder.publish(writers)

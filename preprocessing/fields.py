@@ -37,23 +37,32 @@ def displacement_field(model, nodal: np.ndarray) -> np.ndarray:
     return field
 
 
-def warp_image(image: np.ndarray, spacing: np.ndarray, field: np.ndarray, iterations: int = 20) -> np.ndarray:
-    """The preoperative image resampled into the deformed configuration.
-
-    The deformation maps X -> x = X + u(X). For each output voxel centre x the reference point is the
-    fixed point X = x - u(X) (iterated, trilinear sampling of u, extended outside the mask by its nearest
-    inside value), and the output is the image at X (linear interpolation). Exact for translations.
-    """
-    d = image.ndim
+def pullback_field(spacing: np.ndarray, field: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """(*shape, d) mm: for every voxel centre x of the deformed configuration, X - x, where X is the reference
+    point that the deformation X -> X + u(X) takes to x (the fixed point X = x - u(X), iterated, trilinear
+    sampling of u, extended outside the mask by its nearest inside value). ``field`` (*shape, d) mm: u at the
+    voxel centres, NaN outside the mask. Exact for translations."""
+    d = field.shape[-1]
+    shape = field.shape[:-1]
     u = np.array(field, dtype=np.float64)
     inside = np.all(np.isfinite(u), axis=-1)
     if not inside.all():
         _, idx = ndimage.distance_transform_edt(~inside, return_indices=True)
         u = u[tuple(idx)]
-    grid = np.indices(image.shape).astype(np.float64)  # voxel coordinates of x
+    grid = np.indices(shape).astype(np.float64)  # voxel coordinates of x
     comps = [u[..., a] / spacing[a] for a in range(d)]  # displacement in voxel units
     X = grid.copy()
     for _ in range(iterations):
-        uX = np.stack([ndimage.map_coordinates(c, X.reshape(d, -1), order=1, mode="nearest").reshape(image.shape) for c in comps])
+        uX = np.stack([ndimage.map_coordinates(c, X.reshape(d, -1), order=1, mode="nearest").reshape(shape) for c in comps])
         X = grid - uX
+    return np.stack([(X[a] - grid[a]) * spacing[a] for a in range(d)], axis=-1)
+
+
+def warp_image(image: np.ndarray, spacing: np.ndarray, field: np.ndarray, iterations: int = 20,
+               pullback: np.ndarray | None = None) -> np.ndarray:
+    """The preoperative image resampled into the deformed configuration: at each voxel centre x, the image at
+    x + :func:`pullback_field` (linear interpolation); ``pullback``: that field, if already computed."""
+    d = image.ndim
+    back = pullback_field(spacing, field, iterations) if pullback is None else pullback
+    X = np.indices(image.shape).astype(np.float64) + np.stack([back[..., a] / spacing[a] for a in range(d)])
     return ndimage.map_coordinates(image.astype(np.float64), X.reshape(d, -1), order=1, mode="nearest").reshape(image.shape)

@@ -310,3 +310,41 @@ def test_outputs_keep_the_input_s_voxel_order_and_affine(tmp_path, taichi_f64):
     np.testing.assert_allclose(f_las, f_ras[::-1], rtol=0, atol=1e-9)  # mm, world vectors: only the voxels moved
     np.testing.assert_allclose(w_las, w_ras[::-1], rtol=0, atol=1e-5)
     np.testing.assert_allclose(m_las, m_ras[:, ::-1], rtol=0, atol=1e-9)
+
+
+def test_the_itk_transform_resamples_the_preoperative_image_to_warped(tmp_path, taichi_f64):
+    """transform_itk.nii.gz read by SimpleITK as a DisplacementFieldTransform: resampling the preoperative image
+    with it gives warped.nii.gz, and it takes a node's predicted position back to the node (an LAS input, so the
+    axis order, the affine and the RAS -> LPS sign flip all count)."""
+    sitk = pytest.importorskip("SimpleITK")
+    import nibabel as nib
+
+    from app.cli import main
+
+    case, affine = _ellipsoid(tmp_path / "las", True)
+    out = case.parent / "out"
+    assert main(["run", str(case), "--out", str(out), "--quiet"]) == 0
+    field = sitk.ReadImage(str(out / "transform_itk.nii.gz"), sitk.sitkVectorFloat64)
+    assert field.GetDimension() == 3 and field.GetNumberOfComponentsPerPixel() == 3
+    transform = sitk.DisplacementFieldTransform(field)
+    pre = sitk.ReadImage(str(case.parent / "vol.nii.gz"), sitk.sitkFloat64)
+    resampled = sitk.GetArrayFromImage(sitk.Resample(pre, pre, transform, sitk.sitkLinear, 0.0)).transpose(2, 1, 0)
+    warped = np.asarray(nib.load(str(out / "warped.nii.gz")).dataobj, dtype=np.float64)
+    inner = (slice(1, -1),) * 3  # the image's outer voxels: ITK's default value against our nearest-voxel edge
+    np.testing.assert_allclose(resampled[inner], warped[inner], rtol=0, atol=1e-4)  # intensities 0-0.5
+    with h5py.File(out / "result.h5") as f:
+        X, u = f["nodes/position"][()], f["nodes/displacement"][()]
+        surface = f["nodes/loaded"][()] | f["nodes/contact"][()]
+    lps = np.array([-1.0, -1.0, 1.0])
+    # interior nodes moved by more than half a millimetre (at the surface the voxel field is extended outward
+    # from the mask by nearest values, and a 2 mm grid resolves the craniotomy's rim coarsely)
+    moved = (np.linalg.norm(u, axis=1) > 0.5) & ~surface
+    assert moved.sum() >= 5
+    back = np.array([transform.TransformPoint(tuple(p)) for p in (X[moved] + u[moved]) * lps]) * lps
+    err = np.linalg.norm(back - X[moved], axis=1)
+    # mm, for displacements up to ~2.2 mm: the pull-back sampled at 2 mm voxel centres and interpolated
+    # (measured 0.036 median, 0.11 max)
+    assert np.median(err) <= 0.05 and err.max() <= 0.15, (np.median(err), err.max())
+    ras = np.array([transform.TransformPoint(tuple(p)) for p in X[moved] + u[moved]])  # the points taken as LPS
+    # read as LPS without the sign flip, the same points land 18x farther off (measured): the test tells them apart
+    assert np.median(np.linalg.norm(ras - X[moved], axis=1)) > 5 * np.median(err)
