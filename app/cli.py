@@ -100,6 +100,20 @@ def cmd_verify(args):
     return 0
 
 
+def cmd_warp(args):
+    from .warp import warp_image_file, warp_points_file
+
+    if (args.image is None) == (args.points is None):
+        raise InputError("warp: give an IMAGE or --points POINTS.csv (one of them)")
+    if args.points is not None:
+        n = warp_points_file(args.run_dir, args.points, args.out)
+        print(f"moved {n} points: wrote {args.out}")
+    else:
+        warp_image_file(args.run_dir, args.image, args.out, labels=args.labels)
+        print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_view(args):
     if not os.path.exists(args.file):
         raise InputError(f"{args.file}: no such recording")
@@ -151,6 +165,14 @@ def build_parser():
     b.add_argument("--arch", choices=["cpu", "gpu"], default="cpu")
     b.add_argument("--precision", choices=["f32", "f64"], default="f64")
     b.add_argument("--no-scaling", action="store_true", help="skip the step-time scaling study")
+    wp = sub.add_parser("warp", help="apply a run's predicted deformation to an image or to points",
+                        description="Carry preoperative data into the predicted intraoperative configuration: an image "
+                                    "(NIfTI, any grid in the preoperative space) or points (CSV x,y[,z] in mm).")
+    wp.add_argument("run_dir", metavar="RUN_DIR", help="a run's output folder (its result.h5)")
+    wp.add_argument("image", metavar="IMAGE", nargs="?", help="a NIfTI image in the preoperative space")
+    wp.add_argument("--points", metavar="POINTS.csv", help="landmarks or tract points instead of an image (header x,y[,z], mm)")
+    wp.add_argument("--out", required=True, metavar="OUT", help="the warped image (.nii.gz) or the moved points (.csv)")
+    wp.add_argument("--labels", action="store_true", help="a label map: nearest-neighbour, the label values kept")
     w = sub.add_parser("view", help="open the rerun viewer on a recording")
     w.add_argument("file")
     return p
@@ -177,6 +199,8 @@ def main(argv=None) -> int:
             return cmd_sweep(args)
         if args.command == "view":
             return cmd_view(args)
+        if args.command == "warp":
+            return cmd_warp(args)
         if args.command == "bench":
             from .bench import SCALING_SPACINGS, run_bench
 

@@ -348,3 +348,40 @@ def test_the_itk_transform_resamples_the_preoperative_image_to_warped(tmp_path, 
     ras = np.array([transform.TransformPoint(tuple(p)) for p in X[moved] + u[moved]])  # the points taken as LPS
     # read as LPS without the sign flip, the same points land 18x farther off (measured): the test tells them apart
     assert np.median(np.linalg.norm(ras - X[moved], axis=1)) > 5 * np.median(err)
+
+
+def test_warp_carries_images_labels_and_points_into_the_predicted_configuration(tmp_path, taichi_f64, capsys):
+    """`mtled warp` on a 3D run (an LAS input): the preoperative image comes out as warped.nii.gz; a label map
+    keeps its values and dtype; node positions move to where the run moved them."""
+    import nibabel as nib
+
+    from app.cli import main
+
+    case, affine = _ellipsoid(tmp_path / "las", True)
+    run = case.parent / "out"
+    assert main(["run", str(case), "--out", str(run), "--quiet"]) == 0
+    assert main(["warp", str(run), str(case.parent / "vol.nii.gz"), "--out", str(tmp_path / "w.nii.gz")]) == 0
+    ours = np.asarray(nib.load(str(tmp_path / "w.nii.gz")).dataobj, dtype=np.float64)
+    warped = np.asarray(nib.load(str(run / "warped.nii.gz")).dataobj, dtype=np.float64)
+    np.testing.assert_allclose(ours, warped, rtol=0, atol=1e-5)
+    vol = np.asarray(nib.load(str(case.parent / "vol.nii.gz")).dataobj)
+    labels = (vol > 0.3).astype(np.int16) + 2 * (vol > 0.05) * (vol < 0.3)  # 0 outside, 1 parenchyma, 2 ventricles
+    nib.save(nib.Nifti1Image(labels.astype(np.int16), affine), str(tmp_path / "labels.nii.gz"))
+    assert main(["warp", str(run), str(tmp_path / "labels.nii.gz"), "--out", str(tmp_path / "wl.nii.gz"), "--labels"]) == 0
+    wl = nib.load(str(tmp_path / "wl.nii.gz"))
+    assert wl.get_data_dtype() == np.int16 and set(np.unique(np.asarray(wl.dataobj))) <= {0, 1, 2}
+    np.testing.assert_allclose(wl.affine, affine)
+    assert 0 < (np.asarray(wl.dataobj) != labels).sum() < 0.2 * labels.size  # moved near the craniotomy only
+    with h5py.File(run / "result.h5") as f:
+        X, u = f["nodes/position"][()], f["nodes/displacement"][()]
+        surface = f["nodes/loaded"][()] | f["nodes/contact"][()]
+    inner = ~surface
+    with open(tmp_path / "pts.csv", "w") as fh:
+        fh.write("name,x,y,z\n" + "".join(f"n{i},{a},{b},{c}\n" for i, (a, b, c) in enumerate(X[inner])))
+    assert main(["warp", str(run), "--points", str(tmp_path / "pts.csv"), "--out", str(tmp_path / "moved.csv")]) == 0
+    moved = np.loadtxt(tmp_path / "moved.csv", delimiter=",", skiprows=1, usecols=(1, 2, 3))
+    err = np.linalg.norm(moved - (X[inner] + u[inner]), axis=1)
+    assert np.median(err) <= 0.02 and err.max() <= 0.15, (np.median(err), err.max())  # the voxel field interpolated
+    capsys.readouterr()
+    assert main(["warp", str(run), "--out", str(tmp_path / "x.csv")]) == 2
+    assert "give an IMAGE or --points" in capsys.readouterr().err
