@@ -117,6 +117,9 @@ def cmd_warp(args):
 def cmd_view(args):
     if not os.path.exists(args.file):
         raise InputError(f"{args.file}: no such recording")
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise InputError(f"no display to open the viewer on; serve the recording to a browser instead: "
+                         f"{sys.executable} -m rerun --serve-web {args.file} --bind 127.0.0.1 (then open the address it prints)")
     import subprocess
 
     return subprocess.call([sys.executable, "-m", "rerun", args.file])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import uuid
 
 import numpy as np
 
@@ -78,7 +79,8 @@ class Recorder:
         self.complete = 0  # bytes of the file after the last successful flush: whole frames only
         self.broken = False
         if stream is None:
-            self.rec = rr.RecordingStream(app_id, recording_id=app_id)
+            # a recording id of its own: two recordings opened together in a viewer stay two
+            self.rec = rr.RecordingStream(app_id, recording_id=str(uuid.uuid4()))
             self.rec.save(path, default_blueprint=blueprint(prefix, dim))
         else:
             self.rec = stream

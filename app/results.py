@@ -132,3 +132,39 @@ def write_itk_displacement(path: str, pullback: np.ndarray, affine: np.ndarray) 
         if os.path.exists(tmp):
             os.remove(tmp)
 
+
+def write_vtu(path: str, model, node_displacement: np.ndarray, nodal: np.ndarray) -> None:
+    """``model.vtu`` (VTK XML unstructured grid, for ParaView): the nodes and the integration points as vertex
+    cells, in world mm (z = 0 in 2D). Point data: ``kind`` (0 node, 1 integration point); at the nodes
+    ``displacement`` (3 components, mm, the approximated values), ``loaded`` and ``contact`` (0/1); at the
+    integration points ``E`` [Pa], ``nu``, ``J`` (det F of the result) and ``membership_<class>``. An array is NaN
+    where it does not apply (ParaView leaves those points blank)."""
+    import meshio
+
+    N, Q, d = model.n_nodes, model.n_points, model.dim
+    pad = (lambda a: np.concatenate([a, np.zeros((len(a), 3 - d))], axis=1)) if d < 3 else (lambda a: a)
+    xyz = np.concatenate([pad(model.nodes), pad(model.points)])
+    F = np.eye(d)[None] + model.sf.gradient(nodal)
+    on_nodes = lambda a: np.concatenate([np.asarray(a, np.float64), np.full((Q,) + np.shape(a)[1:], np.nan)])
+    on_points = lambda a: np.concatenate([np.full((N,) + np.shape(a)[1:], np.nan), np.asarray(a, np.float64)])
+    data = {
+        "kind": np.concatenate([np.zeros(N), np.ones(Q)]),
+        "displacement": on_nodes(pad(node_displacement)),
+        "loaded": on_nodes(model.loading.loaded.astype(float)),
+        "contact": on_nodes(model.loading.contact.astype(float)),
+        "E": on_points(model.E),
+        "nu": on_points(model.nu),
+        "J": on_points(np.linalg.det(F)),
+    }
+    if model.point_memberships is not None:
+        for c, name in enumerate(model.classification.names):
+            data[f"membership_{name}"] = on_points(model.point_memberships[:, c])
+    mesh = meshio.Mesh(xyz, [("vertex", np.arange(N + Q).reshape(-1, 1))], point_data=data)
+    tmp = os.path.join(os.path.dirname(path) or ".", ".partial.tmp." + os.path.basename(path))
+    try:
+        mesh.write(tmp, file_format="vtu")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+

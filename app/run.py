@@ -18,7 +18,7 @@ from .recording import Recorder
 from .runtime import generation, init_taichi, on_gpu
 from .solve import SolveFailed, check_strain_sampling, relax
 
-OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz", "transform_itk.nii.gz")
+OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz", "transform_itk.nii.gz", "model.vtu")
 
 
 @dataclass
@@ -161,6 +161,7 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
             writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, image.to_input(back), affine)
         run.seconds = time.perf_counter() - t0
         writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image)
+        writers["model.vtu"] = lambda p: results.write_vtu(p, model, u_nodes, run.nodal)
         folder.publish(writers)
     return run, t_solve, u_nodes, field, warped
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import uuid
 
 import numpy as np
 
@@ -50,7 +51,7 @@ def _sweep(axes, resolved, out_dir, progress):
             from .recording import blueprint
             import rerun as rr
 
-            stream = rr.RecordingStream("fuzzy-mtled-sweep", recording_id="sweep")
+            stream = rr.RecordingStream("fuzzy-mtled-sweep", recording_id=str(uuid.uuid4()))  # its own id
             stream.save(os.path.join(out_dir, "recording.rrd"), default_blueprint=blueprint("sweep/run000/", 2))
         rec = Recorder("", 2, prefix=f"sweep/{run_id}/", stream=stream)
         s = run_case(case, text, os.path.join(out_dir, run_id), progress=progress, recorder=rec, write=False)

@@ -61,6 +61,7 @@ class Model:
     classification: Classification | None = field(default=None)
     contact_points: np.ndarray | None = field(default=None)  # (K, d) float64 mm, surface quadrature points held by the skull
     contact_sf: mls.ShapeFunctions | None = field(default=None)  # at contact_points, values only
+    point_memberships: np.ndarray | None = field(default=None)  # (Q, C) float64, memberships at the integration points (eq. 12)
 
     @property
     def n_nodes(self) -> int:
@@ -297,4 +298,5 @@ def build_model(
         classification=classification,
         contact_points=kx,
         contact_sf=csf,
+        point_memberships=u_q,
     )

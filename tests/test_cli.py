@@ -385,3 +385,43 @@ def test_warp_carries_images_labels_and_points_into_the_predicted_configuration(
     capsys.readouterr()
     assert main(["warp", str(run), "--out", str(tmp_path / "x.csv")]) == 2
     assert "give an IMAGE or --points" in capsys.readouterr().err
+
+
+def test_view_without_a_display_says_what_to_do(tmp_path, capsys, monkeypatch):
+    from app.cli import main
+
+    (tmp_path / "r.rrd").write_bytes(b"")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr("sys.platform", "linux")
+    assert main(["view", str(tmp_path / "r.rrd")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no display" in err[0] and "--serve-web" in err[0], err
+
+
+def test_model_vtu_holds_the_nodes_and_integration_points(tiny, tmp_path):
+    """model.vtu read back with meshio: every node with its approximated displacement and flags, every
+    integration point with E, nu, J and its memberships, as in result.h5."""
+    import meshio
+
+    out = tmp_path / "out"
+    p = mtled("run", str(tiny / "case.toml"), "--out", str(out), "--quiet", "--set", "solver.tolerance=0.05")
+    assert p.returncode == 0, p.stderr
+    mesh = meshio.read(out / "model.vtu")
+    with h5py.File(out / "result.h5") as f:
+        X, u, loaded = f["nodes/position"][()], f["nodes/displacement"][()], f["nodes/loaded"][()]
+        xq, E = f["integration/position"][()], f["integration/E"][()]
+    N, Q = len(X), len(xq)
+    kind = mesh.point_data["kind"]
+    assert (kind == 0).sum() == N and (kind == 1).sum() == Q
+    np.testing.assert_allclose(mesh.points[:N, :2], X)
+    np.testing.assert_allclose(mesh.points[N:, :2], xq)
+    np.testing.assert_allclose(mesh.points[:, 2], 0.0)  # 2D: z = 0
+    np.testing.assert_allclose(mesh.point_data["displacement"][:N, :2], u)
+    np.testing.assert_array_equal(mesh.point_data["loaded"][:N] == 1, loaded)
+    np.testing.assert_allclose(mesh.point_data["E"][N:], E)
+    J = mesh.point_data["J"][N:]
+    assert np.all(J > 0) and abs(np.median(J) - 1.0) < 0.02  # nearly incompressible parenchyma (soft ventricles shrink)
+    m = [mesh.point_data[f"membership_{c}"][N:] for c in ("parenchyma", "ventricles", "tumour")]
+    np.testing.assert_allclose(np.sum(m, axis=0), 1.0, atol=1e-9)
+    assert np.isnan(mesh.point_data["E"][:N]).all() and np.isnan(mesh.point_data["displacement"][N:]).all()

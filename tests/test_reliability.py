@@ -358,7 +358,7 @@ def test_an_output_folder_in_use_is_refused_at_once_and_freed_when_its_run_is_ki
     short = _setup(tmp_path / "short")
     third = mtled("run", str(short), "--out", str(out), "--quiet", "--set", "solver.tolerance=0.05")
     assert third.returncode == 0, third.stderr
-    assert sorted(os.listdir(out)) == ["recording.rrd", "result.h5"]  # the stale lock file is gone too
+    assert sorted(os.listdir(out)) == ["model.vtu", "recording.rrd", "result.h5"]  # the stale lock file is gone too
 
 
 def test_an_interrupt_during_startup_is_one_line(tmp_path):
