@@ -1,4 +1,5 @@
-"""Image input: NIfTI (through nibabel), ``.npy`` and HDF5 arrays, 2D images and 2D slices of volumes.
+"""Image input: NIfTI and FreeSurfer MGH (``.mgz``; both through nibabel), ``.npy`` and HDF5 arrays, 2D images
+and 2D slices of volumes.
 
 Everything downstream works on an axis-aligned grid: voxel ``i`` has its centre at world position
 ``origin + spacing * i`` [mm]. NIfTI images are reoriented to the closest canonical (RAS+) orientation
@@ -175,7 +176,7 @@ def load_image(
         raise InputError(f"{path}: no such file")
     low = path.lower()
     own, back = None, None
-    if low.endswith((".nii", ".nii.gz")):
+    if low.endswith((".nii", ".nii.gz", ".mgz", ".mgh")):  # NIfTI, or FreeSurfer's MGH: both through nibabel
         data, sp, org, own, back = _nifti(path, slice_axis, slice_index)
     elif low.endswith((".npy", ".h5", ".hdf5")):
         data = _array(path, dataset)
@@ -189,7 +190,7 @@ def load_image(
         if slice_axis is not None:
             data, sp, org = _take_slice(path, data, sp, org, slice_axis, slice_index)
     else:
-        raise InputError(f"{path}: unknown image format (use .nii, .nii.gz, .npy, .h5 or .hdf5)")
+        raise InputError(f"{path}: unknown image format (use .nii, .nii.gz, .mgz, .mgh, .npy, .h5 or .hdf5)")
     if data.ndim not in (2, 3) or min(data.shape) < 2:
         raise InputError(f"{path}: image shape {data.shape} is not a 2D or 3D image")
     if not np.all(np.isfinite(data)):

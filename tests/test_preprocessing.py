@@ -271,3 +271,23 @@ def test_craniotomy_does_not_move_with_the_node_spacing():
     np.testing.assert_allclose(centres, [centres[0]] * 3, atol=1e-12)
     # on the top face (where the top surface nodes lie), within half a voxel of straight below the given centre
     assert abs(centres[0][0] - centre[0]) <= 0.5 and centres[0][1] == pytest.approx(m.nodes[:, 1].max(), abs=1e-9)
+
+
+def test_a_freesurfer_mgz_reads_as_the_same_nifti(tmp_path):
+    """FreeSurfer's .mgz (through nibabel) gives the same grid, data, orientation and affine as a NIfTI of it."""
+    import nibabel as nib
+
+    from preprocessing.image import load_image
+
+    A = np.diag([-2.0, 2.0, 2.5, 1.0])
+    A[:3, 3] = [30.0, -20.0, -10.0]  # stored LAS, as scanners often write it
+    a = np.random.default_rng(0).random((10, 12, 14)).astype(np.float32)
+    nib.save(nib.MGHImage(a, A), str(tmp_path / "t1.mgz"))
+    nib.save(nib.Nifti1Image(a, A), str(tmp_path / "t1.nii.gz"))
+    m, n = load_image(str(tmp_path / "t1.mgz")), load_image(str(tmp_path / "t1.nii.gz"))
+    np.testing.assert_array_equal(m.data, n.data)
+    np.testing.assert_allclose(m.spacing, [2.0, 2.0, 2.5])
+    np.testing.assert_allclose(m.affine, n.affine)
+    np.testing.assert_allclose(m.output_affine, A)
+    assert m.axes == n.axes == "LAS"
+    np.testing.assert_array_equal(m.to_input(m.data), a)
