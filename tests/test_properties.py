@@ -40,12 +40,14 @@ def test_resolve_accepts_or_gives_an_input_error(raw):
     assert resolve(tomllib.loads(dumps(case)), "/data/case.toml") == case
 
 
+# No subnormal numbers: once Taichi is initialised in the process (measured: after ti.init), subnormals flush
+# to zero process-wide and Python itself parses "1.1e-308" as 0.0; no case value means one anyway
 @settings(max_examples=100, deadline=None)
 @given(
     node_spacing=st.floats(0.5, 10.0), dilatation=st.floats(1.0, 4.0), gauss=st.integers(1, 5),
     tolerance=st.floats(1e-6, 1.0), max_steps=st.integers(2, 10**6), depth=st.floats(0.01, 20.0),
     fuzziness=st.floats(1.001, 5.0), precision=st.sampled_from(["f32", "f64"]), E=st.floats(1e-3, 1e7),
-    init=st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3),
+    init=st.lists(st.floats(0.0, 1.0, allow_subnormal=False), min_size=3, max_size=3),
 )
 def test_a_valid_case_survives_the_trip_through_its_own_toml(node_spacing, dilatation, gauss, tolerance, max_steps,
                                                               depth, fuzziness, precision, E, init):
