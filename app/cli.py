@@ -40,7 +40,9 @@ def _summary(s, out):
         f"wall time {s.wall_s:.2f} s (preprocessing {s.preprocess_s:.2f} s, solve {s.solve_s:.2f} s)"
     )
     if out:
-        print(f"wrote {os.path.join(out, 'result.h5')} and {os.path.join(out, 'recording.rrd')}")
+        from .run import OUTPUTS
+
+        print(f"wrote {out}: " + ", ".join(n for n in OUTPUTS if os.path.exists(os.path.join(out, n))))
 
 
 def cmd_run(args, case_path, default_out):
