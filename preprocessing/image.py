@@ -1,5 +1,5 @@
-"""Image input: NIfTI and FreeSurfer MGH (``.mgz``; both through nibabel), ``.npy`` and HDF5 arrays, 2D images
-and 2D slices of volumes.
+"""Image input: NIfTI and FreeSurfer MGH (``.mgz``; both through nibabel), NRRD (3D Slicer's default, through
+pynrrd), ``.npy`` and HDF5 arrays, 2D images and 2D slices of volumes.
 
 Everything downstream works on an axis-aligned grid: voxel ``i`` has its centre at world position
 ``origin + spacing * i`` [mm]. NIfTI images are reoriented to the closest canonical (RAS+) orientation
@@ -74,6 +74,39 @@ def _raw_zooms(path, img) -> np.ndarray:
         return np.asarray(img.header.get_zooms()[:n], dtype=np.float64)
 
 
+_SPACES = {"right-anterior-superior": 1.0, "ras": 1.0, "left-posterior-superior": -1.0, "lps": -1.0}
+
+
+def _nrrd_image(path: str):
+    """An NRRD file (3D Slicer's default) as a nibabel image in RAS world mm, and its voxel sizes: the affine
+    from ``space directions`` / ``space origin`` (LPS spaces have x and y negated), or ``spacings``."""
+    import nibabel as nib
+    import nrrd
+
+    data, hdr = nrrd.read(path)
+    d = data.ndim
+    if "space directions" in hdr and hdr["space directions"] is not None:
+        space = str(hdr.get("space", "right-anterior-superior")).lower()
+        if space not in _SPACES:
+            raise InputError(f"{path}: NRRD space {space!r} is not supported (use RAS or LPS)")
+        D = np.asarray(hdr["space directions"], dtype=np.float64)  # row a: axis a's step in world mm
+        if D.shape != (d, 3) or not np.all(np.isfinite(D)):
+            raise InputError(f"{path}: NRRD space directions {D.tolist()} do not describe a {d}D scalar image in 3D space")
+        origin = np.asarray(hdr.get("space origin", np.zeros(3)), dtype=np.float64)
+        A = np.eye(4)
+        A[:3, :d] = D.T
+        A[:3, 3] = origin
+        if d == 2:
+            A[2, 2] = 1.0
+        A[:2] *= _SPACES[space]  # LPS -> RAS
+    else:
+        sp = np.asarray(hdr.get("spacings", np.ones(d)), dtype=np.float64)
+        A = np.eye(4)
+        A[range(d), range(d)] = sp
+    zooms = np.linalg.norm(A[:3, :d], axis=0)
+    return nib.Nifti1Image(np.asarray(data), A), zooms
+
+
 def _nifti(path: str, slice_axis: int | None, slice_index: int | None):
     import nibabel as nib
 
@@ -81,8 +114,11 @@ def _nifti(path: str, slice_axis: int | None, slice_index: int | None):
     level = quiet.level
     quiet.setLevel(logging.CRITICAL)
     try:
-        img = nib.load(path)
-        zooms = _raw_zooms(path, img)
+        if path.lower().endswith((".nrrd", ".nhdr")):
+            img, zooms = _nrrd_image(path)
+        else:
+            img = nib.load(path)
+            zooms = _raw_zooms(path, img)
         if img.ndim == 2:  # nibabel keeps 2D images; give them a third axis to reorient
             img = nib.Nifti1Image(np.asarray(img.dataobj)[..., None], img.affine, img.header)
         own = np.asarray(img.affine, dtype=np.float64)
@@ -90,8 +126,11 @@ def _nifti(path: str, slice_axis: int | None, slice_index: int | None):
         data = np.asarray(img.dataobj, dtype=np.float64)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
+    except InputError:
+        raise
     except Exception as exc:  # nibabel raises many types for truncated/garbled files
-        raise InputError(f"{path}: cannot read NIfTI image ({type(exc).__name__}: {exc})".splitlines()[0]) from None
+        kind = "NRRD" if path.lower().endswith((".nrrd", ".nhdr")) else "NIfTI"
+        raise InputError(f"{path}: cannot read {kind} image ({type(exc).__name__}: {exc})".splitlines()[0]) from None
     finally:
         quiet.setLevel(level)
     if not np.all(np.isfinite(zooms) & (zooms > 0)):  # nibabel would silently replace 0 by 1
@@ -176,7 +215,7 @@ def load_image(
         raise InputError(f"{path}: no such file")
     low = path.lower()
     own, back = None, None
-    if low.endswith((".nii", ".nii.gz", ".mgz", ".mgh")):  # NIfTI, or FreeSurfer's MGH: both through nibabel
+    if low.endswith((".nii", ".nii.gz", ".mgz", ".mgh", ".nrrd", ".nhdr")):  # NIfTI, MGH, NRRD: nibabel images
         data, sp, org, own, back = _nifti(path, slice_axis, slice_index)
     elif low.endswith((".npy", ".h5", ".hdf5")):
         data = _array(path, dataset)
@@ -190,7 +229,7 @@ def load_image(
         if slice_axis is not None:
             data, sp, org = _take_slice(path, data, sp, org, slice_axis, slice_index)
     else:
-        raise InputError(f"{path}: unknown image format (use .nii, .nii.gz, .mgz, .mgh, .npy, .h5 or .hdf5)")
+        raise InputError(f"{path}: unknown image format (use .nii, .nii.gz, .nrrd, .nhdr, .mgz, .mgh, .npy, .h5 or .hdf5)")
     if data.ndim not in (2, 3) or min(data.shape) < 2:
         raise InputError(f"{path}: image shape {data.shape} is not a 2D or 3D image")
     if not np.all(np.isfinite(data)):

@@ -291,3 +291,25 @@ def test_a_freesurfer_mgz_reads_as_the_same_nifti(tmp_path):
     np.testing.assert_allclose(m.output_affine, A)
     assert m.axes == n.axes == "LAS"
     np.testing.assert_array_equal(m.to_input(m.data), a)
+
+
+def test_an_nrrd_in_lps_reads_as_the_same_nifti(tmp_path):
+    """NRRD as 3D Slicer writes it (LPS space, space directions and origin) gives the grid, data, orientation
+    and RAS affine of the NIfTI of the same image."""
+    import nibabel as nib
+    import nrrd
+
+    from preprocessing.image import load_image
+
+    A = np.diag([-2.0, 2.0, 2.5, 1.0])
+    A[:3, 3] = [30.0, -20.0, -10.0]  # RAS world: x runs toward the left
+    a = np.random.default_rng(1).random((10, 12, 14)).astype(np.float32)
+    nib.save(nib.Nifti1Image(a, A), str(tmp_path / "t1.nii.gz"))
+    lps = np.diag([-1.0, -1.0, 1.0])
+    nrrd.write(str(tmp_path / "t1.nrrd"), a, {"space": "left-posterior-superior",
+                                              "space directions": (lps @ A[:3, :3]).T, "space origin": lps @ A[:3, 3]})
+    r, n = load_image(str(tmp_path / "t1.nrrd")), load_image(str(tmp_path / "t1.nii.gz"))
+    np.testing.assert_array_equal(r.data, n.data)
+    np.testing.assert_allclose(r.affine, n.affine)
+    np.testing.assert_allclose(r.output_affine, A)
+    assert r.axes == n.axes == "LAS"

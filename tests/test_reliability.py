@@ -85,6 +85,7 @@ BAD_INPUTS = {
     "image missing": ([(*PATH, 'path = "nothing.npy"')], {}, "nothing.npy: no such file"),
     "image unreadable": ([(*PATH, 'path = "junk.nii.gz"')], {"junk.nii.gz": b"not an image at all"}, "cannot read NIfTI"),
     "image truncated": ([(*PATH, 'path = "cut.nii.gz"')], {"cut.nii.gz": _truncated_nifti}, "cannot read NIfTI"),
+    "image NRRD garbled": ([(*PATH, 'path = "junk.nrrd"')], {"junk.nrrd": b"NRRD0004\ntype: nonsense\n\n"}, "cannot read NRRD image"),
     "image non-finite": ([(*PATH, 'path = "nan.npy"')], {"nan.npy": lambda i, m: np.where(m & (np.arange(56) == 20), np.nan, i)}, "non-finite voxel"),
     "image 1D": ([(*PATH, 'path = "line.npy"')], {"line.npy": np.ones(50)}, "2D or 3D"),
     "image 4D": ([(*PATH, 'path = "vol4.npy"'), ("spacing = [1.0, 1.0]", "")], {"vol4.npy": np.ones((4, 4, 4, 4))}, "2D or 3D"),
