@@ -5,7 +5,17 @@ import signal
 import sys
 
 
+_INTERRUPTED: list = []  # SIGINTs received, to tell an interrupted import from a broken one
+
+
+def _on_sigint(signum, frame):
+    _INTERRUPTED.append(signum)
+    raise KeyboardInterrupt
+
+
 def main() -> int:
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not when started with SIGINT ignored
+        signal.signal(signal.SIGINT, _on_sigint)
     try:
         from .cli import main as cli_main
 
@@ -17,5 +27,11 @@ def main() -> int:
             os._exit(code)
         return code
     except KeyboardInterrupt:
+        print("error: interrupted; no result written", file=sys.stderr)
+        return 128 + signal.SIGINT
+    except ImportError:
+        # Ctrl-C while Taichi's extension loads comes out of it as "ImportError: initialization failed"
+        if not _INTERRUPTED:
+            raise
         print("error: interrupted; no result written", file=sys.stderr)
         return 128 + signal.SIGINT

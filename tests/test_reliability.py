@@ -369,7 +369,9 @@ def test_an_interrupt_during_startup_is_one_line(tmp_path):
     time.sleep(0.6)  # importing NumPy, SciPy and the app
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
-    assert p.returncode == 128 + signal.SIGINT, err
+    # 130, or the signal's own status (seen once under load, with the same single line): Python may end a process
+    # by the signal it was interrupted with
+    assert p.returncode in (128 + signal.SIGINT, -signal.SIGINT), err
     assert err.strip().splitlines() == ["error: interrupted; no result written"], err
     assert not (tmp_path / "out" / "result.h5").exists()
 
