@@ -88,22 +88,29 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
             os.remove(tmp)
 
 
-def write_nifti(path: str, data: np.ndarray, affine: np.ndarray) -> None:
-    """A 3D NIfTI (vector images as 4D with the components last) with the input's axis-aligned affine."""
-    import nibabel as nib
+def save_nifti(img, path: str) -> None:
+    """A nibabel image saved atomically (a temporary name that keeps the extension nibabel goes by, then rename)."""
+    import nibabel as nib  # noqa: F401  (img is one of its images; nib.save below)
 
     tmp = _tmp(path)
     if tmp.endswith(".gz.partial"):
         tmp = tmp[: -len(".gz.partial")] + ".partial.nii.gz"
     try:
-        img = nib.Nifti1Image(np.asarray(data, dtype=np.float32), affine)
-        if data.ndim == 4:
-            img.header.set_intent("vector")
         nib.save(img, tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def write_nifti(path: str, data: np.ndarray, affine: np.ndarray) -> None:
+    """A 3D NIfTI (vector images as 4D with the components last) with the input's axis-aligned affine."""
+    import nibabel as nib
+
+    img = nib.Nifti1Image(np.asarray(data, dtype=np.float32), affine)
+    if data.ndim == 4:
+        img.header.set_intent("vector")
+    save_nifti(img, path)
 
 
 def write_itk_displacement(path: str, pullback: np.ndarray, affine: np.ndarray) -> None:
@@ -118,19 +125,11 @@ def write_itk_displacement(path: str, pullback: np.ndarray, affine: np.ndarray) 
     import nibabel as nib
 
     d = np.asarray(pullback, dtype=np.float64) * np.array([-1.0, -1.0, 1.0])  # RAS -> LPS
-    tmp = _tmp(path)
-    if tmp.endswith(".gz.partial"):
-        tmp = tmp[: -len(".gz.partial")] + ".partial.nii.gz"
-    try:
-        img = nib.Nifti1Image(d[:, :, :, None, :].astype(np.float32), affine)
-        img.header.set_intent("vector")
-        img.set_qform(affine, code=1)
-        img.set_sform(affine, code=1)
-        nib.save(img, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    img = nib.Nifti1Image(d[:, :, :, None, :].astype(np.float32), affine)
+    img.header.set_intent("vector")
+    img.set_qform(affine, code=1)
+    img.set_sform(affine, code=1)
+    save_nifti(img, path)
 
 
 def write_vtu(path: str, model, node_displacement: np.ndarray, nodal: np.ndarray) -> None:

@@ -19,7 +19,7 @@ from scipy import ndimage
 from preprocessing import InputError
 from preprocessing.fields import pullback_field
 
-from .results import write_csv
+from .results import save_nifti, write_csv
 
 
 def _run_field(run_dir: str):
@@ -92,13 +92,7 @@ def warp_image_file(run_dir: str, image_path: str, out_path: str, labels: bool =
     hdr.set_data_dtype(out.dtype)
     if not labels:
         hdr["scl_slope"], hdr["scl_inter"] = np.nan, np.nan  # values as computed, not rescaled
-    tmp = os.path.join(os.path.dirname(os.path.abspath(out_path)), ".partial." + os.path.basename(out_path))
-    try:
-        nib.save(nib.Nifti1Image(out, img.affine, hdr), tmp)
-        os.replace(tmp, out_path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    save_nifti(nib.Nifti1Image(out, img.affine, hdr), out_path)
 
 
 def warp_points_file(run_dir: str, points_path: str, out_path: str) -> int:

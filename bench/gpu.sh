@@ -1,5 +1,5 @@
 #!/bin/sh
-# GPU benchmark (issue 6): the same bench.json as `mtled bench`, with float32 kernels on CUDA (or Vulkan).
+# GPU benchmark: the same bench.json as `mtled bench`, with float32 kernels on CUDA (or Vulkan).
 # On a machine with a GPU, from a checkout whose .venv exists (or that can reach the package registry once):
 #     sh bench/gpu.sh [OUT_DIR]          # default out/bench-gpu; its time on a GPU is not measured yet
 set -e
