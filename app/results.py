@@ -90,7 +90,7 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
 
 def save_nifti(img, path: str) -> None:
     """A nibabel image saved atomically (a temporary name that keeps the extension nibabel goes by, then rename)."""
-    import nibabel as nib  # noqa: F401  (img is one of its images; nib.save below)
+    import nibabel as nib
 
     tmp = _tmp(path)
     if tmp.endswith(".gz.partial"):
