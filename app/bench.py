@@ -39,7 +39,7 @@ def _case_path(where):
         return os.fspath(where)
     pkg, rel = where
     if pkg == "app":
-        return str(resources.files("app") / rel)
+        return str(resources.files("fuzzy_mtled.app") / rel)
     return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), pkg, rel)
 
 
@@ -59,7 +59,7 @@ def sample_bandwidth() -> float:
     """:func:`memory_bandwidth` [bytes/s] in a fresh Python process: its two 256 MB buffers would otherwise
     set this process's peak RSS (the 2D demo's peak_rss_mb was mostly them). Why per case: on a shared VM the
     copy bandwidth drifts by 20-30 % within an hour, and the 3D case ran a minute after a single measurement."""
-    code = "import app.bench as b; print(repr(b.memory_bandwidth()))"
+    code = "import fuzzy_mtled.app.bench as b; print(repr(b.memory_bandwidth()))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     return float(out.stdout.strip().splitlines()[-1])
@@ -106,9 +106,9 @@ def _peak_rss_mb() -> float:
 def bench_case(name: str, case: dict, numpy_repeats: int = 3) -> dict:
     """One case's figures; the bandwidth bound is filled in by :func:`with_bound` once the bandwidth measured
     around the case is known."""
-    from taichi_kernels import reference
-    from taichi_kernels.solver import TLEDSolver
-    from taichi_kernels.system import build_system
+    from fuzzy_mtled.taichi_kernels import reference
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.system import build_system
 
     sol = case["solver"]
     t0 = time.perf_counter()
@@ -184,8 +184,8 @@ def with_bound(record: dict, samples) -> dict:
 
 def scaling(case: dict, spacings=SCALING_SPACINGS, timed_steps: int = 20) -> list[dict]:
     """Median step time of the 3D case at several node spacings, cell size in the case's own ratio to it."""
-    from taichi_kernels.solver import TLEDSolver
-    from taichi_kernels.system import build_system
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.system import build_system
 
     dis = case["discretisation"]
     ratio = dis["cell_size"] / dis["node_spacing"] if "cell_size" in dis else None

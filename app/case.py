@@ -9,7 +9,7 @@ import math
 import os
 import tomllib
 
-from preprocessing import InputError
+from fuzzy_mtled.preprocessing import InputError
 
 PAPER_MATERIALS = {
     "parenchyma": {"E": 3000.0, "nu": 0.49},

@@ -11,7 +11,7 @@ import sys
 import traceback
 from importlib import resources
 
-from preprocessing import InputError
+from fuzzy_mtled.preprocessing import InputError
 
 from . import outputs
 from .case import load_case
@@ -30,7 +30,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def demo_case_path(three_d: bool = False) -> str:
-    return str(resources.files("app") / "data" / (DEMO_3D_CASE if three_d else DEMO_CASE))
+    return str(resources.files("fuzzy_mtled.app") / "data" / (DEMO_3D_CASE if three_d else DEMO_CASE))
 
 
 def _summary(s, out):
@@ -56,10 +56,17 @@ def cmd_run(args, case_path, default_out):
 
 
 def cmd_sweep(args):
-    from .sweep import run_sweep
+    from .sweep import SweepFailed, run_sweep
 
     out = args.out or os.path.join("out", os.path.splitext(os.path.basename(args.case))[0] + "-sweep")
-    run_sweep(args.case, args.vary, out, overrides=args.set or [], progress=not args.quiet)
+    try:
+        run_sweep(args.case, args.vary or (), out, overrides=args.set or [], progress=not args.quiet, sample=args.sample or (),
+                  samples=args.samples, seed=args.seed, workers=args.workers, scheduler=args.scheduler)
+    except SweepFailed as exc:
+        if args.debug:
+            traceback.print_exc()
+        print(f"error: sweep: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -150,11 +157,27 @@ def build_parser():
     r.add_argument("--out", metavar="DIR", help="output folder (default out/<case name>); one run at a time")
     r.add_argument("--set", **SET)
     r.add_argument("--quiet", **QUIET)
-    s = sub.add_parser("sweep", help="a parameter study over every combination of --vary values",
-                       description="Every combination of the --vary values: DIR/sweep.csv and one recording.")
+    s = sub.add_parser("sweep", help="a parameter study: a grid (--vary) or Monte Carlo draws (--sample), on Dask if asked",
+                       description="A parameter study. Each run writes DIR/<run-id>/ (result.h5, model.vtu, NIfTI for "
+                                   "NIfTI inputs); the sweep writes DIR/sweep.csv (one row per run, with its status), "
+                                   "DIR/summary.h5 (per-voxel mean and std across the converged runs) and one recording. "
+                                   "Runs already complete in DIR are not run again. Exit 1 if any run failed (the others "
+                                   "complete).")
     s.add_argument("case", metavar="CASE.toml", help="the case file")
-    s.add_argument("--vary", action="append", required=True, metavar="SECTION.KEY=V1,V2,...",
+    s.add_argument("--vary", action="append", metavar="SECTION.KEY=V1,V2,...",
                    help="values of one key (e.g. materials.tumour.E=3000,6000,12000); repeatable: every combination runs")
+    s.add_argument("--sample", action="append", metavar="SECTION.KEY=DIST",
+                   help="draw the key from DIST: uniform:a:b, normal:mean:sd or lognormal:median:sigma (sigma of the "
+                        "natural log), e.g. materials.tumour.E=lognormal:6000:0.3; repeatable (one draw of each per run)")
+    s.add_argument("--samples", type=int, metavar="N", help="how many Monte Carlo runs (with --sample)")
+    s.add_argument("--seed", type=int, default=0, metavar="S", help="the draws' random seed (default 0): the same seed, the same runs")
+    where = s.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, metavar="N",
+                       help="run on a local Dask cluster of N worker processes, the cores shared out among them "
+                            "(default: one run after the other in this process)")
+    where.add_argument("--scheduler", metavar="ADDR",
+                       help="run on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (its workers need fuzzy-mtled "
+                            "and the case's files at the same paths; start them with --nthreads 1)")
     s.add_argument("--set", **SET)
     s.add_argument("--out", metavar="DIR", help="output folder (default out/<case name>-sweep)")
     s.add_argument("--quiet", **QUIET)

@@ -20,7 +20,7 @@ def main() -> int:
         from .cli import main as cli_main
 
         code = cli_main()
-        recording = sys.modules.get("app.recording")
+        recording = sys.modules.get("fuzzy_mtled.app.recording")
         if recording is not None and recording.UNRELEASABLE:  # see app/recording.py: end without releasing them
             sys.stdout.flush()
             sys.stderr.flush()

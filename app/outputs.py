@@ -22,7 +22,7 @@ import signal
 import tempfile
 from contextlib import contextmanager
 
-from preprocessing import InputError
+from fuzzy_mtled.preprocessing import InputError
 
 LOCK = ".mtled.lock"
 _SPACE = (errno.ENOSPC, errno.EDQUOT)

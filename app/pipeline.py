@@ -8,9 +8,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
-from preprocessing import Image, InputError, Model, build_model, classify, load_image
-from preprocessing.image import load_channel_like
-from preprocessing.mask import check_mask, compute_mask
+from fuzzy_mtled.preprocessing import Image, InputError, Model, build_model, classify, load_image
+from fuzzy_mtled.preprocessing.image import load_channel_like
+from fuzzy_mtled.preprocessing.mask import check_mask, compute_mask
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,24 @@ def blueprint(prefix: str, dim: int) -> rrb.Blueprint:
     )
 
 
+def sweep_blueprint(prefix: str, dim: int) -> rrb.Blueprint:
+    """A sweep's layout: the run under ``prefix`` (the first) as :func:`blueprint`, beside the sweep's summary:
+    per-voxel mean and standard deviation of |u| across the converged runs, and each run's peak |u|."""
+    one = blueprint(prefix, dim).root_container
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            one,
+            rrb.Vertical(
+                rrb.Spatial2DView(origin="/sweep/summary/magnitude_mean", name="mean |u| [mm]"),
+                rrb.Spatial2DView(origin="/sweep/summary/magnitude_std", name="std |u| [mm]"),
+                rrb.BarChartView(origin="/sweep/summary/peak_displacement_mm", name="peak |u| per run [mm]"),
+            ),
+            column_shares=[3, 1],
+        ),
+        collapse_panels=True,
+    )
+
+
 # Streams whose file writer died (a full disk). Releasing one, or moving it to another sink, can wait for the
 # dead writer for good (rerun 0.41; seen in about one run in four), so they are kept until the process ends, and
 # the command line ends without releasing them (app/entry.py)

@@ -2,14 +2,13 @@
 from __future__ import annotations
 
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from preprocessing.fields import approximated_at_nodes, displacement_field, pullback_field, warp_image
+from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, displacement_field, pullback_field, warp_image
 
 from . import results
 from .pipeline import prepare
@@ -89,7 +88,7 @@ def solver_for(system, max_steps: int, precision: str):
     sweep over materials or loads, verify's studies), else a new one, the last one closed so that a sweep's
     fields do not pile up. A new solver compiles its kernels (Taichi's offline cache serves only a process's
     first instance): five demo runs took 30.1 s of wall time with a solver each, 8.3 s with this."""
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     old = _POOL.pop("solver", None)
     if old is not None and _POOL.pop("generation", None) == generation():
@@ -105,7 +104,7 @@ def solver_for(system, max_steps: int, precision: str):
 
 def _solve(case, case_text, folder, prepared, rec, bar, t0):
     """The part of :func:`run_case` that runs with the recording open."""
-    from taichi_kernels.system import build_system
+    from fuzzy_mtled.taichi_kernels.system import build_system
 
     model = prepared.model
     sol_cfg = case["solver"]
@@ -167,25 +166,27 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
 
 
 def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, recorder: Recorder | None = None,
-             write: bool = True, memberships: np.ndarray | None = None) -> RunSummary:
+             write: bool = True, memberships: np.ndarray | None = None, record: bool = True,
+             threads: int | None = None) -> RunSummary:
     """Run ``case``; writes DIR/result.h5 (+ NIfTI for 3D) and DIR/recording.rrd unless ``write`` is false.
 
     ``memberships`` (C, *image shape) replaces the fuzzy classification (studies: hard labels as one-hot
-    memberships). Raises InputError (bad input) or SolveFailed (diverged / not converged: no result file
-    is written).
+    memberships). ``record`` false: no recording of its own (a sweep's worker; the sweep records). ``threads``:
+    Taichi's CPU thread count (default: all cores). Raises InputError (bad input) or SolveFailed (diverged /
+    not converged: no result file is written).
     """
     t0 = time.perf_counter()
     if not write:
-        return _run(case, case_text, None, progress, recorder, memberships, t0)
+        return _run(case, case_text, None, progress, recorder, memberships, t0, record, threads)
     folder = OutputFolder(out_dir, OUTPUTS, case_inputs(case))
     with folder.claim():  # checked and locked before any work; released however the run ends
-        return _run(case, case_text, folder, progress, recorder, memberships, t0)
+        return _run(case, case_text, folder, progress, recorder, memberships, t0, record, threads)
 
 
-def _run(case, case_text, folder, progress, recorder, memberships, t0) -> RunSummary:
+def _run(case, case_text, folder, progress, recorder, memberships, t0, record=True, threads=None) -> RunSummary:
     sol_cfg = case["solver"]
     prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
-    init_taichi(sol_cfg["arch"], sol_cfg["precision"])
+    init_taichi(sol_cfg["arch"], sol_cfg["precision"], threads=threads)
     model = prepared.model
     t_pre = time.perf_counter() - t0
     if folder is not None:
@@ -194,7 +195,7 @@ def _run(case, case_text, folder, progress, recorder, memberships, t0) -> RunSum
         # blueprint's room: recording.Recorder.start
         plane = int(np.prod(prepared.image.data.shape[:2]))
         folder.require(4 * plane * (1 + len(model.classification.names)) + (64 << 10))
-    own = recorder is None and folder is not None
+    own = recorder is None and folder is not None and record
     rec = Recorder(folder.file("recording.rrd"), model.dim) if own else recorder
     bar = _Progress(sol_cfg["max_steps"], progress)
     try:  # whatever ends the run (failure, Ctrl-C, SIGTERM), the recording is flushed and closed

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from taichi_kernels import relaxation as dr
+from fuzzy_mtled.taichi_kernels import relaxation as dr
 
 
 RAYLEIGH_WINDOW = 4  # lowest-eigenvalue estimates averaged (geometric mean) for the damping

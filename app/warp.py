@@ -16,8 +16,8 @@ import h5py
 import numpy as np
 from scipy import ndimage
 
-from preprocessing import InputError
-from preprocessing.fields import pullback_field
+from fuzzy_mtled.preprocessing import InputError
+from fuzzy_mtled.preprocessing.fields import pullback_field
 
 from .results import save_nifti, write_csv
 

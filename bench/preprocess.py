@@ -8,8 +8,8 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from preprocessing import build_model, classify, load_image  # noqa: E402
-from preprocessing.mask import compute_mask  # noqa: E402
+from fuzzy_mtled.preprocessing import build_model, classify, load_image  # noqa: E402
+from fuzzy_mtled.preprocessing.mask import compute_mask  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(__file__), "..", "app", "data")
 NAMES = ["grey-matter", "white-matter", "ventricles", "tumour"]

@@ -55,6 +55,19 @@ class Image:
             out = apply_orientation(a, self.to_input_ornt)
         return np.moveaxis(out, list(range(-lead, 0)), list(range(lead))) if lead else out
 
+    def from_input(self, a: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`to_input` (no lead axes): ``a`` (*file's shape, components...) in the file's
+        voxel order -> the canonical grid."""
+        if self.to_input_ornt is None:
+            return a
+        from nibabel.orientations import apply_orientation, ornt_transform
+
+        back = ornt_transform(self.to_input_ornt, np.array([[0, 1], [1, 1], [2, 1]], dtype=float))
+        a = np.asarray(a)
+        if self.dim == 2:
+            return apply_orientation(a[:, :, None], back)[:, :, 0]
+        return apply_orientation(a, back)
+
     def voxel_centres(self) -> np.ndarray:
         """(n_voxels, d) float64 mm: every voxel centre, C order."""
         idx = np.indices(self.data.shape).reshape(self.dim, -1).T

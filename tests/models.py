@@ -1,12 +1,13 @@
 """Small models for kernel and physics tests."""
 import numpy as np
 
-from preprocessing import build_model
-from preprocessing.image import Image
+from fuzzy_mtled.preprocessing import build_model, classify
+from fuzzy_mtled.preprocessing.image import Image
+from tests.phantoms import brain_phantom
 
 
 def uniform_classification(mask):
-    from preprocessing.model import Classification
+    from fuzzy_mtled.preprocessing.model import Classification
 
     u = np.zeros((1,) + mask.shape)
     u[0][mask] = 1.0
@@ -39,3 +40,14 @@ def face_loading(model_kw, faces):
         pts.append(X[on])
         vec.append(np.broadcast_to(np.asarray(v, float), X[on].shape))
     return {"type": "surface-displacements", "points": np.concatenate(pts), "vectors": np.concatenate(vec), "match_distance": 1e-6}
+
+
+def phantom_model(**kw):
+    """The 2D brain phantom (70 x 56 px, 1 mm, no noise) as a model: 4 mm nodes, a 3 mm craniotomy; ``kw``
+    overrides build_model's arguments."""
+    img, mask, _ = brain_phantom(shape=(70, 56), noise=0.0)
+    im = Image(img, np.ones(2), np.zeros(2), np.eye(3), "phantom")
+    cl = classify(im, [], mask, ["parenchyma", "ventricles", "tumour"], [0.5, 0.1, 0.9])
+    args = dict(node_spacing=4.0, loading={"type": "craniotomy", "centre": [60.0, 28.0], "radius": 15.0, "depth": 3.0})
+    args.update(kw)
+    return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, **args)

@@ -26,3 +26,45 @@ def brain_phantom(shape=(80, 64), spacing=1.0, blur=1.0, noise=0.02, seed=0, tum
     img = img + noise * rng.standard_normal(shape)
     img[~mask] = 0.0
     return img, mask, labels
+
+
+CASE3D = """
+[image]
+path = "vol.nii.gz"
+
+[classes]
+init = [0.5, 0.1, 0.9]
+
+[discretisation]
+node_spacing = 4.0
+
+[loading]
+type = "craniotomy"
+centre = [{cx}, {cy}, {cz}]
+radius = 12.0
+depth = 2.0
+
+[solver]
+tolerance = 0.02
+max_steps = 6000
+"""
+
+
+def ellipsoid_case(folder, shape=(30, 26, 22)):
+    """A small 3D case in ``folder``: ``vol.nii.gz``, an ellipsoid brain (2 mm voxels, origin shifted) with one
+    ventricle, and ``case.toml`` (:data:`CASE3D`: 4 mm nodes, a 2 mm craniotomy on the +x pole). Returns
+    (shape, affine)."""
+    import nibabel as nib
+
+    n = shape
+    x, y, z = np.meshgrid(*[(np.arange(k) - (k - 1) / 2) / k for k in n], indexing="ij")
+    inside = (x / 0.45) ** 2 + (y / 0.42) ** 2 + (z / 0.4) ** 2 <= 1
+    vent = ((x / 0.08) ** 2 + (y / 0.2) ** 2 + (z / 0.15) ** 2) <= 1
+    img = np.where(inside, np.where(vent, 0.1, 0.5), 0.0) + 0.01 * np.random.default_rng(1).standard_normal(n) * inside
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    affine[:3, 3] = [-30.0, -26.0, -22.0]
+    nib.save(nib.Nifti1Image(img.astype(np.float32), affine), str(folder / "vol.nii.gz"))
+    # craniotomy centred on the +x pole of the ellipsoid (world mm)
+    top = affine[:3, :3] @ np.array([(n[0] - 1) / 2 + 0.45 * n[0], (n[1] - 1) / 2, (n[2] - 1) / 2]) + affine[:3, 3]
+    (folder / "case.toml").write_text(CASE3D.format(cx=top[0], cy=top[1], cz=top[2]))
+    return n, affine

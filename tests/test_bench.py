@@ -6,18 +6,17 @@ import json
 import numpy as np
 import pytest
 
-from app.bench import run_bench, step_bytes, with_bound
-from app.case import load_case
-from app.pipeline import prepare
-from taichi_kernels.system import build_system
-from tests.test_cli import tiny  # noqa: F401  (the fixture)
+from fuzzy_mtled.app.bench import run_bench, step_bytes, with_bound
+from fuzzy_mtled.app.case import load_case
+from fuzzy_mtled.app.pipeline import prepare
+from fuzzy_mtled.taichi_kernels.system import build_system
 
 KEYS = {"name", "dim", "nodes", "integration_points", "support_pairs", "steps", "converged", "preprocess_s", "compile_s",
         "solve_s", "total_s", "step_s", "numpy_step_s", "bound_step_s", "bytes_per_step", "peak_rss_mb",
         "memory_bandwidth_gb_s"}
 
 
-def test_step_bytes_count_each_input_once(tiny):  # noqa: F811
+def test_step_bytes_count_each_input_once(tiny):
     """The bound's bytes, from the system's own arrays: every pair's gradient and node index, every point's two
     weighted moduli and CSR offset (both gradients: trial and test), the three displacement slots and the mass of every node, every contact pair's
     Phi, share and index, every contact point's position, offset and CSR offset; float64 there and in float32
@@ -38,7 +37,8 @@ def test_bound_takes_the_highest_bandwidth_around_the_case():
     assert r["bound_step_s"] == pytest.approx(1e-4, rel=1e-15)
 
 
-def test_bench_report_is_consistent(tiny, tmp_path, taichi_f64):  # noqa: F811
+@pytest.mark.slow
+def test_bench_report_is_consistent(tiny, tmp_path, taichi_f64):
     report = run_bench(str(tmp_path), "cpu", "f64", scaling_spacings=(), cases=(("tiny", tiny / "case.toml"),))
     on_disk = json.loads((tmp_path / "bench.json").read_text())
     assert on_disk == json.loads(json.dumps(report))

@@ -1,52 +1,13 @@
 """End-to-end CLI on a tiny case: results file, recording read back, warp, sweep (bad inputs: test_reliability)."""
 import os
-import subprocess
-import sys
 
 import h5py
 import numpy as np
 import pytest
 
-from preprocessing.fields import warp_image
-from tests.phantoms import brain_phantom
-
-CASE = """
-[image]
-path = "img.npy"
-spacing = [1.0, 1.0]
-
-[classes]
-init = [0.5, 0.1, 0.9]
-
-[discretisation]
-node_spacing = 4.0
-cell_size = 3.0
-
-[loading]
-type = "craniotomy"
-centre = [64.0, 28.0]
-radius = 15.0
-depth = 3.0
-
-[solver]
-max_steps = 4000
-log_every = 200
-"""
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    d = tmp_path_factory.mktemp("case")
-    img, _, _ = brain_phantom(shape=(70, 56))
-    np.save(d / "img.npy", img)
-    (d / "case.toml").write_text(CASE)
-    return d
-
-
-def mtled(*args, cwd=None):
-    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="0")
-    return subprocess.run([sys.executable, "-m", "app", *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=300)
-
+from fuzzy_mtled.preprocessing.fields import warp_image
+from tests.phantoms import CASE3D, ellipsoid_case
+from tests.runner import mtled
 
 def test_run_writes_results_and_recording(tiny):
     import pyarrow.compute as pc
@@ -96,12 +57,13 @@ def test_warp_of_a_translation_reproduces_the_shifted_image():
 
 
 def test_set_values_are_parsed_as_toml():
-    from app.case import parse_value
+    from fuzzy_mtled.app.case import parse_value
 
     assert parse_value("3") == 3 and parse_value("0.5") == 0.5 and parse_value("true") is True
     assert parse_value("[1, 2]") == [1, 2] and parse_value("\"f32\"") == "f32" and parse_value("f32") == "f32"
 
 
+@pytest.mark.slow
 def test_sweep_writes_one_row_per_combination(tiny, tmp_path):
     import csv
 
@@ -118,28 +80,7 @@ def test_sweep_writes_one_row_per_combination(tiny, tmp_path):
     assert (out / "recording.rrd").exists()
 
 
-CASE3D = """
-[image]
-path = "vol.nii.gz"
-
-[classes]
-init = [0.5, 0.1, 0.9]
-
-[discretisation]
-node_spacing = 4.0
-
-[loading]
-type = "craniotomy"
-centre = [{cx}, {cy}, {cz}]
-radius = 12.0
-depth = 2.0
-
-[solver]
-tolerance = 0.02
-max_steps = 6000
-"""
-
-
+@pytest.mark.slow
 def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     """A small 3D ellipsoid brain (2 mm voxels, shifted origin): converges, the approximated peak equals the
     enforced one, and the NIfTI outputs carry the input affine and the same field as result.h5; the default cell
@@ -147,19 +88,9 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     node, enough in 2D but not in 3D) is refused with exit 2 before any work."""
     import nibabel as nib
 
-    from app.cli import main
+    from fuzzy_mtled.app.cli import main
 
-    n = (30, 26, 22)
-    x, y, z = np.meshgrid(*[(np.arange(k) - (k - 1) / 2) / k for k in n], indexing="ij")
-    inside = (x / 0.45) ** 2 + (y / 0.42) ** 2 + (z / 0.4) ** 2 <= 1
-    vent = ((x / 0.08) ** 2 + (y / 0.2) ** 2 + (z / 0.15) ** 2) <= 1
-    img = np.where(inside, np.where(vent, 0.1, 0.5), 0.0) + 0.01 * np.random.default_rng(1).standard_normal(n) * inside
-    affine = np.diag([2.0, 2.0, 2.0, 1.0])
-    affine[:3, 3] = [-30.0, -26.0, -22.0]
-    nib.save(nib.Nifti1Image(img.astype(np.float32), affine), str(tmp_path / "vol.nii.gz"))
-    # craniotomy centred on the +x pole of the ellipsoid (world mm)
-    top = affine[:3, :3] @ np.array([(n[0] - 1) / 2 + 0.45 * n[0], (n[1] - 1) / 2, (n[2] - 1) / 2]) + affine[:3, 3]
-    (tmp_path / "case.toml").write_text(CASE3D.format(cx=top[0], cy=top[1], cz=top[2]))
+    n, affine = ellipsoid_case(tmp_path)
     out = tmp_path / "out"
     assert main(["run", str(tmp_path / "case.toml"), "--out", str(out), "--quiet"]) == 0
     assert capsys.readouterr().err.strip() == ""
@@ -181,8 +112,8 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     # approximated = enforced at the peak loaded node (at the rim the last contact sweep moves the loaded nodes
     # that support held faces slightly); the craniotomy's centre is the boundary-face centre nearest the given
     # one, so the peak enforced displacement is the depth up to the profile at that face's nearest node
-    from app.case import load_case
-    from app.pipeline import prepare
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.pipeline import prepare
 
     case, _ = load_case(str(tmp_path / "case.toml"))
     enforced = prepare(case, None).model.loading.prescribed[loaded]
@@ -192,10 +123,11 @@ def test_3d_run_writes_nifti_in_the_input_space(tmp_path, taichi_f64, capsys):
     assert np.nanmax(np.linalg.norm(field, axis=-1)) <= 2.0 * 1.05
 
 
+@pytest.mark.slow
 def test_float32_agrees_with_float64_within_1e_3_of_the_peak(tmp_path):
     """The demo case in float32 (forces in float32, state in float64) against float64, both at the default
     tolerance: the approximated nodal displacements differ by <= 1e-3 of the peak."""
-    from app.cli import demo_case_path
+    from fuzzy_mtled.app.cli import demo_case_path
 
     disp = {}
     for fp in ("f64", "f32"):
@@ -213,8 +145,8 @@ def test_float32_agrees_with_float64_within_1e_3_of_the_peak(tmp_path):
 def test_runs_of_one_layout_share_a_solver_and_others_free_it(taichi_f64):
     """app/run.py's solver_for (sweeps, verify's studies): a model of the same layout (another modulus) runs on the
     last run's solver, no compilation; another layout gets a new solver and the old one's fields are freed."""
-    from app.run import solver_for
-    from taichi_kernels.system import build_system
+    from fuzzy_mtled.app.run import solver_for
+    from fuzzy_mtled.taichi_kernels.system import build_system
     from tests.models import block_model
 
     soft, stiff = (build_system(block_model(shape=(12, 8, 0), E=E)) for E in (3000.0, 9000.0))
@@ -227,7 +159,7 @@ def test_runs_of_one_layout_share_a_solver_and_others_free_it(taichi_f64):
 
 def test_progress_in_a_log_is_a_line_every_few_seconds(capsys, monkeypatch):
     """stderr not a terminal (a log, a batch job): a line per LOG_SECONDS with the step and both estimates."""
-    from app.run import _Progress
+    from fuzzy_mtled.app.run import _Progress
 
     monkeypatch.setattr(_Progress, "LOG_SECONDS", 0.0)
     bar = _Progress(20000, True)
@@ -243,7 +175,7 @@ def test_progress_in_a_log_is_a_line_every_few_seconds(capsys, monkeypatch):
 def test_version_is_the_distribution_s(capsys):
     from importlib.metadata import version
 
-    from app.cli import main
+    from fuzzy_mtled.app.cli import main
 
     with pytest.raises(SystemExit) as e:
         main(["--version"])
@@ -252,8 +184,8 @@ def test_version_is_the_distribution_s(capsys):
 
 def test_the_embedded_cases_resolve_from_the_package():
     """`mtled demo` and `mtled demo --3d` read their case files and images from the installed package's data."""
-    from app.case import load_case
-    from app.cli import demo_case_path
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.cli import demo_case_path
 
     for three_d in (False, True):
         case, _ = load_case(demo_case_path(three_d))
@@ -282,13 +214,14 @@ def _ellipsoid(folder, las: bool):
     return folder / "case.toml", affine
 
 
+@pytest.mark.slow
 def test_outputs_keep_the_input_s_voxel_order_and_affine(tmp_path, taichi_f64):
     """An LAS input gives LAS outputs: displacement.nii.gz, warped.nii.gz and result.h5's /field carry the input's
     affine and its voxel order, and hold the RAS input's results mirrored back, voxel for voxel (the model, in
     world space, is the same)."""
     import nibabel as nib
 
-    from app.cli import main
+    from fuzzy_mtled.app.cli import main
 
     out = {}
     for las in (False, True):
@@ -319,7 +252,7 @@ def test_the_itk_transform_resamples_the_preoperative_image_to_warped(tmp_path, 
     sitk = pytest.importorskip("SimpleITK")
     import nibabel as nib
 
-    from app.cli import main
+    from fuzzy_mtled.app.cli import main
 
     case, affine = _ellipsoid(tmp_path / "las", True)
     out = case.parent / "out"
@@ -355,7 +288,7 @@ def test_warp_carries_images_labels_and_points_into_the_predicted_configuration(
     keeps its values and dtype; node positions move to where the run moved them."""
     import nibabel as nib
 
-    from app.cli import main
+    from fuzzy_mtled.app.cli import main
 
     case, affine = _ellipsoid(tmp_path / "las", True)
     run = case.parent / "out"
@@ -388,7 +321,7 @@ def test_warp_carries_images_labels_and_points_into_the_predicted_configuration(
 
 
 def test_view_without_a_display_says_what_to_do(tmp_path, capsys, monkeypatch):
-    from app.cli import main
+    from fuzzy_mtled.app.cli import main
 
     (tmp_path / "r.rrd").write_bytes(b"")
     monkeypatch.delenv("DISPLAY", raising=False)
@@ -399,6 +332,7 @@ def test_view_without_a_display_says_what_to_do(tmp_path, capsys, monkeypatch):
     assert len(err) == 1 and "no display" in err[0] and "--serve-web" in err[0], err
 
 
+@pytest.mark.slow
 def test_model_vtu_holds_the_nodes_and_integration_points(tiny, tmp_path):
     """model.vtu read back with meshio: every node with its approximated displacement and flags, every
     integration point with E, nu, J and its memberships, as in result.h5."""

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from app.solve import relax
-from taichi_kernels import reference
-from taichi_kernels.neohookean import first_piola_kirchhoff, strain_energy_density
-from taichi_kernels.system import build_system
+from fuzzy_mtled.app.solve import relax
+from fuzzy_mtled.taichi_kernels import reference
+from fuzzy_mtled.taichi_kernels.neohookean import first_piola_kirchhoff, strain_energy_density
+from fuzzy_mtled.taichi_kernels.system import build_system
 from tests.models import block_model, face_loading
 
 
@@ -28,7 +28,7 @@ def test_j_minus_two_thirds_is_pow_to_rounding(taichi_f64):
     """The kernels' J^(-2/3) (Newton near J = 1, pow elsewhere) against NumPy's power, across both branches
     and their boundary |J - 1| = JM23_NEWTON, to a few ulps."""
     import taichi as ti
-    from taichi_kernels.solver import JM23_NEWTON, _j_minus_two_thirds
+    from fuzzy_mtled.taichi_kernels.solver import JM23_NEWTON, _j_minus_two_thirds
 
     x = np.concatenate([np.linspace(-JM23_NEWTON, JM23_NEWTON, 2001), np.linspace(-0.7, 2.0, 1001),
                         JM23_NEWTON * np.array([-1 - 1e-15, -1 + 1e-15, 1 - 1e-15, 1 + 1e-15]), [0.0, 1e-300, -1e-17]])
@@ -53,7 +53,7 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks)
     fused kernel ``_steps``; 3: three chunks in
     parallel, as a large model on the CPU; 0: the GPU's gather pass and closing loop; "parallel": every loop a large model
     runs in parallel does so, the contact blocks included)."""
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(0, 1): [0.5] + [0.0] * (len(shape) - (shape[2] == 0) - 1)}))
     comp = np.random.default_rng(3).random(m.nodes.shape) < 0.6 if partial else None
@@ -79,9 +79,9 @@ def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel, ste
     kernel bounds from an earlier lookup instead of looking it up (_contact_point; the points away from the walls,
     from the second step on) move, and are flagged near, as the reference's lookups say. ``parallel``: the
     contact blocks and the force chunks in parallel, as the 3D case runs them."""
-    from taichi_kernels.relaxation import load_ramp
-    from taichi_kernels.solver import TLEDSolver, sdf_slopes
-    from taichi_kernels.system import CONTACT_MARGIN
+    from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver, sdf_slopes
+    from fuzzy_mtled.taichi_kernels.system import CONTACT_MARGIN
 
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0] + [0.0] * (shape[2] > 0)}))
     s = build_system(m)
@@ -111,7 +111,7 @@ def test_distance_grid_slopes_bound_the_interpolated_distance():
     the bound is tight along an axis (so the kernel's skipped lookups are not few by a loose L)."""
     from scipy import ndimage
 
-    from taichi_kernels.solver import sdf_slopes
+    from fuzzy_mtled.taichi_kernels.solver import sdf_slopes
 
     for shape in ((20, 14, 0), (7, 6, 5)):
         s = build_system(block_model(shape=shape))
@@ -153,9 +153,10 @@ def test_patch_test_linear_field(shape):
 
 
 @pytest.mark.parametrize("chunks", [None, 4])
+@pytest.mark.slow
 def test_forces_are_bitwise_reproducible(taichi_f64, chunks):
     """Two runs agree to the last bit: no atomics in the force sums, also with chunks assembled in parallel."""
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     m = block_model(shape=(20, 14, 0), loading=face_loading({"shape": (20, 14, 0)}, {(1, 1): [0.0, -1.0]}))
     out = []
@@ -168,13 +169,14 @@ def test_forces_are_bitwise_reproducible(taichi_f64, chunks):
 
 
 @pytest.mark.parametrize("shape", [(20, 14, 0), (7, 6, 5)])
+@pytest.mark.slow
 def test_blocks_of_steps_in_one_launch_equal_single_steps(taichi_f64, shape):
     """A fully serial model's fused launch (advance: up to STEP_BLOCK steps per launch) gives, to the last bit,
     the same steps one at a time, through the load ramp, a change of alpha and blocks longer than STEP_BLOCK; and
     what one pair of launches per step gives, to rounding (the same arithmetic, but fast-math LLVM contracts
     the two kernels' expressions differently: 3e-15 mm of 3e-3 after one 3D step)."""
-    from taichi_kernels.relaxation import load_ramp
-    from taichi_kernels.solver import STEP_BLOCK, TLEDSolver
+    from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
+    from fuzzy_mtled.taichi_kernels.solver import STEP_BLOCK, TLEDSolver
 
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0] + [0.0] * (shape[2] > 0)}))
     s = build_system(m)
@@ -197,12 +199,13 @@ def test_blocks_of_steps_in_one_launch_equal_single_steps(taichi_f64, shape):
 
 
 @pytest.mark.parametrize("options", [{}, {"force_chunks": 4}])
+@pytest.mark.slow
 def test_a_model_loaded_on_a_solver_steps_as_on_a_new_one(taichi_f64, options):
     """TLEDSolver.load (sweeps): a second model of the same layout (another modulus and another load), put on a
     solver that compiled and stepped the first, takes to the last bit the steps a new solver for it takes, fused
     and in chunks (one launch per pass); a model of another layout does not fit and is refused."""
-    from taichi_kernels.relaxation import load_ramp
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     shape = (20, 14, 0)
 
@@ -267,7 +270,7 @@ def newton_reference(s, node_sf, n_iter=30):
 
 
 def test_dynamic_relaxation_reaches_the_newton_solution(taichi_f64):
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     kw = {"shape": (8, 5, 0), "contact": False}
     m = block_model(**kw, loading=face_loading(kw, {(0, 0): [0.0, 0.0], (0, 1): [1.2, 0.4]}))
@@ -300,7 +303,7 @@ def test_exact_essential_bcs_beat_naive_nodal_imposition(taichi_f64):
 
 def test_window_error_is_exact_for_one_geometric_mode_and_sees_a_slow_mode_that_eq9_misses():
     """dr.window_error on u_n = u* + sum_m rho_m^n e_m (a linearly converging iteration, mm)."""
-    from taichi_kernels import relaxation as dr
+    from fuzzy_mtled.taichi_kernels import relaxation as dr
 
     rng = np.random.default_rng(3)
     u_star, e_fast, e_slow = rng.normal(size=(3, 40, 2))
@@ -322,7 +325,7 @@ def test_window_error_is_exact_for_one_geometric_mode_and_sees_a_slow_mode_that_
 
 
 def test_snapshots_stay_few_and_cover_the_window():
-    from app.solve import MAX_SNAPSHOTS, Snapshots
+    from fuzzy_mtled.app.solve import MAX_SNAPSHOTS, Snapshots
 
     snaps = Snapshots(25)
     for n in range(25, 20001, 25):
@@ -348,7 +351,7 @@ def test_window_ritz_estimate_finds_the_lowest_mode_that_the_last_increment_over
     never below it."""
     from scipy.linalg import eigh
 
-    from taichi_kernels import relaxation as dr
+    from fuzzy_mtled.taichi_kernels import relaxation as dr
 
     n, d = 60, 2
     K, mass = _chain(n, d)
@@ -381,7 +384,7 @@ def test_eq9_rate_of_an_under_damped_mode_is_its_change_per_step():
     """dr.increment_rate: for a critically or over-damped mode it is the convergence rate |z| (eq. 9 as the
     paper states it); for a mode the damping leaves under-damped, |e| ~ |du| / |1 - z|, so eq. 9 with it tracks
     the error's envelope, where |z| would overestimate it by ~2 / (1 - |z|)."""
-    from taichi_kernels import relaxation as dr
+    from fuzzy_mtled.taichi_kernels import relaxation as dr
 
     dt = 1.0
     alpha, beta = dr.fixed_beta_coefficients(1e-4, dt)  # critical for lambda = 1e-4: |z| = 0.99
@@ -404,7 +407,7 @@ def test_windowed_check_looks_at_the_approximated_displacement():
     """Snapshots.window_error applies the system's approximation (nodal parameters -> displacement at the nodes):
     parameters still drifting along a direction the approximation does not see (the light damping of the slowest
     mode lets them, measured in 3D) do not hold the run, a drift it sees does."""
-    from app.solve import Snapshots
+    from fuzzy_mtled.app.solve import Snapshots
 
     P = np.diag([1.0, 1.0, 0.0])  # the approximation ignores the third parameter
     snaps, seen = Snapshots(25, lambda u: P @ u), Snapshots(25)
@@ -421,7 +424,7 @@ def test_lanczos_finds_the_largest_eigenvalue_from_below():
     eigenvalue, never above it (Lanczos converges from below; the caller adds a margin)."""
     from scipy.linalg import eigh
 
-    from taichi_kernels import relaxation as dr
+    from fuzzy_mtled.taichi_kernels import relaxation as dr
 
     K, mass = _chain(200, 2)
     Mv = np.repeat(mass, 2)
@@ -434,7 +437,7 @@ def test_lanczos_finds_the_largest_eigenvalue_from_below():
 
 def test_solver_forces_at_an_arbitrary_state_match_the_reference(taichi_f64):
     """TLEDSolver.forces_at (the Lanczos probe's K v) is the step's own force pass: equal to the NumPy forces."""
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     m = block_model(shape=(12, 10, 0))
     s = build_system(m)
@@ -460,7 +463,7 @@ def test_contact_schedule_pairs_blocks_that_share_no_parameter():
     """Nested dissection of the contact points (system.contact_schedule): the order is a permutation, the two
     blocks of each pair touch disjoint parameter sets (so sweeping them at once is Gauss-Seidel in that order),
     the blocks of a pair hold nearly equal numbers of points, and few points are left to the serial rest."""
-    from taichi_kernels.system import contact_schedule
+    from fuzzy_mtled.taichi_kernels.system import contact_schedule
 
     p, Phi = sphere_contact_rows()
     perm, ends = contact_schedule(p, Phi, levels=2)
@@ -478,7 +481,7 @@ def test_contact_schedule_pairs_blocks_that_share_no_parameter():
 def test_contact_colours_share_no_parameter():
     """Greedy colouring of the contact points (system.contact_colours): the order is a permutation, no two points
     of a colour touch a common parameter (so a colour's points can move at once), and the colours are few."""
-    from taichi_kernels.system import contact_colours
+    from fuzzy_mtled.taichi_kernels.system import contact_colours
 
     p, Phi = sphere_contact_rows()
     perm, starts = contact_colours(Phi)
@@ -495,8 +498,8 @@ def test_colour_sweep_is_gauss_seidel_in_colour_order(taichi_f64):
     """The GPU's contact sweep (colour by colour, each colour's points at once) gives what the serial sweep of the
     same coloured model gives, to rounding (separate launches: LLVM contracts the expressions differently), with
     the load ramp and contact."""
-    from taichi_kernels.relaxation import load_ramp
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     shape = (20, 14, 0)
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0]}))

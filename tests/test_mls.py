@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from preprocessing import InputError
-from preprocessing.domain import make_domain
-from preprocessing.mls import quartic_spline, shape_functions, support_radii
+from fuzzy_mtled.preprocessing import InputError
+from fuzzy_mtled.preprocessing.domain import make_domain
+from fuzzy_mtled.preprocessing.mls import quartic_spline, shape_functions, support_radii
 
 
 def jittered_lattice(d, n, h=1.0, jitter=0.3, seed=0):

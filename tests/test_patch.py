@@ -14,9 +14,9 @@ import h5py
 import numpy as np
 import pytest
 
-from app.case import load_case
-from app.pipeline import prepare
-from app.run import run_case
+from fuzzy_mtled.app.case import load_case
+from fuzzy_mtled.app.pipeline import prepare
+from fuzzy_mtled.app.run import run_case
 from tests.blocks import Block, rotation, write_block_case
 
 # (dimension, rotation angles [deg], box size [mm], voxel [mm]): axis-aligned, rotated in-plane, about oblique axes

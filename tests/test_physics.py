@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from app.solve import relax
-from taichi_kernels.neohookean import second_piola_kirchhoff
-from taichi_kernels.reference import contact_gaps, contact_positions, deformation_gradients, internal_forces
-from taichi_kernels.system import build_system
+from fuzzy_mtled.app.solve import relax
+from fuzzy_mtled.taichi_kernels.neohookean import second_piola_kirchhoff
+from fuzzy_mtled.taichi_kernels.reference import contact_gaps, contact_positions, deformation_gradients, internal_forces
+from fuzzy_mtled.taichi_kernels.system import build_system
 from tests.models import block_model
 
 
@@ -15,7 +15,7 @@ LEVELS = (2.0, 1.0, 0.5)  # mm: node spacing = cell size, halved twice
 def _confined(h, gauss):
     """Block 24 x 20 mm (voxels h / 2) in rigid frictionless walls, top face pushed down 5 %: approximated
     displacement error against u = (0, -delta (y - y0) / H) at the nodes, and the model/system/run."""
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     kw = {"shape": (int(round(48 / h)), int(round(40 / h)), 0), "spacing": h / 2, "node_spacing": h, "cell_size": h,
           "gauss_per_cell": gauss}
@@ -35,6 +35,7 @@ def _confined(h, gauss):
     return err, m, s, run, delta / (y1 - y0)
 
 
+@pytest.mark.slow
 def test_confined_compression_converges_to_the_exact_linear_field(taichi_f64):
     """A block in rigid frictionless walls compressed 5 % from the top: u = (0, -delta (y - y0) / H). With
     two Gauss points per cell the mean error falls at order ~1.5 as node spacing and cell size halve
@@ -64,9 +65,9 @@ def _rollers(h, gauss):
     F = diag(lambda_x, 0.95), lambda_x from P_xx = 0; and F, S at the interior points with the closed form."""
     from scipy.optimize import brentq
 
-    from preprocessing.boundary import Loading
-    from taichi_kernels.neohookean import first_piola_kirchhoff
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.preprocessing.boundary import Loading
+    from fuzzy_mtled.taichi_kernels.neohookean import first_piola_kirchhoff
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     kw = dict(shape=(int(round(48 / h)), int(round(40 / h)), 0), spacing=h / 2, node_spacing=h, cell_size=h, nu=0.45,
               contact=False, gauss_per_cell=gauss)
@@ -100,6 +101,7 @@ def _rollers(h, gauss):
     return err, np.median(F[inner], axis=0), np.median(S, axis=0), lam_x, S_exact
 
 
+@pytest.mark.slow
 def test_uniaxial_compression_on_frictionless_rollers_converges_to_the_closed_form(taichi_f64):
     """Homogeneous plane-strain compression on rollers with two Gauss points per cell, voxels of h / 2: the mean
     error of the approximated displacement falls at order ~1.6 (2, 1, 0.5 mm: 0.212, 0.075, 0.023 mm measured;
@@ -125,7 +127,7 @@ def test_one_integration_point_per_node_is_refused_with_what_to_change():
     """One Gauss point in cells of the node spacing (about one point per node) leaves near-zero-energy nodal modes
     (the block's boundary slid 0.5 mm, whatever the refinement): the model is refused, naming the cell size that
     would do; the default cell size is accepted."""
-    from preprocessing import InputError
+    from fuzzy_mtled.preprocessing import InputError
 
     with pytest.raises(InputError, match=r"\[discretisation\] .* per node, fewer than 1.5 in 2D.*cell_size <= "):
         block_model(shape=(24, 20, 0), spacing=1.0, node_spacing=2.0, cell_size=2.0, gauss_per_cell=1, check_quadrature=True)
@@ -136,8 +138,8 @@ def test_one_integration_point_per_node_is_refused_with_what_to_change():
 def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(taichi_f64):
     """Paper materials (parenchyma 3000/0.49, ventricles 10/0.1, tumour 6000/0.49) on a blurred phantom,
     craniotomy loading, rigid skull: converged in <= 2000 steps, contact nodes stay inside the skull."""
-    from taichi_kernels.solver import TLEDSolver
-    from tests.test_preprocessing import phantom_model
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+    from tests.models import phantom_model
 
     m = phantom_model(node_spacing=3.0)
     s = build_system(m)
@@ -162,9 +164,9 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
     from scipy.optimize import lsq_linear
     from scipy.sparse import csr_matrix
 
-    from preprocessing import build_model
-    from preprocessing.image import Image
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.preprocessing import build_model
+    from fuzzy_mtled.preprocessing.image import Image
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
     from tests.models import uniform_classification
 
     n, h = 40, 1.0
@@ -210,6 +212,7 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
     assert ut.mean() > 0.2, ut.mean()
 
 
+@pytest.mark.slow
 def test_converged_contact_state_does_not_depend_on_the_time_step(taichi_f64):
     """The phantom relaxed to 1e-7 mm at the solver's step and at half of it: the contact projection lands near
     the nearest feasible state (projected Gauss-Seidel), so the equilibrium is the same up to the projection's
@@ -217,8 +220,8 @@ def test_converged_contact_state_does_not_depend_on_the_time_step(taichi_f64):
     at a 1.65x longer step became a rattle that stopped 0.044 mm from equilibrium (verify case 1)."""
     import dataclasses
 
-    from taichi_kernels.solver import TLEDSolver
-    from tests.test_preprocessing import phantom_model
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+    from tests.models import phantom_model
 
     m = phantom_model(node_spacing=3.0, cell_size=2.0)
     s = build_system(m)
@@ -231,10 +234,10 @@ def test_converged_contact_state_does_not_depend_on_the_time_step(taichi_f64):
 
 
 def _demo_relax(tolerance, overrides=()):
-    from app.case import load_case
-    from app.cli import demo_case_path
-    from app.pipeline import prepare
-    from taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.cli import demo_case_path
+    from fuzzy_mtled.app.pipeline import prepare
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     case, _ = load_case(demo_case_path(), list(overrides))
     m = prepare(case).model
@@ -243,12 +246,13 @@ def _demo_relax(tolerance, overrides=()):
     return m, run
 
 
+@pytest.mark.slow
 def test_two_integration_points_per_node_relax_fast_and_eq9_holds(taichi_f64):
     """The demo at its cell size (2.2 integration points per node) relaxes to 1e-5 mm in 1000 steps, and its
     default-tolerance result lies within the tolerance of that (eq. 9 is honest). One point per node (cell size =
     node spacing) leaves near-zero-energy nodal patterns (2800 steps to 1e-5 mm, and the spurious boundary modes
     of the block tests): that case is refused before any work."""
-    from preprocessing import InputError
+    from fuzzy_mtled.preprocessing import InputError
 
     m, tight = _demo_relax(1e-5)
     assert m.quadrature_warning() is None and m.n_points > 2 * m.n_nodes
@@ -275,7 +279,7 @@ def _point_strain_operator(m):
 def test_the_strain_check_passes_smooth_fields_and_flags_patterns_the_points_do_not_strain():
     """strain_sampling_ratio: 1 for a linear field (both rules exact), about 1 for a quadratic one; above the limit
     for the least-strained pattern of a one-point-per-node quadrature (measured 3.8: its strain is at the nodes)."""
-    from app.solve import STRAIN_RATIO_LIMIT, strain_sampling_ratio
+    from fuzzy_mtled.app.solve import STRAIN_RATIO_LIMIT, strain_sampling_ratio
 
     def ratio(m, u):
         return strain_sampling_ratio(m.sf, m.node_sf, m.weights, m.n_nodes, u)
@@ -295,11 +299,11 @@ def test_the_strain_check_passes_smooth_fields_and_flags_patterns_the_points_do_
 def test_a_state_over_the_strain_limit_fails_and_writes_nothing(tmp_path, taichi_f64, monkeypatch):
     """The check runs after termination in every run: with the limit below the tiny phantom's own ratio (about 1)
     the run fails as not converged, naming the ratio, and leaves no result file."""
-    import app.solve as solve
-    from app.case import load_case
-    from app.run import run_case
+    import fuzzy_mtled.app.solve as solve
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.run import run_case
     from tests.phantoms import brain_phantom
-    from tests.test_cli import CASE
+    from tests.runner import CASE
 
     img, _, _ = brain_phantom(shape=(70, 56))
     np.save(tmp_path / "img.npy", img)

@@ -3,11 +3,12 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from preprocessing import InputError, build_model, classify, load_image
-from preprocessing.domain import boundary_integral, make_domain
-from preprocessing.fcm import fuzzy_c_means
-from preprocessing.integration import build_integration
-from preprocessing.mask import compute_mask
+from fuzzy_mtled.preprocessing import InputError, build_model, classify, load_image
+from fuzzy_mtled.preprocessing.domain import boundary_integral, make_domain
+from fuzzy_mtled.preprocessing.fcm import fuzzy_c_means
+from fuzzy_mtled.preprocessing.integration import build_integration
+from fuzzy_mtled.preprocessing.mask import compute_mask
+from tests.models import phantom_model
 from tests.phantoms import brain_phantom
 
 
@@ -112,22 +113,11 @@ def test_flipped_or_permuted_affine_gives_the_same_world_model(tmp_path):
         np.testing.assert_allclose(np.sort(other.E), np.sort(ref.E), rtol=1e-9)
 
 
-def phantom_model(**kw):
-    img, mask, _ = brain_phantom(shape=(70, 56), noise=0.0)
-    from preprocessing.image import Image
-
-    im = Image(img, np.ones(2), np.zeros(2), np.eye(3), "phantom")
-    cl = classify(im, [], mask, ["parenchyma", "ventricles", "tumour"], [0.5, 0.1, 0.9])
-    args = dict(node_spacing=4.0, loading={"type": "craniotomy", "centre": [60.0, 28.0], "radius": 15.0, "depth": 3.0})
-    args.update(kw)
-    return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, **args)
-
-
 def test_the_solver_mass_is_the_lumped_mass_scaled_point_by_point():
     """The mass the solver steps with (System.mass): unscaled, the body's mass (rho * 1e-6 per mm^d in the
     solver's consistent unit, Pa s^2 mm^(d-2)); scaled (adaptive DR), each point's share is multiplied by
     (dt safety / dt_q)^2, so every point's critical step becomes dt * safety."""
-    from taichi_kernels.system import build_system, fictitious_density_scale
+    from fuzzy_mtled.taichi_kernels.system import build_system, fictitious_density_scale
 
     m = phantom_model()
     plain = build_system(m, mass_scaling=False)
@@ -141,8 +131,8 @@ def test_the_solver_mass_is_the_lumped_mass_scaled_point_by_point():
 
 def test_stable_time_step_bounds_the_largest_eigenvalue():
     """dt_q (Joldes et al. 2012) is a lower bound of the true critical step 2/sqrt(lambda_max(M^-1 K))."""
-    from taichi_kernels.reference import internal_forces
-    from taichi_kernels.system import build_system
+    from fuzzy_mtled.taichi_kernels.reference import internal_forces
+    from fuzzy_mtled.taichi_kernels.system import build_system
 
     m = phantom_model(node_spacing=6.0)
     s = build_system(m, mass_scaling=False)
@@ -191,8 +181,8 @@ def test_craniotomy_direction_follows_the_surface_not_the_voxel_staircase():
     """On a voxelised ellipse the loading normal is within 3 degrees of the exact ellipse normal at every
     boundary face, and turns like it from face to face (within 1 degree); the skull's one-voxel normal
     turns by several degrees more at the steps, which sheared the surface layer under a 7 mm load."""
-    from preprocessing.boundary import loading_normals
-    from preprocessing.domain import boundary_points
+    from fuzzy_mtled.preprocessing.boundary import loading_normals
+    from fuzzy_mtled.preprocessing.domain import boundary_points
 
     dom = disc_domain()
     faces, _ = boundary_points(dom)
@@ -222,10 +212,10 @@ def test_refined_cloud_halves_the_spacing_near_a_class_and_still_reproduces_line
     exactly (F = I + A at every integration point: the patch test), and the surface nodes are unchanged."""
     from scipy.spatial import cKDTree
 
-    from preprocessing.image import Image
-    from preprocessing.model import Classification
-    from taichi_kernels import reference
-    from taichi_kernels.system import build_system
+    from fuzzy_mtled.preprocessing.image import Image
+    from fuzzy_mtled.preprocessing.model import Classification
+    from fuzzy_mtled.taichi_kernels import reference
+    from fuzzy_mtled.taichi_kernels.system import build_system
 
     x, y = np.meshgrid(np.arange(70), np.arange(60), indexing="ij")
     mask = ((x - 35) / 31.0) ** 2 + ((y - 30) / 26.0) ** 2 <= 1
@@ -255,7 +245,7 @@ def test_craniotomy_does_not_move_with_the_node_spacing():
     refinement of the nodes loads the same profile: at every loaded node the enforced displacement is the
     profile at its distance from that one centre (with the nearest surface *node* as centre, the verify case
     2 centre moved 2.2 mm between 3 and 1.5 mm nodes, ~1 mm of enforced displacement)."""
-    from preprocessing.boundary import craniotomy_profile
+    from fuzzy_mtled.preprocessing.boundary import craniotomy_profile
     from tests.models import block_model
 
     centre = np.array([13.7, 26.0])  # off every node, above the top face (voxels 1 mm)
@@ -277,7 +267,7 @@ def test_a_freesurfer_mgz_reads_as_the_same_nifti(tmp_path):
     """FreeSurfer's .mgz (through nibabel) gives the same grid, data, orientation and affine as a NIfTI of it."""
     import nibabel as nib
 
-    from preprocessing.image import load_image
+    from fuzzy_mtled.preprocessing.image import load_image
 
     A = np.diag([-2.0, 2.0, 2.5, 1.0])
     A[:3, 3] = [30.0, -20.0, -10.0]  # stored LAS, as scanners often write it
@@ -299,7 +289,7 @@ def test_an_nrrd_in_lps_reads_as_the_same_nifti(tmp_path):
     import nibabel as nib
     import nrrd
 
-    from preprocessing.image import load_image
+    from fuzzy_mtled.preprocessing.image import load_image
 
     A = np.diag([-2.0, 2.0, 2.5, 1.0])
     A[:3, 3] = [30.0, -20.0, -10.0]  # RAS world: x runs toward the left

@@ -3,12 +3,13 @@ correct results or fail with a clear InputError; never anything else."""
 import tomllib
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from app.case import SCHEMA, dumps, resolve
-from preprocessing import InputError
-from preprocessing.mls import shape_functions, support_radii
+from fuzzy_mtled.app.case import SCHEMA, dumps, resolve
+from fuzzy_mtled.preprocessing import InputError
+from fuzzy_mtled.preprocessing.mls import shape_functions, support_radii
 
 scalars = st.one_of(
     st.booleans(), st.integers(-10**6, 10**6), st.floats(allow_nan=True, allow_infinity=True),
@@ -27,6 +28,7 @@ def _valid_base():
     return {"image": {"path": "img.npy"}, "loading": {"type": "craniotomy", "centre": [1.0, 2.0]}}
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(sections)
 def test_resolve_accepts_or_gives_an_input_error(raw):

@@ -12,9 +12,9 @@ import h5py
 import numpy as np
 import pytest
 
-from app.cli import main
+from fuzzy_mtled.app.cli import main
 from tests.phantoms import brain_phantom
-from tests.test_cli import CASE, mtled
+from tests.runner import CASE, mtled, mtled_env
 
 CSV_OK = "x,y,ux,uy\n64.0,28.0,-2.0,0.0\n"
 
@@ -230,6 +230,7 @@ def test_divergence_names_step_and_position(tmp_path, capsys, taichi_f64):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.slow
 def test_a_run_killed_mid_solve_leaves_no_result_and_a_readable_recording(tmp_path, sig):
     # a run that cannot end by itself: converging needs a million consecutive steps below the tolerance, which
     # the step limit leaves no room for (a tight tolerance did not do: the small case relaxes to max |du| = 0
@@ -238,10 +239,10 @@ def test_a_run_killed_mid_solve_leaves_no_result_and_a_readable_recording(tmp_pa
     out = tmp_path / "out"
     out.mkdir()
     (out / "result.h5").write_text("a previous run's result")  # must not survive into the new run
-    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="0")
+    env = mtled_env()
     # as a run in the foreground: a shell starts background jobs with SIGINT ignored, and Python then keeps
     # ignoring it (no KeyboardInterrupt), so a test run from such a job would wait on a solver Ctrl-C cannot stop
-    p = subprocess.Popen([sys.executable, "-m", "app", "run", str(case), "--out", str(out), "--quiet"],
+    p = subprocess.Popen([sys.executable, "-m", "fuzzy_mtled.app", "run", str(case), "--out", str(out), "--quiet"],
                          stderr=subprocess.PIPE, text=True, env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     rec = out / "recording.rrd"
     try:
@@ -286,7 +287,7 @@ def test_a_bad_override_is_blamed_on_set_not_on_the_case_file(tmp_path, capsys):
 
 
 def test_a_case_file_with_a_byte_order_mark_reads_as_without(tmp_path):
-    from app.case import load_case
+    from fuzzy_mtled.app.case import load_case
 
     case = _setup(tmp_path)
     plain = load_case(str(case))
@@ -297,7 +298,7 @@ def test_a_case_file_with_a_byte_order_mark_reads_as_without(tmp_path):
 def test_a_fuzziness_near_one_gives_the_hard_labels():
     """u_jk = 1 / sum_l (d_jk / d_jl)^(2 / (m - 1)) overflows in floating point for m near 1 (it raised a
     LinAlgError downstream); in logarithms it tends to the nearest-centroid labels."""
-    from preprocessing.fcm import fuzzy_c_means
+    from fuzzy_mtled.preprocessing.fcm import fuzzy_c_means
 
     x = np.concatenate([np.full(50, 0.1), np.full(50, 0.5), np.full(50, 0.9)]) + 0.01 * np.random.default_rng(0).standard_normal(150)
     res = fuzzy_c_means(x, np.array([[0.2], [0.45], [0.8]]), m=1.001)
@@ -309,16 +310,12 @@ def test_a_fuzziness_near_one_gives_the_hard_labels():
 
 
 def test_the_non_convergence_message_names_the_test_that_held_the_run():
-    from app.solve import _why_not
+    from fuzzy_mtled.app.solve import _why_not
 
     assert "windowed estimate 0.02 mm > tolerance 0.01 mm" in _why_not(0.008, 0.02, 50, 50, 0.01)
     assert "below the tolerance 0.01 mm for only the last 12 of the consecutive = 50 steps" in _why_not(0.00838, float("nan"), 12, 50, 0.01)
     assert "too short for the windowed check" in _why_not(0.008, float("inf"), 60, 50, 0.01)
     assert "estimated error 0.03 mm > tolerance 0.01 mm" in _why_not(0.03, float("nan"), 0, 50, 0.01)
-
-
-def _env():
-    return dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="0")
 
 
 def _endless(tmp):
@@ -335,11 +332,12 @@ def _wait_for_solve(p, rec):
     raise AssertionError("the run ended before it was seen solving")
 
 
+@pytest.mark.slow
 def test_an_output_folder_in_use_is_refused_at_once_and_freed_when_its_run_is_killed(tmp_path):
     case = _endless(tmp_path)
     out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "app", "run", str(case), "--out", str(out), "--quiet"],
-                         stderr=subprocess.PIPE, text=True, env=_env())
+    p = subprocess.Popen([sys.executable, "-m", "fuzzy_mtled.app", "run", str(case), "--out", str(out), "--quiet"],
+                         stderr=subprocess.PIPE, text=True, env=mtled_env())
     try:
         _wait_for_solve(p, out / "recording.rrd")
         t = time.time()
@@ -364,8 +362,8 @@ def test_an_output_folder_in_use_is_refused_at_once_and_freed_when_its_run_is_ki
 
 def test_an_interrupt_during_startup_is_one_line(tmp_path):
     case = _setup(tmp_path)
-    p = subprocess.Popen([sys.executable, "-m", "app", "run", str(case), "--out", str(tmp_path / "out")], stderr=subprocess.PIPE,
-                         text=True, env=_env(), preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    p = subprocess.Popen([sys.executable, "-m", "fuzzy_mtled.app", "run", str(case), "--out", str(tmp_path / "out")], stderr=subprocess.PIPE,
+                         text=True, env=mtled_env(), preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     time.sleep(0.6)  # importing NumPy, SciPy and the app
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
@@ -379,7 +377,7 @@ def test_an_interrupt_during_startup_is_one_line(tmp_path):
 def test_results_appear_together_or_not_at_all(tmp_path, monkeypatch):
     """OutputFolder.publish: a writer interrupted (or failing) leaves no file of the set; an interrupt while the
     files are renamed into place waits until the last is in place."""
-    from app import outputs
+    from fuzzy_mtled.app import outputs
 
     # Python's own Ctrl-C handler, whatever this process inherited (a background job starts with SIGINT ignored)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -435,6 +433,7 @@ def small_disk(tmp_path):
 
 
 @pytest.mark.parametrize("size, fails", [("8k", "first outputs"), ("150k", "recording.rrd"), ("300k", "result.h5")])
+@pytest.mark.slow
 def test_a_full_disk_ends_the_run_with_one_line_and_no_partial_result(tmp_path, small_disk, size, fails):
     """Too little room for the recording's first frames (refused before the solve), for the recording mid-run, or
     for the results file: exit 1, one error line naming the lack of space, no result, no partial file, and a
@@ -463,13 +462,14 @@ def test_a_read_only_output_location_is_refused_before_any_work(tmp_path, small_
 
 
 @pytest.mark.parametrize("writing", ["displacement.nii.gz", "result.h5"])
+@pytest.mark.slow
 def test_a_3d_run_terminated_while_writing_its_results_leaves_none(tmp_path, capsys, monkeypatch, taichi_f64, writing):
     """SIGTERM arrives while the NIfTI files or result.h5 are being written: no result file of the run is left,
     none half-written, and the previous run's results are gone (a folder never mixes two runs)."""
     import nibabel as nib
 
-    from app import results
-    from tests.test_cli import CASE3D
+    from fuzzy_mtled.app import results
+    from tests.phantoms import CASE3D
 
     n = (24, 22, 20)
     x, y, z = np.meshgrid(*[(np.arange(k) - (k - 1) / 2) / k for k in n], indexing="ij")
@@ -502,28 +502,31 @@ def test_a_3d_run_terminated_while_writing_its_results_leaves_none(tmp_path, cap
     assert {k: v for k, v in after.items() if not k.startswith("out/")} == {k: v for k, v in inputs.items() if not k.startswith("out/")}
 
 
-def test_the_distribution_lists_every_package():
+def test_the_distribution_lists_every_package_under_one_import_name():
     """`pip install .` (not editable) installs what pyproject.toml lists: every folder of the three stages that
-    is a package must be there (app.verification was not, and `mtled verify` failed once installed)."""
+    is a package must be there (a missing app.verification made `mtled verify` fail once installed), each under
+    the one import package fuzzy_mtled and mapped to its own folder, so no generic top-level name is installed."""
     import pathlib
     import tomllib
 
     root = pathlib.Path(__file__).resolve().parents[1]
-    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
-    found = {".".join(p.parent.relative_to(root).parts) for top in ("app", "preprocessing", "taichi_kernels")
-             for p in (root / top).rglob("__init__.py")}
-    assert listed == found
+    tool = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    found = {".".join(("fuzzy_mtled",) + p.parent.relative_to(root).parts)
+             for top in ("app", "preprocessing", "taichi_kernels") for p in (root / top).rglob("__init__.py")}
+    assert set(tool["packages"]) == found
+    assert tool["package-dir"] == {f"fuzzy_mtled.{top}": top for top in ("app", "preprocessing", "taichi_kernels")}
+    assert all(name.startswith("fuzzy_mtled.") for name in tool["packages"])
 
 
 _PARALLEL_RUN = """
 import hashlib, sys
 import numpy as np
-from app.case import load_case
-from app.pipeline import prepare
-from app.runtime import init_taichi
-from app.solve import relax
-from taichi_kernels.solver import TLEDSolver
-from taichi_kernels.system import build_system
+from fuzzy_mtled.app.case import load_case
+from fuzzy_mtled.app.pipeline import prepare
+from fuzzy_mtled.app.runtime import init_taichi
+from fuzzy_mtled.app.solve import relax
+from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+from fuzzy_mtled.taichi_kernels.system import build_system
 
 init_taichi("cpu", "f64", threads=int(sys.argv[2]))
 model = prepare(load_case(sys.argv[1])[0]).model
@@ -534,6 +537,7 @@ print(run.steps, hashlib.sha256(np.ascontiguousarray(run.nodal).tobytes()).hexdi
 """
 
 
+@pytest.mark.slow
 def test_parallel_runs_are_bitwise_the_same_on_one_and_two_threads(tmp_path):
     """The determinism claim where it can fail: every loop parallel (force chunks, the contact's two-block
     sweep), on one thread and on two, in fresh processes: the same steps and bitwise the same nodal state."""
@@ -541,7 +545,7 @@ def test_parallel_runs_are_bitwise_the_same_on_one_and_two_threads(tmp_path):
     out = []
     for threads in (1, 2):
         p = subprocess.run([sys.executable, "-c", _PARALLEL_RUN, str(case), str(threads)], capture_output=True,
-                           text=True, env=_env(), timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                           text=True, env=mtled_env(), timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         assert p.returncode == 0, p.stderr
         out.append(p.stdout.strip().splitlines()[-1])
     assert out[0] == out[1], out

@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("skfem")
 
-from app.verification.fe import FEModel, SplineField, conforming_mesh, neo_hookean_energy, neo_hookean_stress_tangent  # noqa: E402
+from fuzzy_mtled.app.verification.fe import FEModel, SplineField, conforming_mesh, neo_hookean_energy, neo_hookean_stress_tangent  # noqa: E402
 
 
 def _blobs(seed=0, n=40):
@@ -43,7 +43,7 @@ def test_conforming_mesh_follows_every_label_interface(h_max):
 
 def _two_tissue_anatomy():
     """An ellipse (the outline) holding a smaller ellipse (a ventricle) and a disc (a tumour)."""
-    from app.verification.geometry import Anatomy, resample_closed
+    from fuzzy_mtled.app.verification.geometry import Anatomy, resample_closed
 
     a = np.linspace(0, 2 * np.pi, 2000, endpoint=False)
     outline = resample_closed(np.stack([30 * np.cos(a), 22 * np.sin(a)], 1), 0.5)
@@ -54,7 +54,7 @@ def _two_tissue_anatomy():
 @pytest.mark.parametrize("h_max, h_curve", [(8.0, 1.0), (4.0, 0.25)])
 def test_curve_mesh_follows_every_true_curve(h_max, h_curve):
     """Every triangle lies in one tissue, and the triangles of each tissue fill its curve's polygon exactly."""
-    from app.verification.geometry import chords, curve_mesh, polygon_area
+    from fuzzy_mtled.app.verification.geometry import chords, curve_mesh, polygon_area
 
     true = _two_tissue_anatomy()
     mesh = curve_mesh(true, h_max, h_curve)
@@ -78,7 +78,7 @@ def test_curve_mesh_follows_every_true_curve(h_max, h_curve):
 def test_true_skull_is_the_signed_distance_to_the_outline():
     """The skull's spline of the outline's signed distance: zero on the outline, -r/+r a distance r in/out along
     the normal, with a unit gradient normal to the outline (an ellipse, its normal known in closed form)."""
-    from app.verification.fe import SplineField
+    from fuzzy_mtled.app.verification.fe import SplineField
 
     true = _two_tissue_anatomy()
     skull = SplineField(*true.skull_grid())
@@ -95,8 +95,8 @@ def test_true_skull_is_the_signed_distance_to_the_outline():
 def test_fe_interpolation_takes_points_just_outside_a_chord_to_the_boundary():
     """Points on a curved outline lie a chord's sagitta outside the mesh of its chords: they take the value at
     the nearest boundary point (a linear field is reproduced there); points inside are untouched."""
-    from app.verification.fe import FEModel, SplineField
-    from app.verification.geometry import curve_mesh
+    from fuzzy_mtled.app.verification.fe import FEModel, SplineField
+    from fuzzy_mtled.app.verification.geometry import curve_mesh
 
     true = _two_tissue_anatomy()
     mesh = curve_mesh(true, 8.0, 2.0)
@@ -153,9 +153,9 @@ def test_fe_patch_test_reproduces_a_homogeneous_finite_deformation():
 
 @pytest.fixture(scope="module")
 def ci_verify(tmp_path_factory):
-    from app.runtime import init_taichi
-    from app.verification import run_verify
-    from app.verification.cases import CASES
+    from fuzzy_mtled.app.runtime import init_taichi
+    from fuzzy_mtled.app.verification import run_verify
+    from fuzzy_mtled.app.verification.cases import CASES
 
     init_taichi("cpu", "f64")
     out = str(tmp_path_factory.mktemp("verify"))
@@ -163,6 +163,7 @@ def ci_verify(tmp_path_factory):
     return out, results[0]
 
 
+@pytest.mark.slow
 def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     """Case 1 (5.75 mm craniotomy over a left frontal tumour, soft ventricles nearby) at the verify default
     (1.3 mm nodes, 1 mm cells, FCM fuzziness 1.5), against the FE model of the true smooth anatomy (1 mm chords):
@@ -184,6 +185,7 @@ def test_ci_verify_case_converges_and_agrees_with_the_fe_model(ci_verify):
     assert float(row["sliding_ratio"]) == pytest.approx(r.sliding["meshfree"] / r.sliding["fe"], abs=1e-3)
 
 
+@pytest.mark.slow
 def test_ci_verify_boundary_slides_along_the_skull_as_far_as_in_the_fe_model(ci_verify):
     """The mean tangential displacement along the skull (outside the craniotomy) is within 10 % of the true-geometry
     FE model's (measured 0.95 x: 0.182 against 0.191 mm; 0.64 x with the surface smoothed by one voxel). The FE
@@ -199,12 +201,13 @@ def test_ci_verify_boundary_slides_along_the_skull_as_far_as_in_the_fe_model(ci_
     assert "FE on the voxel union" in open(os.path.join(out, "verify.md")).read()
 
 
+@pytest.mark.slow
 def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
     """The craniotomy pushes the same area into both models (the skull holds the rest of the surface), and
     with nu = 0.49 tissue the FE model's 10 Pa ventricles take most of it (0.77: 117 of 152 mm^2). The mesh-free
     ventricles take nearly as much (0.96 of the FE model's when this test was written; 0.80 at 3 mm nodes with
     the true labels, whose 6 mm supports span the narrow ventricles)."""
-    from app.verification.cases import VENTRICLES
+    from fuzzy_mtled.app.verification.cases import VENTRICLES
 
     out, r = ci_verify
     fe, mf = r.area_change["fe"], r.area_change["meshfree"]
@@ -217,15 +220,16 @@ def test_ci_verify_area_budget_shows_where_the_models_differ(ci_verify):
     assert float(row["fe_ventricles_mm2"]) == pytest.approx(fe[VENTRICLES], abs=0.05)
 
 
+@pytest.mark.slow
 def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_verify):
     """Classification removed (one-hot memberships from the true labels at the voxel centres): halving the node
     spacing from 3 to 1.5 mm cuts the difference from the true-geometry FE model by two thirds (measured 0.113 ->
     0.038 mm average, 0.78 -> 0.36 mm maximum, against the coarsest FE mesh), and the mesh-free ventricles collapse
     nearly as far as the FE ones (0.80 -> 0.96 of their area change; 1.2 mm nodes: 0.033 / 0.38 mm, 0.97)."""
-    from app.case import load_case
-    from app.run import run_case
-    from app.verification import meshfree_area_change, meshfree_at
-    from app.verification.cases import PARENCHYMA, TUMOUR, VENTRICLES
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.run import run_case
+    from fuzzy_mtled.app.verification import meshfree_area_change, meshfree_at
+    from fuzzy_mtled.app.verification.cases import PARENCHYMA, TUMOUR, VENTRICLES
 
     out, r = ci_verify
     onehot = np.stack([r.truth.labels == k for k in (VENTRICLES, PARENCHYMA, TUMOUR)]).astype(np.float64)
@@ -246,9 +250,9 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     # 1e-5 mm one. Eq. 9 alone stopped at 1433 steps, 0.016 mm away (a slow sliding mode it does not see);
     # with the windowed check it stopped at 1750 steps, 0.005 mm away, and with the Ritz damping at 1550 steps,
     # 0.006 mm away (app/solve.py).
-    from app.solve import relax
-    from taichi_kernels.solver import TLEDSolver
-    from taichi_kernels.system import build_system
+    from fuzzy_mtled.app.solve import relax
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.system import build_system
 
     tol = case["solver"]["tolerance"]
     tight = relax(TLEDSolver(build_system(run.model), 20000), 1e-5, 50, 20000, case["solver"]["ramp_steps"])
@@ -256,6 +260,7 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     assert np.abs(sf.interpolate(run.nodal) - sf.interpolate(tight.nodal)).max() <= tol
 
 
+@pytest.mark.slow
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     """The paper's Table II bar (average <= 0.05 mm, maximum <= 0.6 mm over every FE node of the true-geometry
     FE model) and its 2000 steps."""
@@ -272,7 +277,7 @@ def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     (["verify", "--no-studies", "--set", "discretisation.node_spacing=-1"], "--set discretisation.node_spacing=-1: [discretisation] node_spacing = -1: must be > 0"),
 ])
 def test_verify_bad_options_exit_2_with_one_error_line(argv, message, tmp_path, capsys):
-    from app.cli import main
+    from fuzzy_mtled.app.cli import main
 
     assert main(argv + ["--out", str(tmp_path / "v")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

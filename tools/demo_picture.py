@@ -3,7 +3,7 @@ import h5py
 import numpy as np
 from PIL import Image
 
-from app.recording import colormap, display_slice
+from fuzzy_mtled.app.recording import colormap, display_slice
 
 with h5py.File("out/demo/result.h5") as f:
     u = f["field/displacement"][()]

@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from preprocessing import InputError, fcm
-from preprocessing.boundary import craniotomy_profile, loading_normals
-from preprocessing.mls import shape_functions
+from fuzzy_mtled.preprocessing import InputError, fcm
+from fuzzy_mtled.preprocessing.boundary import craniotomy_profile, loading_normals
+from fuzzy_mtled.preprocessing.mls import shape_functions
 
 from . import cases as vc
 from .fe import FEModel, SplineField, TriMesh, conforming_mesh

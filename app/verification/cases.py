@@ -17,7 +17,7 @@ from importlib import resources
 import numpy as np
 from scipy import ndimage
 
-from preprocessing.mask import compute_mask
+from fuzzy_mtled.preprocessing.mask import compute_mask
 
 PARENCHYMA, VENTRICLES, TUMOUR = 1, 2, 3
 LABEL_NAMES = {PARENCHYMA: "parenchyma", VENTRICLES: "ventricles", TUMOUR: "tumour"}
@@ -73,8 +73,8 @@ class Truth:
 def _mni_slice():
     import nibabel as nib
 
-    img = nib.load(str(resources.files("app") / "data" / "mni_axial_tumour.nii.gz"))
-    lab = nib.load(str(resources.files("app") / "data" / "mni_axial_tumour_label.nii.gz"))
+    img = nib.load(str(resources.files("fuzzy_mtled.app") / "data" / "mni_axial_tumour.nii.gz"))
+    lab = nib.load(str(resources.files("fuzzy_mtled.app") / "data" / "mni_axial_tumour_label.nii.gz"))
     data = np.asarray(img.dataobj, dtype=np.float64).squeeze()
     tumour = np.asarray(lab.dataobj).squeeze() > 0
     return data, tumour, img.affine
