@@ -50,9 +50,66 @@ def cmd_run(args, case_path, default_out):
 
     case, text = load_case(case_path, args.set or [])
     out = args.out or default_out
-    s = run_case(case, text, out, progress=not args.quiet)
+    connect = args.connect
+    if args.viewer:
+        connect = _spawn_viewer()
+    elif connect:
+        _check_listening(connect)
+    s = run_case(case, text, out, progress=not args.quiet, connect=connect)
     _summary(s, out)
     return 0
+
+
+VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a rerun viewer started with its defaults listens
+
+
+def _spawn_viewer() -> str:
+    """Start a native rerun viewer (detached; it stays open after the run) and return the URL to stream to."""
+    import subprocess
+
+    _need_display("mtled view FILE --web after the run, or --connect a viewer elsewhere")
+    subprocess.Popen(_rerun_cli() + ["--port", "9876"], start_new_session=True,
+                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return VIEWER_URL
+
+
+def _rerun_cli() -> list:
+    """The command that starts rerun's own program: its binary itself, so that stopping it stops the server (the
+    `python -m rerun` wrapper would leave the binary running when it is terminated)."""
+    try:
+        import rerun_cli
+
+        exe = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun.exe" if sys.platform == "win32" else "rerun")
+        if os.path.exists(exe):
+            return [exe]
+    except ImportError:
+        pass
+    return [sys.executable, "-m", "rerun"]
+
+
+def _check_listening(url: str) -> None:
+    """InputError unless something listens at the viewer URL (rerun+http://HOST:PORT/proxy): refused before any
+    work, rather than the run failing when its recording cannot reach the viewer."""
+    import socket
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url.replace("rerun+http", "http", 1).replace("rerun+https", "https", 1))
+        host, port = parts.hostname, parts.port or (443 if parts.scheme == "https" else 80)
+    except ValueError:
+        host = port = None
+    if not host or not url.startswith(("rerun+http://", "rerun+https://")):
+        raise InputError(f"--connect {url}: expected a viewer URL like {VIEWER_URL}")
+    try:
+        socket.create_connection((host, port), timeout=3).close()
+    except OSError as exc:
+        raise InputError(f"--connect {url}: no viewer listening at {host}:{port} ({exc.strerror or exc}); start one "
+                         f"with `{sys.executable} -m rerun` or use --viewer") from None
+
+
+def _need_display(instead: str) -> None:
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise InputError(f"no display to open the viewer on; {instead}")
 
 
 def cmd_sweep(args):
@@ -126,12 +183,28 @@ def cmd_warp(args):
 def cmd_view(args):
     if not os.path.exists(args.file):
         raise InputError(f"{args.file}: no such recording")
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise InputError(f"no display to open the viewer on; serve the recording to a browser instead: "
-                         f"{sys.executable} -m rerun --serve-web {args.file} --bind 127.0.0.1 (then open the address it prints)")
     import subprocess
 
-    return subprocess.call([sys.executable, "-m", "rerun", args.file])
+    if args.web:
+        from urllib.parse import quote
+
+        grpc = args.port + 1
+        url = f"http://127.0.0.1:{args.port}/?url=" + quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+        print(f"serving {args.file} to a browser at {url} (Ctrl-C to stop)", flush=True)
+        env = dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", "warn"))
+        server = subprocess.Popen(_rerun_cli() + ["--serve-web", args.file, "--bind", "127.0.0.1",
+                                                  "--web-viewer-port", str(args.port), "--port", str(grpc)], env=env)
+        try:
+            return server.wait()
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM is how serving ends: stop the server too, wherever it came from
+            server.terminate()
+            try:
+                server.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                server.kill()
+            return 0
+    _need_display(f"serve the recording to a browser instead: mtled view {args.file} --web")
+    return subprocess.call(_rerun_cli() + [args.file])
 
 
 def build_parser():
@@ -143,6 +216,13 @@ def build_parser():
                help="override a case-file key, VALUE in TOML syntax (e.g. materials.tumour.E=6000, "
                     "solver.tolerance=0.005, 'classes.names=[\"a\", \"b\"]'); repeatable; see docs/case-file.md")
     QUIET = dict(action="store_true", help="no progress on stderr")
+
+    def live(parser):
+        g = parser.add_mutually_exclusive_group()
+        g.add_argument("--viewer", action="store_true", help="open a rerun viewer and stream the run to it while it solves")
+        g.add_argument("--connect", nargs="?", const=VIEWER_URL, metavar="URL",
+                       help=f"stream the run while it solves to a running viewer or gRPC proxy (default {VIEWER_URL}); "
+                            "the recording file is written as well")
     d = sub.add_parser("demo", help="the embedded default case (MNI slice with a tumour)",
                        description="Run the embedded case (app/data/demo.toml): an axial MNI slice with a synthetic tumour.")
     d.add_argument("--3d", dest="three_d", action="store_true",
@@ -150,6 +230,7 @@ def build_parser():
     d.add_argument("--out", metavar="DIR", help="output folder (default out/demo, with --3d out/demo3d)")
     d.add_argument("--set", **SET)
     d.add_argument("--quiet", **QUIET)
+    live(d)
     r = sub.add_parser("run", help="one simulation",
                        description="One simulation: DIR/result.h5, recording.rrd and model.vtu (3D: also displacement.nii.gz, "
                                    "warped.nii.gz and transform_itk.nii.gz).")
@@ -157,6 +238,7 @@ def build_parser():
     r.add_argument("--out", metavar="DIR", help="output folder (default out/<case name>); one run at a time")
     r.add_argument("--set", **SET)
     r.add_argument("--quiet", **QUIET)
+    live(r)
     s = sub.add_parser("sweep", help="a parameter study: a grid (--vary) or Monte Carlo draws (--sample), on Dask if asked",
                        description="A parameter study. Each run writes DIR/<run-id>/ (result.h5, model.vtu, NIfTI for "
                                    "NIfTI inputs); the sweep writes DIR/sweep.csv (one row per run, with its status), "
@@ -202,8 +284,11 @@ def build_parser():
     wp.add_argument("--points", metavar="POINTS.csv", help="landmarks or tract points instead of an image (header x,y[,z], mm)")
     wp.add_argument("--out", required=True, metavar="OUT", help="the warped image (.nii.gz) or the moved points (.csv)")
     wp.add_argument("--labels", action="store_true", help="a label map: nearest-neighbour, the label values kept")
-    w = sub.add_parser("view", help="open the rerun viewer on a recording")
-    w.add_argument("file")
+    w = sub.add_parser("view", help="open the rerun viewer on a recording (--web: in a browser)")
+    w.add_argument("file", metavar="FILE.rrd", help="a recording (recording.rrd of a run, a sweep or verify)")
+    w.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its address")
+    w.add_argument("--port", type=int, default=9090, metavar="PORT",
+                   help="the web viewer's HTTP port with --web (default 9090; the data goes over PORT + 1)")
     return p
 
 

@@ -43,30 +43,33 @@ def display_slice(volume: np.ndarray, dim: int, index: int | None = None) -> np.
     return np.ascontiguousarray(a.swapaxes(0, 1)[::-1])
 
 
-def blueprint(prefix: str, dim: int) -> rrb.Blueprint:
+def blueprint(prefix: str, dim: int, classes=()) -> rrb.Blueprint:
+    """The default layout: convergence (log10, with the tolerance) over the model, beside the images: the
+    preoperative one, |u|, the warped one and one view per membership class in ``classes``."""
     view = rrb.Spatial2DView if dim == 2 else rrb.Spatial3DView
     p = prefix
+    images = [
+        rrb.Spatial2DView(origin=f"/{p}image/preoperative", name="preoperative"),
+        rrb.Spatial2DView(origin=f"/{p}image/displacement_magnitude", name="|u| [mm]"),
+        rrb.Spatial2DView(origin=f"/{p}image/warped", name="warped"),
+    ] + [rrb.Spatial2DView(origin=f"/{p}image/membership/{c}", name=f"membership: {c}") for c in classes]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.TimeSeriesView(origin=f"/{p}convergence", name="convergence"),
+                rrb.TimeSeriesView(origin=f"/{p}convergence/log10", name="convergence (log10 mm)"),
                 view(origin=f"/{p}model", name="model"),
             ),
-            rrb.Grid(
-                rrb.Spatial2DView(origin=f"/{p}image/preoperative", name="preoperative"),
-                rrb.Spatial2DView(origin=f"/{p}image/displacement_magnitude", name="|u| [mm]"),
-                rrb.Spatial2DView(origin=f"/{p}image/warped", name="warped"),
-                rrb.Spatial2DView(origin=f"/{p}image/membership", name="memberships"),
-            ),
+            rrb.Grid(*images),
         ),
+        rrb.TimePanel(state="collapsed"),
         collapse_panels=True,
     )
 
 
-def sweep_blueprint(prefix: str, dim: int) -> rrb.Blueprint:
+def sweep_blueprint(prefix: str, dim: int, classes=()) -> rrb.Blueprint:
     """A sweep's layout: the run under ``prefix`` (the first) as :func:`blueprint`, beside the sweep's summary:
     per-voxel mean and standard deviation of |u| across the converged runs, and each run's peak |u|."""
-    one = blueprint(prefix, dim).root_container
+    one = blueprint(prefix, dim, classes).root_container
     return rrb.Blueprint(
         rrb.Horizontal(
             one,
@@ -87,52 +90,85 @@ def sweep_blueprint(prefix: str, dim: int) -> rrb.Blueprint:
 UNRELEASABLE: list = []
 
 
-class Recorder:
-    """One recording stream, saved to ``path``; entity paths under ``prefix`` ("" or "sweep/<id>/")."""
+# distinct colours for the convergence series (RGB)
+_COLOURS = {"max_displacement_change": [31, 119, 180], "estimated_error": [255, 127, 14], "tolerance": [120, 120, 120]}
+_NAMES = {"max_displacement_change": "max |u(n+1) - u(n)| [mm]", "estimated_error": "estimated error (eq. 9) [mm]",
+          "tolerance": "tolerance [mm]"}
 
-    def __init__(self, path: str, dim: int, prefix: str = "", app_id: str = "fuzzy-mtled", stream=None):
+
+class Recorder:
+    """One recording stream, saved to ``path``; entity paths under ``prefix`` ("" or "sweep/<id>/").
+
+    The convergence series are logged as DESIGN names them (mm) and, for the default view, as log10 of mm under
+    ``convergence/log10/`` beside the tolerance (the viewer's plots have no log axis; on a linear one the first
+    steps' millimetres hide the tail that decides convergence). 2D model views draw +y upwards like the image
+    views (:func:`display_slice`). The end-of-run images are static, so a viewer shows them at any time.
+    """
+
+    def __init__(self, path: str, dim: int, prefix: str = "", app_id: str = "fuzzy-mtled", stream=None, classes=(),
+                 tolerance: float | None = None, connect: str | None = None):
+        """``connect``: also stream to the viewer (or gRPC proxy) at that rerun+http:// URL while the run solves."""
         self.prefix = prefix
         self.dim = dim
         self.path = path if stream is None else ""
         self.complete = 0  # bytes of the file after the last successful flush: whole frames only
         self.broken = False
+        self.tolerance = tolerance
         if stream is None:
             # a recording id of its own: two recordings opened together in a viewer stay two
             self.rec = rr.RecordingStream(app_id, recording_id=str(uuid.uuid4()))
-            self.rec.save(path, default_blueprint=blueprint(prefix, dim))
+            if connect:
+                self.rec.set_sinks(rr.FileSink(path), rr.GrpcSink(connect), default_blueprint=blueprint(prefix, dim, classes))
+            else:
+                self.rec.save(path, default_blueprint=blueprint(prefix, dim, classes))
         else:
             self.rec = stream
         self.slice_index = None
-        self.rec.log(f"{prefix}convergence/max_displacement_change", rr.SeriesLines(names="max |u(n+1) - u(n)| [mm]"), static=True)
-        self.rec.log(f"{prefix}convergence/estimated_error", rr.SeriesLines(names="estimated error (eq. 9) [mm]"), static=True)
+        for key in ("max_displacement_change", "estimated_error"):
+            self.rec.log(f"{prefix}convergence/{key}", rr.SeriesLines(names=_NAMES[key], colors=[_COLOURS[key]]), static=True)
+        for key in _NAMES:
+            self.rec.log(f"{prefix}convergence/log10/{key}", rr.SeriesLines(names="log10 " + _NAMES[key], colors=[_COLOURS[key]],
+                                                                            widths=1.0 if key == "tolerance" else 2.0), static=True)
+        if dim == 3:  # world millimetres are RAS: x right, y anterior, z superior (up)
+            self.rec.log(f"{prefix}model", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
-    def _img(self, name, volume, depth=False):
+    def _img(self, name, volume, depth=False, vmax=None, static=False):
         a = display_slice(volume, self.dim, self.slice_index).astype(np.float32)
-        if depth:
-            self.rec.log(f"{self.prefix}image/{name}", rr.DepthImage(np.nan_to_num(a), meter=1.0, colormap="turbo"))
+        if depth:  # rerun's own colour map and value range: the viewer shows the value under the cursor
+            rng = [0.0, float(vmax if vmax else max(np.nanmax(a), 1e-9))]
+            self.rec.log(f"{self.prefix}image/{name}", rr.DepthImage(np.nan_to_num(a), meter=1.0, colormap="turbo", depth_range=rng), static=static)
         else:
-            self.rec.log(f"{self.prefix}image/{name}", rr.Image(a))
+            self.rec.log(f"{self.prefix}image/{name}", rr.Image(a), static=static)
 
     def start(self, image: np.ndarray, classification, focus_index: int | None = None):
         self.slice_index = focus_index
         self.rec.set_time("step", sequence=0)
-        self._img("preoperative", image)
+        self._img("preoperative", image, static=True)
         for name, u in zip(classification.names, classification.memberships):
-            self._img(f"membership/{name}", u)
+            self._img(f"membership/{name}", u, static=True)
 
     def convergence(self, first_step: int, max_change: np.ndarray, estimated_error: np.ndarray):
         steps = np.arange(first_step, first_step + len(max_change))
         idx = [rr.TimeColumn("step", sequence=steps)]
-        self.rec.send_columns(f"{self.prefix}convergence/max_displacement_change", indexes=idx, columns=rr.Scalars.columns(scalars=max_change))
-        self.rec.send_columns(f"{self.prefix}convergence/estimated_error", indexes=idx, columns=rr.Scalars.columns(scalars=estimated_error))
+        series = {"max_displacement_change": np.asarray(max_change, np.float64), "estimated_error": np.asarray(estimated_error, np.float64)}
+        for key, v in series.items():
+            self.rec.send_columns(f"{self.prefix}convergence/{key}", indexes=idx, columns=rr.Scalars.columns(scalars=v))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lg = np.log10(np.where(v > 0, v, np.nan))  # 0 (an exact state) has no logarithm: a gap
+            self.rec.send_columns(f"{self.prefix}convergence/log10/{key}", indexes=idx, columns=rr.Scalars.columns(scalars=lg))
+        if self.tolerance and len(steps):
+            ends = steps[[0, -1]]
+            self.rec.send_columns(f"{self.prefix}convergence/log10/tolerance", indexes=[rr.TimeColumn("step", sequence=ends)],
+                                  columns=rr.Scalars.columns(scalars=np.full(2, np.log10(self.tolerance))))
 
     def model(self, step: int, nodes: np.ndarray, displacement: np.ndarray, vmax: float | None = None):
         self.rec.set_time("step", sequence=step)
         mag = np.linalg.norm(displacement, axis=1)
         colors = colormap(mag, vmax)
         if self.dim == 2:
-            self.rec.log(f"{self.prefix}model/nodes", rr.Points2D(nodes, colors=colors, radii=0.8))
-            self.rec.log(f"{self.prefix}model/displacement", rr.Arrows2D(origins=nodes, vectors=displacement, colors=colors))
+            flip = np.array([1.0, -1.0])  # rerun's 2D views draw +y downwards; the image views show anterior up
+            self.rec.log(f"{self.prefix}model/nodes", rr.Points2D(nodes * flip, colors=colors, radii=0.8))
+            self.rec.log(f"{self.prefix}model/displacement", rr.Arrows2D(origins=nodes * flip, vectors=displacement * flip, colors=colors))
         else:
             self.rec.log(f"{self.prefix}model/nodes", rr.Points3D(nodes, colors=colors, radii=0.8))
             self.rec.log(f"{self.prefix}model/displacement", rr.Arrows3D(origins=nodes, vectors=displacement, colors=colors))
@@ -140,9 +176,9 @@ class Recorder:
     def finish(self, step: int, field: np.ndarray | None, warped: np.ndarray | None):
         self.rec.set_time("step", sequence=step)
         if field is not None:
-            self._img("displacement_magnitude", np.linalg.norm(field, axis=-1), depth=True)
+            self._img("displacement_magnitude", np.linalg.norm(field, axis=-1), depth=True, static=True)
         if warped is not None:
-            self._img("warped", warped)
+            self._img("warped", warped, static=True)
         self.flush()
 
     def flush(self):

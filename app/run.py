@@ -167,23 +167,24 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
 
 def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, recorder: Recorder | None = None,
              write: bool = True, memberships: np.ndarray | None = None, record: bool = True,
-             threads: int | None = None) -> RunSummary:
+             threads: int | None = None, connect: str | None = None) -> RunSummary:
     """Run ``case``; writes DIR/result.h5 (+ NIfTI for 3D) and DIR/recording.rrd unless ``write`` is false.
 
     ``memberships`` (C, *image shape) replaces the fuzzy classification (studies: hard labels as one-hot
     memberships). ``record`` false: no recording of its own (a sweep's worker; the sweep records). ``threads``:
-    Taichi's CPU thread count (default: all cores). Raises InputError (bad input) or SolveFailed (diverged /
+    Taichi's CPU thread count (default: all cores). ``connect``: a rerun+http:// URL the recording also streams
+    to while the run solves (a viewer's). Raises InputError (bad input) or SolveFailed (diverged /
     not converged: no result file is written).
     """
     t0 = time.perf_counter()
     if not write:
-        return _run(case, case_text, None, progress, recorder, memberships, t0, record, threads)
+        return _run(case, case_text, None, progress, recorder, memberships, t0, record, threads, connect)
     folder = OutputFolder(out_dir, OUTPUTS, case_inputs(case))
     with folder.claim():  # checked and locked before any work; released however the run ends
-        return _run(case, case_text, folder, progress, recorder, memberships, t0, record, threads)
+        return _run(case, case_text, folder, progress, recorder, memberships, t0, record, threads, connect)
 
 
-def _run(case, case_text, folder, progress, recorder, memberships, t0, record=True, threads=None) -> RunSummary:
+def _run(case, case_text, folder, progress, recorder, memberships, t0, record=True, threads=None, connect=None) -> RunSummary:
     sol_cfg = case["solver"]
     prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
     init_taichi(sol_cfg["arch"], sol_cfg["precision"], threads=threads)
@@ -196,7 +197,8 @@ def _run(case, case_text, folder, progress, recorder, memberships, t0, record=Tr
         plane = int(np.prod(prepared.image.data.shape[:2]))
         folder.require(4 * plane * (1 + len(model.classification.names)) + (64 << 10))
     own = recorder is None and folder is not None and record
-    rec = Recorder(folder.file("recording.rrd"), model.dim) if own else recorder
+    rec = Recorder(folder.file("recording.rrd"), model.dim, classes=model.classification.names,
+                   tolerance=sol_cfg["tolerance"], connect=connect) if own else recorder
     bar = _Progress(sol_cfg["max_steps"], progress)
     try:  # whatever ends the run (failure, Ctrl-C, SIGTERM), the recording is flushed and closed
         run, t_solve, u_nodes, field, warped = _solve(case, case_text, folder, prepared, rec, bar, t0)

@@ -15,6 +15,7 @@ import math
 import os
 import sys
 import threading
+import tomllib
 import uuid
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -397,7 +398,7 @@ class _SweepRecording:
         self.image = load_inputs(case)[0]  # the preoperative image, canonical grid (the runs' frame)
         self.dim = self.image.dim
         self.stream = rr.RecordingStream("fuzzy-mtled-sweep", recording_id=str(uuid.uuid4()))  # its own id
-        self.stream.save(path, default_blueprint=sweep_blueprint("sweep/run000/", self.dim))
+        self.stream.save(path, default_blueprint=sweep_blueprint("sweep/run000/", self.dim, case["classes"]["names"]))
 
     def run(self, run: Run):
         import h5py
@@ -418,7 +419,7 @@ class _SweepRecording:
         if self.dim == 3:
             c = nodes[loaded].mean(axis=0) if loaded.any() else nodes.mean(axis=0)
             focus = int(np.clip(round((c[2] - im.origin[2]) / im.spacing[2]), 0, im.data.shape[2] - 1))
-        rec = Recorder("", self.dim, prefix=f"sweep/{run.run_id}/", stream=self.stream)
+        rec = Recorder("", self.dim, prefix=f"sweep/{run.run_id}/", stream=self.stream, tolerance=tomllib.loads(run.text)["solver"]["tolerance"])
         rec.start(im.data, SimpleNamespace(names=names, memberships=memberships), focus)
         rec.convergence(0, mc, est)
         rec.model(steps, nodes, u_nodes)

@@ -57,7 +57,8 @@ def lumped_boundary(points: np.ndarray, vector_areas: np.ndarray, targets: np.nd
     np.add.at(A0, near, vector_areas)
     centre = targets.mean(axis=0)
     C = np.concatenate([np.ones((1, M)), (targets - centre).T], axis=0)  # (d + 1, M)
-    s = np.concatenate([vector_areas.sum(axis=0)[None], (points - centre).T @ vector_areas], axis=0)  # (d + 1, d)
+    # einsum's loop, not a BLAS product: BLAS splits the long sum over the surface by its thread count
+    s = np.concatenate([vector_areas.sum(axis=0)[None], np.einsum("ni,nj->ij", points - centre, vector_areas)], axis=0)  # (d + 1, d)
     return A0 + np.linalg.pinv(C) @ (s - C @ A0)
 
 

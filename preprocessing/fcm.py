@@ -54,7 +54,10 @@ def fuzzy_c_means(x: np.ndarray, init: np.ndarray, m: float = 2.0, tol: float = 
     for it in range(1, max_iter + 1):
         u = memberships_from_centroids(x, v, m)
         um = u**m
-        v_new = (um.T @ x) / np.maximum(um.sum(axis=0)[:, None], 1e-300)
+        # the weighted sums by NumPy's own (pairwise) summation, not um.T @ x: a multi-threaded BLAS splits that
+        # product's long inner dimension by thread count, and the memberships then differ in the last bits
+        # between processes with different thread counts (a Dask worker and the serial sweep)
+        v_new = (um[:, :, None] * x[:, None, :]).sum(axis=0) / np.maximum(um.sum(axis=0)[:, None], 1e-300)
         moved = np.abs(v_new - v).max()
         v = v_new
         if moved < tol:

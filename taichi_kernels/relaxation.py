@@ -104,8 +104,8 @@ def ritz_lowest(us, fs, mass, free, lam_max: float, rcond: float = 1e-6) -> floa
     D = np.stack([(us[i + 1] - us[i])[m].ravel() for i in range(len(us) - 1)], axis=1)
     G = -np.stack([(fs[i + 1] - fs[i])[m].ravel() for i in range(len(fs) - 1)], axis=1)
     w = np.repeat(np.asarray(mass)[m], us[0].shape[1])
-    B = D.T @ (w[:, None] * D)
-    A = D.T @ G
+    B = _gram(D, w[:, None] * D)
+    A = _gram(D, G)
     A = 0.5 * (A + A.T)
     ev, V = np.linalg.eigh(B)
     keep = ev > rcond * ev.max()
@@ -132,16 +132,16 @@ def lanczos_largest(stiffness_action, mass: np.ndarray, iterations: int = 40, rt
     m = np.asarray(mass, dtype=np.float64)
     rng = np.random.default_rng(seed)
     q = rng.standard_normal(m.size)
-    Q = [q / math.sqrt(q @ (m * q))]
+    Q = [q / math.sqrt(_dot(q, m * q))]
     a, b = [], []
     theta, res = 0.0, math.inf
     for _ in range(min(iterations, m.size)):
         w = np.asarray(stiffness_action(Q[-1]), dtype=np.float64) / m
-        a.append(float(w @ (m * Q[-1])))
+        a.append(_dot(w, m * Q[-1]))
         for _ in range(2):  # twice is enough (Kahan's "twice is enough" for Gram-Schmidt)
             for v in Q:
-                w = w - (w @ (m * v)) * v
-        bk = math.sqrt(max(float(w @ (m * w)), 0.0))
+                w = w - _dot(w, m * v) * v
+        bk = math.sqrt(max(_dot(w, m * w), 0.0))
         T = np.diag(a) + np.diag(b, 1) + np.diag(b, -1)
         ev, V = np.linalg.eigh(T)
         theta, res = float(ev[-1]), abs(bk * V[-1, -1])
@@ -150,6 +150,19 @@ def lanczos_largest(stiffness_action, mass: np.ndarray, iterations: int = 40, rt
         b.append(bk)
         Q.append(w / bk)
     return theta, res
+
+
+# The long sums below (over every free degree of freedom) go through NumPy's own loops, not BLAS: a BLAS dot or
+# matrix product splits a long sum by its thread count, so a run would differ in the last bits between processes
+# with different BLAS threads (a Dask worker has one; a sweep's runs must be bitwise those of a serial sweep).
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """sum(a * b) by pairwise summation."""
+    return float(np.sum(a * b))
+
+
+def _gram(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """X^T Y (k, k) for tall (n, k) X and Y, by einsum's loop (no BLAS)."""
+    return np.einsum("ni,nj->ij", X, Y)
 
 
 def rayleigh_lowest(du_dot_df: float, du_m_du: float, lam_max: float) -> float | None:

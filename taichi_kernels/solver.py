@@ -26,6 +26,8 @@ Lanczos estimate of lambda_max in app/solve.py).
 The displacement lives in three slots u[0..2] (u^{n-1}, u^n, u^{n+1}) that rotate by index, not by copy.
 """
 
+from dataclasses import dataclass
+
 import numpy as np
 import taichi as ti
 
@@ -125,8 +127,27 @@ def _sdf_sample(d: ti.template(), x, sdfg: ti.template(), shape: ti.template(), 
 
 
 
+@dataclass(frozen=True)
+class Layout:
+    """How a TLEDSolver lays a System out (:func:`_layout`): which loops run serially, how the force pass
+    assembles, and ``key``, everything that sizes a field or enters the compiled kernels as a constant."""
+
+    serial_surface: bool  # the surface-sized loops (essential BCs) run on one thread
+    serial_volume: bool  # the loops over integration points and nodes run on one thread
+    serial_contact: bool  # the contact sweep runs on one thread (else two nested-dissection blocks at once)
+    chunks: int  # force assembly: chunks of integration points scattering into their own buffers; 0: gather
+    fused: bool  # whole blocks of steps in one launch (every loop serial)
+    colours: bool  # the contact sweeps colour by colour (a GPU)
+    n_colours: int  # contact colours in the System
+    cut: np.ndarray  # (chunks + 1,) int64, the integration points where the force chunks start
+    nlo: np.ndarray  # (chunks,) int64, each chunk's lowest node
+    nhi: np.ndarray  # (chunks,) int64, each chunk's highest node
+    noff: np.ndarray  # (chunks + 1,) int64, each chunk's first row in the force buffer
+    key: tuple  # equal keys: the same fields and kernels (TLEDSolver.load)
+
+
 def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pairs: int, force_chunks, fuse_steps,
-            colour_sweep) -> dict:
+            colour_sweep) -> Layout:
     """How a TLEDSolver for ``s`` is laid out: the loop flags, the force chunks (the cut of the integration points
     and each chunk's node range, see _forces_update) and ``key``, everything that sizes a field or enters the
     compiled kernels as a constant. Two systems with the same key run on the same fields and kernels
@@ -165,8 +186,8 @@ def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pair
     sizes = (s.dim, N, Q, nnz, len(s.bnode), len(s.bidx), len(s.cnode), len(s.cb), len(s.kx), len(s.kidx), len(s.sdf))
     key = (precision, on_cpu, int(max_steps), sizes, chunks, fused, serial_volume, serial_contact, int(noff[-1]),
            colours, n_colours if colours else 0)
-    return dict(serial_surface=bool(on_cpu), serial_volume=serial_volume, serial_contact=serial_contact, chunks=chunks,
-                fused=fused, colours=colours, n_colours=n_colours, cut=cut, nlo=nlo, nhi=nhi, noff=noff, key=key)
+    return Layout(serial_surface=bool(on_cpu), serial_volume=serial_volume, serial_contact=serial_contact, chunks=chunks,
+                  fused=fused, colours=colours, n_colours=n_colours, cut=cut, nlo=nlo, nhi=nhi, noff=noff, key=key)
 
 
 def sdf_slopes(grid: np.ndarray, spacing) -> np.ndarray:
@@ -205,11 +226,10 @@ class TLEDSolver:
         self._options = (str(precision), on_cpu, serial_pairs, force_chunks, fuse_steps, colour_sweep)
         self.precision = str(precision)
         plan = _layout(s, max_steps, *self._options)
-        self.key = plan["key"]
-        self.serial_surface, self.serial_volume = plan["serial_surface"], plan["serial_volume"]
-        self.serial_contact = plan["serial_contact"]
-        self.chunks, self.fused = plan["chunks"], plan["fused"]
-        self.colours, self.n_colours = plan["colours"], plan["n_colours"]
+        self.key = plan.key
+        self.serial_surface, self.serial_volume, self.serial_contact = plan.serial_surface, plan.serial_volume, plan.serial_contact
+        self.chunks, self.fused = plan.chunks, plan.fused
+        self.colours, self.n_colours = plan.colours, plan.n_colours
         r = ti.f64 if precision == "f64" else ti.f32
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
@@ -238,7 +258,7 @@ class TLEDSolver:
         self.wmu, self.wkappa = field(r, Q), field(r, Q)
         # the force chunks' layout: see _layout
         T = max(self.chunks, 1)
-        noff = plan["noff"]
+        noff = plan.noff
         self.qcut, self.nlo, self.nhi, self.noff = field(i32, T + 1), field(i32, T), field(i32, T), field(i32, T + 1)
         self.fbuf = vfield(r, int(noff[-1]) if self.chunks else 1)
         gather = self.chunks == 0
@@ -287,7 +307,7 @@ class TLEDSolver:
         compiled constants), so that :meth:`load` can put it on these fields and kernels."""
         options = (str(precision), *self._options[1:])
         try:
-            return self._tree is not None and _layout(system, max_steps, *options)["key"] == self.key
+            return self._tree is not None and _layout(system, max_steps, *options).key == self.key
         except ValueError:  # the options do not apply to it (a colour sweep, and no colours)
             return False
 
@@ -297,12 +317,12 @@ class TLEDSolver:
         model's values, not its layout; a new TLEDSolver would compile its kernels again (Taichi's offline cache
         serves only the first instance of a process: a five-run demo sweep took 30.1 s that way, 8.3 s with this)."""
         plan = _layout(system, self.max_steps, *self._options)
-        if self._tree is None or plan["key"] != self.key:
+        if self._tree is None or plan.key != self.key:
             raise ValueError("the system's layout differs from the solver's: build a new TLEDSolver")
         self.sys = system
         self._upload(system, plan)
 
-    def _upload(self, s: System, plan: dict):
+    def _upload(self, s: System, plan: Layout):
         """Copy the model's arrays into the fields, then reset the state."""
         d, Q = self.d, s.n_points
         if self.chunks == 0:
@@ -312,7 +332,7 @@ class TLEDSolver:
         self._load(self.ksplit, np.array([0, *s.ksplit], np.int32))
         if self.colours:
             self._load(self.kcol, np.concatenate([s.kcolour, np.full(self.kcol.shape[0] - len(s.kcolour), self.n_k)]))
-        for name, a in zip(("qcut", "nlo", "nhi", "noff"), (plan["cut"], plan["nlo"], plan["nhi"], plan["noff"])):
+        for name, a in zip(("qcut", "nlo", "nhi", "noff"), (plan.cut, plan.nlo, plan.nhi, plan.noff)):
             self._load(getattr(self, name), a)
         grid = s.sdf_grid
         grads = np.gradient(grid, *s.sdf_spacing)

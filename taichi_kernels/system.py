@@ -129,6 +129,16 @@ def fictitious_density_scale(dt_points: np.ndarray, dt: float, safety: float) ->
     return (dt * safety / dt_points) ** 2
 
 
+def ebc_inverse(A: np.ndarray) -> np.ndarray:
+    """A^-1 of the essential-BC matrix A = Phi M^-1 Phi^T (n_loaded, n_loaded), on one BLAS thread: LAPACK's
+    blocked inversion splits its products by the BLAS thread count, and the 3D demo's inverse then differed in the
+    last bits between a Dask worker (one BLAS thread) and a serial sweep (all cores)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return np.linalg.inv(A)
+
+
 def contact_rows(model, mass, node_phi, contact):
     """Contact points (K, d) mm, their rows of Phi (CSR) and each entry's share of a correction.
 
@@ -264,7 +274,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
             if len(r):
                 key = r.tobytes()
                 if key not in inverses:
-                    inverses[key] = np.linalg.inv(A[np.ix_(r, r)])
+                    inverses[key] = ebc_inverse(A[np.ix_(r, r)])
                 ainv[a][np.ix_(r, r)] = inverses[key]
     PhiT = Phi.T.tocsr()
     PhiT.sort_indices()

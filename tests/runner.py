@@ -27,7 +27,6 @@ log_every = 200
 """
 
 
-
 def mtled_env(**extra):
     """The environment a test's ``mtled`` process runs in: Taichi's banner and version check off."""
     return dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="0", **extra)

@@ -43,6 +43,43 @@ def test_run_writes_results_and_recording(tiny):
     np.testing.assert_allclose([v for _, v in pairs], mc, rtol=1e-12)
     for path in ("/image/preoperative", "/image/membership/tumour", "/image/displacement_magnitude", "/image/warped", "/model/nodes", "/model/displacement"):
         assert rec.stream().filter(content=path).to_chunks(), path
+    # the default view's curves: log10 of the same values, and the tolerance as a line over the whole run
+    logged = _series(rec, "/convergence/log10/max_displacement_change")
+    np.testing.assert_allclose([v for _, v in logged if np.isfinite(v)], np.log10(mc[mc > 0]), rtol=1e-12)
+    tol = _series(rec, "/convergence/log10/tolerance")
+    assert tol[0][0] == 0 and tol[-1][0] == len(mc) - 1 and np.allclose([v for _, v in tol], np.log10(0.02))
+    # the end-of-run images are static: a viewer that opens the recording at step 0 shows them
+    for path in ("/image/displacement_magnitude", "/image/warped"):
+        assert rec.stream().filter(content=path, is_static=True).to_chunks(), path
+    # the 2D model is drawn anterior up, as the image views are: +y of the model is -y on rerun's 2D canvas
+    last = rec.stream().filter(content="/model/nodes", is_static=False).to_chunks()[-1].to_record_batch()
+    shown = np.array(pc.list_flatten(last.column("Points2D:positions")).to_pylist()[-N:])
+    with h5py.File(out / "result.h5") as f:
+        np.testing.assert_allclose(shown, f["nodes/position"][()] * [1.0, -1.0], rtol=1e-6)
+
+
+def _series(rec, entity):
+    import pyarrow.compute as pc
+
+    pairs = []
+    for c in rec.stream().filter(content=entity, is_static=False).to_chunks():
+        b = c.to_record_batch()
+        pairs += list(zip(b.column("step").to_pylist(), pc.list_flatten(b.column("Scalars:scalars")).to_pylist()))
+    return sorted(pairs)
+
+
+def test_the_default_blueprint_has_a_view_per_membership_class():
+    from fuzzy_mtled.app.recording import blueprint
+
+    names = []
+    stack = [blueprint("", 2, ("parenchyma", "ventricles", "tumour")).root_container]
+    while stack:
+        c = stack.pop()
+        names.append(str(getattr(c, "origin", "")))
+        stack += list(getattr(c, "contents", []) or [])
+    for cls in ("parenchyma", "ventricles", "tumour"):
+        assert f"/image/membership/{cls}" in names, names
+    assert "/convergence/log10" in names
 
 
 def test_warp_of_a_translation_reproduces_the_shifted_image():
@@ -329,7 +366,7 @@ def test_view_without_a_display_says_what_to_do(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr("sys.platform", "linux")
     assert main(["view", str(tmp_path / "r.rrd")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "no display" in err[0] and "--serve-web" in err[0], err
+    assert len(err) == 1 and "no display" in err[0] and f"mtled view {tmp_path / 'r.rrd'} --web" in err[0], err
 
 
 @pytest.mark.slow
@@ -359,3 +396,111 @@ def test_model_vtu_holds_the_nodes_and_integration_points(tiny, tmp_path):
     m = [mesh.point_data[f"membership_{c}"][N:] for c in ("parenchyma", "ventricles", "tumour")]
     np.testing.assert_allclose(np.sum(m, axis=0), 1.0, atol=1e-9)
     assert np.isnan(mesh.point_data["E"][:N]).all() and np.isnan(mesh.point_data["displacement"][N:]).all()
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_listening(port, proc, seconds=30):
+    import socket
+    import time
+
+    deadline = time.time() + seconds
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            return True
+        except OSError:
+            time.sleep(0.2)
+    return False
+
+
+@pytest.mark.slow
+def test_a_run_streams_live_to_a_viewer_and_still_writes_its_recording(tiny, tmp_path):
+    """`mtled run --connect URL`: a rerun server (here `rerun --save`, which writes what it receives) gets the
+    convergence curves while the run solves, and the run's own recording.rrd is written as without it. With
+    nothing listening the run is refused before any work."""
+    import signal
+    import subprocess
+
+    import rerun as rr
+
+    from tests.runner import mtled_env
+
+    port = _free_port()
+    got = tmp_path / "received.rrd"
+    from fuzzy_mtled.app.cli import _rerun_cli
+
+    server = subprocess.Popen(_rerun_cli() + ["--port", str(port), "--save", str(got)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=mtled_env())
+    try:
+        assert _wait_listening(port, server), "the rerun server did not start"
+        out = tmp_path / "live"
+        p = mtled("run", str(tiny / "case.toml"), "--out", str(out), "--quiet", "--set", "solver.tolerance=0.05",
+                  "--connect", f"rerun+http://127.0.0.1:{port}/proxy")
+        assert p.returncode == 0, p.stderr
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    steps = {}
+    for path in (got, out / "recording.rrd"):
+        mc = _series(rr.chunk.RrdReader(str(path)), "/convergence/max_displacement_change")
+        steps[path.name] = [s for s, _ in mc]
+    with h5py.File(out / "result.h5") as f:
+        n = int(f.attrs["steps"])
+    assert steps["recording.rrd"] == list(range(n)) and steps["received.rrd"] == list(range(n))
+    p = mtled("run", str(tiny / "case.toml"), "--out", str(tmp_path / "nobody"), "--connect", f"rerun+http://127.0.0.1:{_free_port()}/proxy")
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and "no viewer listening" in err[0], p.stderr
+    assert not (tmp_path / "nobody").exists()
+
+
+@pytest.mark.slow
+def test_view_web_serves_the_recording_on_loopback(tiny, tmp_path):
+    """`mtled view FILE --web --port P`: prints the viewer's address on 127.0.0.1 and serves the web viewer there."""
+    import signal
+    import subprocess
+    import sys
+    import urllib.request
+
+    from tests.runner import mtled_env
+
+    rec = tiny / "out" / "recording.rrd"
+    if not rec.exists():
+        assert mtled("run", str(tiny / "case.toml"), "--out", str(tiny / "out"), "--quiet").returncode == 0
+    port = _free_port()
+    p = subprocess.Popen([sys.executable, "-m", "fuzzy_mtled.app", "view", str(rec), "--web", "--port", str(port)],
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=mtled_env())
+    try:
+        line = p.stdout.readline()
+        assert f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{port + 1}%2Fproxy" in line, line
+        assert _wait_listening(port, p)
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
+        assert "rerun" in page.lower()
+    finally:
+        p.send_signal(signal.SIGTERM)  # as a service manager stops it: the server goes with it
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+    assert p.returncode == 0
+    import socket
+    import time
+
+    deadline = time.time() + 10
+    while time.time() < deadline:  # the server's port is free again: nothing left running
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            time.sleep(0.2)
+        except OSError:
+            break
+    else:
+        raise AssertionError(f"something still serves on port {port} after mtled view ended")

@@ -47,6 +47,42 @@ def test_a_local_cluster_of_two_workers_gives_the_serial_sweep(tiny):
     assert max(peaks) - min(peaks) < 0.02 * max(peaks)
 
 
+_LONG_SUMS = """
+import hashlib
+import numpy as np
+from fuzzy_mtled.preprocessing.fcm import fuzzy_c_means
+from fuzzy_mtled.taichi_kernels.relaxation import lanczos_largest, ritz_lowest
+x = np.concatenate([np.random.default_rng(k).normal(c, 0.05, 150_000) for k, c in enumerate((0.2, 0.5, 0.8))])
+r = fuzzy_c_means(x, np.array([[0.25], [0.45], [0.75]]))
+rng = np.random.default_rng(1)
+n = 300_000
+k = rng.uniform(1.0, 2.0, n)
+mass = rng.uniform(0.5, 1.0, n)
+lam, res = lanczos_largest(lambda v: k * v, mass, iterations=8)
+us = [rng.standard_normal((n // 3, 3)) for _ in range(6)]
+fs = [-u * k.reshape(-1, 3) for u in us]
+low = ritz_lowest(us, fs, mass[: n // 3], np.ones(n // 3, bool), 1e9)
+from fuzzy_mtled.taichi_kernels.system import ebc_inverse
+B = rng.standard_normal((600, 600))
+inv = ebc_inverse(B + B.T + 100.0 * np.eye(600))  # built without BLAS; np.linalg.inv of it differs by thread count
+print(hashlib.sha256(inv.tobytes()).hexdigest(), hashlib.sha256(r.memberships.tobytes() + r.centroids.tobytes()).hexdigest(), repr(lam), repr(res), repr(low))
+"""
+
+
+def test_long_sums_do_not_depend_on_the_blas_thread_count():
+    """Dask starts its workers with one BLAS thread (OPENBLAS_NUM_THREADS=1 and the like); the serial sweep runs
+    with the machine's count. The sums over every voxel or degree of freedom (FCM's weighted centroids, the
+    relaxation's Lanczos and Ritz estimates) and the essential BCs' inverse must not depend on it: a BLAS product splits a long inner dimension
+    by thread count, and the 3D demo differed in the last bits from its second step."""
+    out = set()
+    for n in ("1", "2"):
+        env = mtled_env(OPENBLAS_NUM_THREADS=n, OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
+        p = subprocess.run([sys.executable, "-c", _LONG_SUMS], capture_output=True, text=True, env=env, timeout=120)
+        assert p.returncode == 0, p.stderr
+        out.add(p.stdout.strip())
+    assert len(out) == 1, out
+
+
 def _descends_from(pid, ancestor):
     """Whether process ``pid`` is a child, grandchild... of ``ancestor`` (Linux /proc)."""
     while pid > 1:
