@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
+from .physics import neo_hookean_pk2, sdf_sample
 from .system import CONTACT_LEVELS, CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_SWEEPS, System
 
 SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores: the
@@ -47,84 +48,6 @@ FORCE_CHUNKS = 4  # CPU: contiguous blocks of integration points, each scatterin
 # mm: what rounding may add to a contact point's gap bound (see _contact_point), generously: only points within it
 # of a pass's threshold look their distance up for nothing
 LOOKUP_SLACK = {"f64": 1e-9, "f32": 1e-3}
-
-
-JM23_NEWTON = 0.05  # |J - 1| below which _j_minus_two_thirds iterates instead of calling pow
-
-
-@ti.func
-def _j_minus_two_thirds(J, Jm1):
-    """J^(-2/3) (eq. 13's deviatoric factor) from J and Jm1 = J - 1, to rounding.
-
-    Near J = 1 (nearly incompressible tissue: almost every point) by two Newton steps for y = J^(-1/3),
-    y <- y (4 - J y^3) / 3, from the cubic Taylor polynomial of (1 + x)^(-1/3): that start is within
-    35/243 x^4 < 1e-6 of y for |x| <= JM23_NEWTON, and each step squares the relative error (e <- -2 e^2,
-    so < 1e-23 after two), leaving a few ulps of rounding. Elsewhere pow. Why: pow was 16 ns of the 30 ns
-    neo-Hookean stress per point here (2D demo: the force pass 0.30 -> 0.24 ms; 3D MNI -1.1 ms)."""
-    r = ti.cast(0.0, float)
-    if ti.abs(Jm1) <= JM23_NEWTON:
-        y = 1.0 + Jm1 * (-1.0 / 3.0 + Jm1 * (2.0 / 9.0 - 14.0 / 81.0 * Jm1))
-        for _ in ti.static(range(2)):
-            y = y * (4.0 - J * (y * y * y)) * (1.0 / 3.0)
-        r = y * y
-    else:
-        r = ti.pow(ti.max(J, 1e-12), -2.0 / 3.0)
-    return r
-
-
-@ti.func
-def _neo_hookean_pk2(H, mu, kappa, d: ti.template()):
-    """S = mu J^-2/3 (I - I1/3 C^-1) + kappa J (J - 1) C^-1 (eq. 13) from the displacement gradient H = F - I;
-    returns (S, J).
-
-    Written in terms of H so that nothing of order one cancels: C - I = H + H^T + H^T H, J - 1 from the
-    minors of H, and I - I1/3 C^-1 = C^-1 dev(C - I). The textbook form loses the strain's digits against
-    the identity, which in float32 (~1e-7) is most of the force resolution near equilibrium."""
-    E2 = H + H.transpose() + H.transpose() @ H  # C - I = 2 E (Green-Lagrange)
-    Jm1 = H.trace()
-    if ti.static(d == 2):
-        Jm1 += H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
-    else:
-        Jm1 += (H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0] + H[0, 0] * H[2, 2] - H[0, 2] * H[2, 0]
-                + H[1, 1] * H[2, 2] - H[1, 2] * H[2, 1] + H.determinant())
-    J = 1.0 + Jm1
-    Id = ti.Matrix.identity(float, d)
-    Cinv = (Id + E2).inverse()
-    # plane strain: I1 = tr C + 1 (F33 = 1), so C - I1/3 I = E2 - tr(E2)/3 I in 2D as in 3D
-    dev = E2 - E2.trace() / 3.0 * Id
-    Jm23 = _j_minus_two_thirds(J, Jm1)
-    S = mu * Jm23 * (Cinv @ dev) + kappa * J * Jm1 * Cinv
-    return S, J
-
-
-@ti.func
-def _sdf_sample(d: ti.template(), x, sdfg: ti.template(), shape: ti.template(), origin: ti.template(), spacing: ti.template()):
-    """Multilinear interpolation at x [mm] of the skull's distance and of its (central-difference) gradient,
-    stored per grid point in ``sdfg`` (n_sdf, 1 + d): (value, gradient). Interpolating the gradient grid,
-    rather than differentiating the interpolant, gives a normal field that is continuous across cells, so a
-    node sliding along the wall is not projected back and forth between two cells' normals."""
-    i0 = ti.Vector([0] * d)
-    t = ti.Vector([0.0] * d)
-    for a in ti.static(range(d)):
-        c = (x[a] - origin[a]) / spacing[a]
-        i = ti.cast(ti.floor(c), ti.i32)
-        i = ti.min(ti.max(i, 0), shape[a] - 2)
-        i0[a] = i
-        t[a] = ti.min(ti.max(c - i, 0.0), 1.0)
-    r = ti.Vector([0.0] * (d + 1))
-    for corner in ti.static(range(2**d)):
-        flat = 0
-        for a in ti.static(range(d)):
-            flat = flat * shape[a] + i0[a] + ((corner >> a) & 1)
-        wv = 1.0
-        for a in ti.static(range(d)):
-            wv *= t[a] if (corner >> a) & 1 else 1.0 - t[a]
-        r += wv * sdfg[flat]
-    g = ti.Vector([0.0] * d)
-    for a in ti.static(range(d)):
-        g[a] = r[a + 1]
-    return r[0], g
-
 
 
 @dataclass(frozen=True)
@@ -192,7 +115,7 @@ def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pair
 
 def sdf_slopes(grid: np.ndarray, spacing) -> np.ndarray:
     """(d,) mm/mm: L_a = max |v_(i + e_a) - v_i| / h_a over the edges of the distance grid ``grid`` along axis a
-    (spacing h_a [mm]). Its multilinear interpolant f, clamped at the grid's border as _sdf_sample clamps, then
+    (spacing h_a [mm]). Its multilinear interpolant f, clamped at the grid's border as physics.sdf_sample clamps, then
     satisfies |f(x) - f(y)| <= sum_a L_a |x_a - y_a|: along axis a, f is piecewise linear, each piece's slope a
     convex combination of edge slopes. For a distance field L_a ~ 1."""
     g = np.asarray(grid, np.float64)
@@ -424,7 +347,7 @@ class TLEDSolver:
         """(w_q P_q, J_q) at integration point q for the state in slot c: H = grad u = sum_j u_j (x) grad phi_j,
         S from eq. 13, P = F S."""
         d = ti.static(self.d)
-        H = ti.Matrix.zero(float, d, d)  # grad u, kept apart from I (see _neo_hookean_pk2)
+        H = ti.Matrix.zero(float, d, d)  # grad u, kept apart from I (see physics.neo_hookean_pk2)
         # A while loop with an exit that is never taken (node indices are >= 0): without it LLVM's loop vectoriser
         # makes this reduction 4 pairs at a time with AVX2 gathers, which ran the 3D force pass 1.2 ms (9 %) and
         # the 2D step 8 % slower than the scalar loop (same process; Taichi has no pragma to turn it off)
@@ -438,7 +361,7 @@ class TLEDSolver:
             if j < 0:
                 break
             k += 1
-        S, J = _neo_hookean_pk2(H, self.wmu[q], self.wkappa[q], d)  # w_q S_q: eq. 13 is linear in (mu, kappa)
+        S, J = neo_hookean_pk2(H, self.wmu[q], self.wkappa[q], d)  # w_q S_q: eq. 13 is linear in (mu, kappa)
         return S + H @ S, J
 
     @ti.kernel
@@ -569,7 +492,7 @@ class TLEDSolver:
             for it in range(2):
                 if not look:
                     break
-                val, g = _sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                val, g = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                 gap = ti.cast(val - self.koff[i], ti.f64)
                 self.kglook[i] = gap
                 for a in ti.static(range(d)):
@@ -671,7 +594,7 @@ class TLEDSolver:
 
     @ti.func
     def _sdf_cell(self, x):
-        """The flat index of the distance grid's cell (its lowest corner) that holds x [mm], as _sdf_sample finds it."""
+        """The flat index of the distance grid's cell (its lowest corner) that holds x [mm], as physics.sdf_sample finds it."""
         d = ti.static(self.d)
         flat = 0
         for a in ti.static(range(d)):

@@ -28,7 +28,7 @@ def test_j_minus_two_thirds_is_pow_to_rounding(taichi_f64):
     """The kernels' J^(-2/3) (Newton near J = 1, pow elsewhere) against NumPy's power, across both branches
     and their boundary |J - 1| = JM23_NEWTON, to a few ulps."""
     import taichi as ti
-    from fuzzy_mtled.taichi_kernels.solver import JM23_NEWTON, _j_minus_two_thirds
+    from fuzzy_mtled.taichi_kernels.physics import JM23_NEWTON, j_minus_two_thirds
 
     x = np.concatenate([np.linspace(-JM23_NEWTON, JM23_NEWTON, 2001), np.linspace(-0.7, 2.0, 1001),
                         JM23_NEWTON * np.array([-1 - 1e-15, -1 + 1e-15, 1 - 1e-15, 1 + 1e-15]), [0.0, 1e-300, -1e-17]])
@@ -37,7 +37,7 @@ def test_j_minus_two_thirds_is_pow_to_rounding(taichi_f64):
     @ti.kernel
     def evaluate(xs: ti.types.ndarray(), r: ti.types.ndarray()):
         for i in range(xs.shape[0]):
-            r[i] = _j_minus_two_thirds(1.0 + xs[i], xs[i])
+            r[i] = j_minus_two_thirds(1.0 + xs[i], xs[i])
 
     evaluate(x, out)
     np.testing.assert_allclose(out, (1.0 + x) ** (-2.0 / 3.0), rtol=8 * np.finfo(float).eps, atol=0)
