@@ -158,6 +158,71 @@ class Relaxation:
     strain_ratio: float = math.nan  # strain_sampling_ratio of the final state (set by check_strain_sampling)
 
 
+class Damping:
+    """The adaptive damping of the relaxation: lambda_min [1/s^2] from the increment's Rayleigh quotient (the
+    paper's adaptive DR, :meth:`adapt`) and from the Ritz values of the states kept over a window of the run
+    (:meth:`check`), the lower of the two setting (alpha, beta); ``rho`` is eq. 9's convergence rate."""
+
+    def __init__(self, dt: float, lam_max: float):
+        self.dt, self.lam_max = dt, lam_max  # s, 1/s^2
+        self.lam_inc = self.lam_min = 1e-4 * lam_max
+        self.lam_win = math.inf
+        self.window = True  # damping from the window's estimate, until a chatter is seen (GROWTH_LIMIT)
+        self.floor = math.inf  # the smallest check's largest step change after the ramp [mm]
+        self.recent = []  # the last lowest-eigenvalue estimates
+        self.alpha, self.beta = dr.fixed_beta_coefficients(self.lam_min, dt)
+        self.rho = dr.convergence_rate(self.alpha, self.beta, self.lam_min)
+
+    def adapt(self, rayleigh_sums) -> None:
+        """After a step: the increment's estimate from ``rayleigh_sums`` (du.df, du.M du), then (alpha, beta)."""
+        lam = dr.rayleigh_lowest(*rayleigh_sums, self.lam_max)
+        if lam is None:
+            return
+        # the geometric mean of the last RAYLEIGH_WINDOW estimates: near equilibrium with contact, single
+        # estimates cycle by ~2x (period 4 here), and each change of the damping kicks the solution
+        self.recent = (self.recent + [lam])[-RAYLEIGH_WINDOW:]
+        self.lam_inc = float(np.exp(np.mean(np.log(self.recent))))
+        self.lam_min = min(self.lam_inc, self.lam_win)
+        self.alpha, self.beta = dr.fixed_beta_coefficients(self.lam_min, self.dt)
+        # eq. 9's rho for the mode that dominates the step's change (under-damped once the damping follows the
+        # window estimate: dr.increment_rate)
+        self.rho = dr.increment_rate(self.alpha, self.beta, self.lam_inc)
+
+    def check(self, n: int, mc: np.ndarray, snaps: "Snapshots", ramp_steps: int, check_every: int, mass, free) -> None:
+        """At a check (step ``n``, the steps' max changes ``mc`` [mm] since the last): the window's estimate from
+        the kept states, unless the run chatters (a step change GROWTH_LIMIT over the smallest check's)."""
+        if n - check_every >= ramp_steps and len(mc):
+            self.floor = min(self.floor, float(mc.max()))
+            if float(mc.max()) > GROWTH_LIMIT * self.floor:
+                self.window, self.lam_win = False, math.inf
+        lam = snaps.window_lambda(n, ramp_steps, mass, free, self.lam_max) if self.window else None
+        if lam is not None:  # damp the slowest mode, not the fast ones the last increment sees (dr.ritz_lowest)
+            self.lam_win = lam
+
+
+class Termination:
+    """The stop: eq. 9's estimate below ``tolerance`` [mm] for ``consecutive`` steps after the ramp, and then the
+    windowed estimate over the last half of the run (``dr.window_error``) below it too."""
+
+    def __init__(self, tolerance: float, consecutive: int, ramp_steps: int):
+        self.tolerance, self.consecutive, self.ramp_steps = tolerance, consecutive, ramp_steps
+        self.run = 0  # consecutive steps below tolerance
+        self.werr = math.nan  # mm, the windowed estimate at the last check that needed it
+        self.converged = False
+
+    def count(self, first_step: int, est: np.ndarray) -> None:
+        """The steps ``first_step``.. with eq. 9's estimates ``est`` [mm]."""
+        for k in range(len(est)):
+            self.run = self.run + 1 if (first_step + k >= self.ramp_steps and est[k] < self.tolerance) else 0
+
+    def decide(self, n: int, snaps: "Snapshots") -> bool:
+        """At a check (step ``n``): once eq. 9 holds, whether the state still creeps over the last half of the run."""
+        if self.run >= self.consecutive:
+            self.werr = snaps.window_error(n)
+            self.converged = self.werr < self.tolerance
+        return self.converged
+
+
 def relax(
     solver,
     tolerance: float,
@@ -188,87 +253,66 @@ def relax(
         # sys.dt = 2 / (safety sqrt(sys.lam_max)): the same safety on the smaller lambda_max
         lam_max = min(lam_max, LAMBDA_MARGIN * largest_eigenvalue(solver))
         dt = sys.dt * math.sqrt(sys.lam_max / lam_max)
-    lam_inc = lam_min = 1e-4 * lam_max
-    lam_win = math.inf
-    window_damping = True  # until a chatter is seen (GROWTH_LIMIT)
-    floor = math.inf  # the smallest check's largest step change after the ramp [mm]
-    alpha, beta = dr.fixed_beta_coefficients(lam_min, dt)
-    rho = dr.convergence_rate(alpha, beta, lam_min)
-    rhos = np.zeros(max_steps)
-    recent = []  # the last lowest-eigenvalue estimates
+    damping = Damping(dt, lam_max)
+    stop = Termination(tolerance, consecutive, ramp_steps)
+    rhos = np.zeros(max_steps)  # eq. 9's rho used per step
     done = 0  # steps already reported
-    run = 0  # consecutive steps below tolerance
-    converged = False
     n = 0
     solver.reset()
     # the windowed check on the approximated displacement at the nodes: with the light damping of the slowest
     # mode the MLS parameters can keep drifting along directions that hardly change it (3D MNI: a windowed
     # estimate of 0.14 mm on the parameters where the approximated displacement was 0.007 mm from converged)
     snaps = Snapshots(check_every, sys.approximate)
-    werr = math.nan
 
     def snapshot(steps):
         mc, jm = solver.history(0, steps)
         return Relaxation(
-            converged, steps, solver.displacement(), mc, dr.estimated_error(mc, rhos[:steps]), rhos[:steps].copy(), jm,
-            time.perf_counter() - t0, lam_min, werr, window_damping, dt, lam_max,
+            stop.converged, steps, solver.displacement(), mc, dr.estimated_error(mc, rhos[:steps]), rhos[:steps].copy(),
+            jm, time.perf_counter() - t0, damping.lam_min, stop.werr, damping.window, dt, lam_max,
         )
 
     while n < max_steps:
         # the steps up to the next adaptation or check, in one call (a fully serial model runs them in one launch)
         k = min(adapt_every - n % adapt_every, check_every - n % check_every, max_steps - n)
-        solver.advance(alpha, beta, [dr.load_ramp(n + i, ramp_steps) for i in range(k)])
-        rhos[n:n + k] = rho
+        solver.advance(damping.alpha, damping.beta, [dr.load_ramp(n + i, ramp_steps) for i in range(k)])
+        rhos[n:n + k] = damping.rho
         n += k
         if n % adapt_every == 0 and n >= 2:
-            lam = dr.rayleigh_lowest(*solver.rayleigh_sums(), lam_max)
-            if lam is not None:
-                # the geometric mean of the last RAYLEIGH_WINDOW estimates: near equilibrium with contact, single
-                # estimates cycle by ~2x (period 4 here), and each change of the damping kicks the solution
-                recent = (recent + [lam])[-RAYLEIGH_WINDOW:]
-                lam_inc = float(np.exp(np.mean(np.log(recent))))
-                lam_min = min(lam_inc, lam_win)
-                alpha, beta = dr.fixed_beta_coefficients(lam_min, dt)
-                # eq. 9's rho for the mode that dominates the step's change (under-damped once the damping follows
-                # the window estimate: dr.increment_rate)
-                rho = dr.increment_rate(alpha, beta, lam_inc)
+            damping.adapt(solver.rayleigh_sums())
         if n % check_every == 0 or n == max_steps:
             mc, jm = solver.history(done, n)
             est = dr.estimated_error(mc, rhos[done:n])
-            bad_q, bad_node = solver.failure()
-            if bad_q >= 0 or bad_node >= 0 or not np.all(np.isfinite(mc)):
-                if progress is not None:  # the diagnostics up to the failure reach the recording
-                    progress(done, mc, est, werr)
-                res = snapshot(n)
-                if bad_q >= 0:
-                    x = np.round(points[bad_q], 2).tolist() if points is not None else "unknown"
-                    raise SolveFailed(f"diverged: J <= 0 at integration point {bad_q} (x = {x} mm) by step {n}", res)
-                x = np.round(sys.X[max(bad_node, 0)], 2).tolist()
-                raise SolveFailed(f"diverged: non-finite displacement at node {bad_node} (x = {x} mm) by step {n}", res)
-            for k in range(len(est)):
-                step_k = done + k
-                run = run + 1 if (step_k >= ramp_steps and est[k] < tolerance) else 0
+            _check_finite(solver, mc, est, done, n, points, progress, stop.werr, snapshot)
+            stop.count(done, est)
             snaps.add(n, *solver.state_and_forces())
-            if n - check_every >= ramp_steps and len(mc):
-                floor = min(floor, float(mc.max()))
-                if float(mc.max()) > GROWTH_LIMIT * floor:
-                    window_damping, lam_win = False, math.inf
-            lam = snaps.window_lambda(n, ramp_steps, sys.mass, sys.free, lam_max) if window_damping else None
-            if lam is not None:  # damp the slowest mode, not the fast ones the last increment sees (dr.ritz_lowest)
-                lam_win = lam
-            if run >= consecutive:  # eq. 9 holds: does the state still creep over the last half of the run?
-                werr = snaps.window_error(n)
-                converged = werr < tolerance
+            damping.check(n, mc, snaps, ramp_steps, check_every, sys.mass, sys.free)
+            stop.decide(n, snaps)
             if progress is not None:
-                progress(done, mc, est, werr)
+                progress(done, mc, est, stop.werr)
             done = n
-            if converged:
+            if stop.converged:
                 break
     res = snapshot(n)
-    if not converged:
+    if not stop.converged:
         raise SolveFailed(f"did not converge within max_steps = {max_steps}: "
-                          + _why_not(res.estimated_error[-1], werr, run, consecutive, tolerance), res)
+                          + _why_not(res.estimated_error[-1], stop.werr, stop.run, consecutive, tolerance), res)
     return res
+
+
+def _check_finite(solver, mc, est, done, n, points, progress, werr, snapshot) -> None:
+    """SolveFailed (diverged) if a step of ``done``..``n`` made J <= 0 at an integration point or a displacement
+    non-finite, naming the first and where it is; the diagnostics so far reach ``progress`` first."""
+    bad_q, bad_node = solver.failure()
+    if bad_q < 0 and bad_node < 0 and np.all(np.isfinite(mc)):
+        return
+    if progress is not None:  # the diagnostics up to the failure reach the recording
+        progress(done, mc, est, werr)
+    res = snapshot(n)
+    if bad_q >= 0:
+        x = np.round(points[bad_q], 2).tolist() if points is not None else "unknown"
+        raise SolveFailed(f"diverged: J <= 0 at integration point {bad_q} (x = {x} mm) by step {n}", res)
+    x = np.round(solver.sys.X[max(bad_node, 0)], 2).tolist()
+    raise SolveFailed(f"diverged: non-finite displacement at node {bad_node} (x = {x} mm) by step {n}", res)
 
 
 def _why_not(est: float, werr: float, run: int, consecutive: int, tolerance: float) -> str:
