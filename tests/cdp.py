@@ -13,6 +13,8 @@ import urllib.request
 
 import numpy as np
 
+from tests.runner import free_port
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 
 
@@ -75,15 +77,6 @@ class CDP:
                 msg = b""
                 if m.get("id") == self.n:
                     return m.get("result", m)
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now."""
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def screenshot(url: str, seconds: float, path) -> np.ndarray:

@@ -36,3 +36,37 @@ def mtled(*args, cwd=None):
     """``python -m fuzzy_mtled.app ARGS`` in a fresh process: its CompletedProcess (text stdout/stderr)."""
     return subprocess.run([sys.executable, "-m", "fuzzy_mtled.app", *args], capture_output=True, text=True,
                           cwd=cwd, env=mtled_env(), timeout=300)
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_listening(port: int, proc, seconds: float = 30) -> bool:
+    """Whether something listens on 127.0.0.1:``port`` within ``seconds``, while ``proc`` runs."""
+    import socket
+    import time
+
+    deadline = time.time() + seconds
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            return True
+        except OSError:
+            time.sleep(0.2)
+    return False
+
+
+def stop(proc, sig) -> None:
+    """Send ``sig`` to ``proc`` and wait for it (20 s, then SIGKILL): a test never leaves a server running."""
+    proc.send_signal(sig)
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()

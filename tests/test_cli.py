@@ -7,7 +7,7 @@ import pytest
 
 from fuzzy_mtled.preprocessing.fields import warp_image
 from tests.phantoms import CASE3D, ellipsoid_case
-from tests.runner import mtled
+from tests.runner import free_port, mtled, stop, wait_listening
 
 def test_run_writes_results_and_recording(tiny):
     import pyarrow.compute as pc
@@ -398,28 +398,6 @@ def test_model_vtu_holds_the_nodes_and_integration_points(tiny, tmp_path):
     assert np.isnan(mesh.point_data["E"][:N]).all() and np.isnan(mesh.point_data["displacement"][N:]).all()
 
 
-def _free_port():
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_listening(port, proc, seconds=30):
-    import socket
-    import time
-
-    deadline = time.time() + seconds
-    while time.time() < deadline and proc.poll() is None:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=1).close()
-            return True
-        except OSError:
-            time.sleep(0.2)
-    return False
-
-
 @pytest.mark.slow
 def test_a_run_streams_live_to_a_viewer_and_still_writes_its_recording(tiny, tmp_path):
     """`mtled run --connect URL`: a rerun server (here `rerun --save`, which writes what it receives) gets the
@@ -432,24 +410,20 @@ def test_a_run_streams_live_to_a_viewer_and_still_writes_its_recording(tiny, tmp
 
     from tests.runner import mtled_env
 
-    port = _free_port()
+    port = free_port()
     got = tmp_path / "received.rrd"
     from fuzzy_mtled.app.cli import _rerun_cli
 
     server = subprocess.Popen(_rerun_cli() + ["--port", str(port), "--save", str(got)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=mtled_env())
     try:
-        assert _wait_listening(port, server), "the rerun server did not start"
+        assert wait_listening(port, server), "the rerun server did not start"
         out = tmp_path / "live"
         p = mtled("run", str(tiny / "case.toml"), "--out", str(out), "--quiet", "--set", "solver.tolerance=0.05",
                   "--connect", f"rerun+http://127.0.0.1:{port}/proxy")
         assert p.returncode == 0, p.stderr
     finally:
-        server.send_signal(signal.SIGINT)
-        try:
-            server.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop(server, signal.SIGINT)
     steps = {}
     for path in (got, out / "recording.rrd"):
         mc = _series(rr.chunk.RrdReader(str(path)), "/convergence/max_displacement_change")
@@ -457,7 +431,7 @@ def test_a_run_streams_live_to_a_viewer_and_still_writes_its_recording(tiny, tmp
     with h5py.File(out / "result.h5") as f:
         n = int(f.attrs["steps"])
     assert steps["recording.rrd"] == list(range(n)) and steps["received.rrd"] == list(range(n))
-    p = mtled("run", str(tiny / "case.toml"), "--out", str(tmp_path / "nobody"), "--connect", f"rerun+http://127.0.0.1:{_free_port()}/proxy")
+    p = mtled("run", str(tiny / "case.toml"), "--out", str(tmp_path / "nobody"), "--connect", f"rerun+http://127.0.0.1:{free_port()}/proxy")
     err = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(err) == 1 and "no viewer listening" in err[0], p.stderr
     assert not (tmp_path / "nobody").exists()
@@ -476,21 +450,17 @@ def test_view_web_serves_the_recording_on_loopback(tiny, tmp_path):
     rec = tiny / "out" / "recording.rrd"
     if not rec.exists():
         assert mtled("run", str(tiny / "case.toml"), "--out", str(tiny / "out"), "--quiet").returncode == 0
-    port = _free_port()
+    port = free_port()
     p = subprocess.Popen([sys.executable, "-m", "fuzzy_mtled.app", "view", str(rec), "--web", "--port", str(port)],
                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=mtled_env())
     try:
         line = p.stdout.readline()
         assert f"http://127.0.0.1:{port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{port + 1}%2Fproxy" in line, line
-        assert _wait_listening(port, p)
+        assert wait_listening(port, p)
         page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
         assert "rerun" in page.lower()
     finally:
-        p.send_signal(signal.SIGTERM)  # as a service manager stops it: the server goes with it
-        try:
-            p.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            p.kill()
+        stop(p, signal.SIGTERM)  # as a service manager stops it: the server goes with it
     assert p.returncode == 0
     import socket
     import time

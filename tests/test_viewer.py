@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from tests.cdp import CHROMIUM, free_port, screenshot
-from tests.runner import mtled, mtled_env
+from tests.cdp import CHROMIUM, screenshot
+from tests.runner import free_port, mtled, mtled_env, stop
 
 
 @pytest.mark.browser
@@ -25,11 +25,7 @@ def test_the_web_viewer_shows_the_run(tiny, tmp_path):
         url = view.stdout.readline().split(" at ", 1)[1].split()[0]
         shot = screenshot(url, 20.0, tmp_path / "viewer.png")
     finally:
-        view.send_signal(signal.SIGTERM)
-        try:
-            view.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            view.kill()
+        stop(view, signal.SIGTERM)
     rgb = shot.astype(int)
     # the viewer's own chrome is white and greys; the data are colours: |u| and the node cloud in turbo (its red
     # end at the craniotomy, blue over most of the brain), the convergence curves in their two colours
