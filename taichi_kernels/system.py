@@ -56,6 +56,11 @@ CONTACT_LEVELS = 2
 
 @dataclass(frozen=True)
 class System:
+    """Everything one relaxation step reads, as flat NumPy arrays (build_system), in five groups: the nodes and
+    integration points with their supports, the essential BCs (the loaded nodes' projection), the contact
+    points, the skull's distance grid, and the time step with the nodal shape functions for the termination."""
+
+    # nodes and integration points, their supports (CSR, point-major and node-major) and materials
     dim: int
     n_nodes: int
     X: np.ndarray  # (N, d) mm, reference node positions
@@ -95,10 +100,12 @@ class System:
     # (n_colours + 1,) int32: where the points are in colour order (build_system's colour_contact, for a GPU), the
     # start of each colour (contact_colours); (0,) in nested-dissection order
     kcolour: np.ndarray
+    # the skull: its signed distance on a grid
     sdf: np.ndarray  # (n_sdf,) mm, flattened (C order) signed distance grid
     sdf_shape: np.ndarray  # (d,) int32
     sdf_origin: np.ndarray  # (d,) mm
     sdf_spacing: np.ndarray  # (d,) mm
+    # the time step, and the nodal shape functions
     dt: float  # s
     lam_max: float  # 1/s^2, bound on the largest eigenvalue of M^-1 K
     # the shape functions at the nodes, CSR (N rows): approximated nodal displacement = Phi u (the termination's
