@@ -244,11 +244,12 @@ def run_sweep(case_path: str, vary=(), out_dir: str = "out/sweep", overrides=(),
     case0, _ = load_case(case_path, list(runs[0].sets))
     folder = OutputFolder(out_dir, OUTPUTS, [case_path] + case_inputs(case0))
     with folder.claim():  # one run of mtled per folder at a time; checked before any work
-        folder.clean()  # the sweep's own files; the runs' folders stay (resume)
         todo = [r for r in runs if not complete(r, os.path.join(out_dir, r.run_id))]
-        if len(todo) < len(runs) and progress:
-            print(f"{len(runs) - len(todo)} of {len(runs)} runs already complete in {out_dir}: not run again", file=sys.stderr)
+        # the cluster before anything is removed: a scheduler that cannot be reached leaves the folder as it was
         with (_dask(workers, scheduler) if (workers or scheduler) and todo else contextlib.nullcontext()) as dask:
+            folder.clean()  # the sweep's own files; the runs' folders stay (resume)
+            if len(todo) < len(runs) and progress:
+                print(f"{len(runs) - len(todo)} of {len(runs)} runs already complete in {out_dir}: not run again", file=sys.stderr)
             return _sweep(runs, {r.run_id for r in todo}, case_path, case0, out_dir, progress, dask)
 
 

@@ -272,3 +272,25 @@ def test_bad_sweep_arguments_are_refused_before_any_run(tiny, args, message):
     err = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(err) == 1 and err[0].startswith("error: ") and message in err[0], p.stderr
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_a_sweep_on_an_existing_dask_scheduler_gives_the_serial_sweep(tiny):
+    """`--scheduler ADDR`: the runs go to a cluster this test started on loopback (one worker process), the
+    same table as in this process; an address nobody serves is refused with exit 2 before any run."""
+    from distributed import LocalCluster
+
+    serial, remote = tiny / "serial-s", tiny / "remote"
+    p = mtled("sweep", str(tiny / "case.toml"), "--vary", "materials.tumour.E=3000,9000", *FAST, "--out", str(serial), "--quiet")
+    assert p.returncode == 0, p.stderr
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1") as cluster:
+        p = mtled("sweep", str(tiny / "case.toml"), "--vary", "materials.tumour.E=3000,9000", *FAST, "--out", str(remote),
+                  "--quiet", "--scheduler", cluster.scheduler_address)
+    assert p.returncode == 0, p.stderr
+    assert _rows(remote) == _rows(serial)
+    before = {f.name: f.read_bytes() for f in remote.iterdir() if f.is_file()}
+    p = mtled("sweep", str(tiny / "case.toml"), "--vary", "materials.tumour.E=3000,6000", *FAST, "--out", str(remote),
+              "--scheduler", "tcp://127.0.0.1:9")
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and "--scheduler tcp://127.0.0.1:9: cannot connect" in err[0], p.stderr
+    assert {f.name: f.read_bytes() for f in remote.iterdir() if f.is_file()} == before  # the earlier sweep's files kept
