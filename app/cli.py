@@ -232,8 +232,8 @@ def build_parser():
     d.add_argument("--quiet", **QUIET)
     live(d)
     r = sub.add_parser("run", help="one simulation",
-                       description="One simulation: DIR/result.h5, recording.rrd and model.vtu (3D: also displacement.nii.gz, "
-                                   "warped.nii.gz and transform_itk.nii.gz).")
+                       description="One simulation: DIR/result.h5, recording.rrd and model.vtu (NIfTI-like inputs: also "
+                                   "displacement.nii.gz, warped.nii.gz and transform_itk.nii.gz).")
     r.add_argument("case", metavar="CASE.toml", help="the case file (docs/case-file.md)")
     r.add_argument("--out", metavar="DIR", help="output folder (default out/<case name>); one run at a time")
     r.add_argument("--set", **SET)

@@ -121,10 +121,12 @@ def write_itk_displacement(path: str, pullback: np.ndarray, affine: np.ndarray) 
     pull-back from the predicted intraoperative configuration to the preoperative one (``pullback`` (*shape, 3)
     mm, :func:`preprocessing.fields.pullback_field`, in the voxel order of ``affine``), and resampling the
     preoperative image with it gives ``warped.nii.gz``. ITK's vectors are in LPS (x and y negated from the RAS of
-    NIfTI's world), stored as a 5D NIfTI (x, y, z, 1, 3) with the vector intent, as ITK writes them."""
+    NIfTI's world), stored as a 5D NIfTI (x, y, z, 1, 3) with the vector intent, as ITK writes them; a 2D case's
+    (x, y, 1, 1, 2), which ITK reads as a 2D transform for the one-slice image."""
     import nibabel as nib
 
-    d = np.asarray(pullback, dtype=np.float64) * np.array([-1.0, -1.0, 1.0])  # RAS -> LPS
+    d = np.asarray(pullback, dtype=np.float64)
+    d = d * np.array([-1.0, -1.0, 1.0])[: d.shape[-1]]  # RAS -> LPS (a 2D case's in-plane vectors: x and y)
     img = nib.Nifti1Image(d[:, :, :, None, :].astype(np.float32), affine)
     img.header.set_intent("vector")
     img.set_qform(affine, code=1)

@@ -74,6 +74,15 @@ class _Progress:
             self.bar.stop()
 
 
+def as_volume(a: np.ndarray, dim: int) -> np.ndarray:
+    """A 2D case's (``dim`` 2) image (X, Y) or in-plane field (X, Y, 2) as the one-slice volume its file holds,
+    (X, Y, 1) or (X, Y, 1, 2) (ITK reads such a file as a 2D image, with 2D vectors); a 3D case's unchanged."""
+    a = np.asarray(a)
+    if dim == 3:
+        return a
+    return a[:, :, None] if a.ndim == 2 else a[:, :, None, :]
+
+
 def case_inputs(case: dict) -> list:
     """The files a resolved case reads (image, channels, mask, loading CSV): an output must never replace one."""
     img = case["image"]
@@ -153,11 +162,12 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
     if folder is not None:  # all result files appear together, or none does (outputs.OutputFolder.publish)
         writers = {}
         image = prepared.image  # the outputs keep the input's voxel order and affine (Image.to_input)
-        if model.dim == 3:
+        if model.dim == 3 or image.input_affine is not None:  # a volume, or a single-slice NIfTI/NRRD file
             affine = image.output_affine
-            writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, np.nan_to_num(image.to_input(field)), affine)
-            writers["warped.nii.gz"] = lambda p: results.write_nifti(p, image.to_input(warped), affine)
-            writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, image.to_input(back), affine)
+            fld, wrp, bck = (as_volume(image.to_input(a), model.dim) for a in (field, warped, back))
+            writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, np.nan_to_num(fld), affine)
+            writers["warped.nii.gz"] = lambda p: results.write_nifti(p, wrp, affine)
+            writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, bck, affine)
         run.seconds = time.perf_counter() - t0
         writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image)
         writers["model.vtu"] = lambda p: results.write_vtu(p, model, u_nodes, run.nodal)

@@ -320,6 +320,39 @@ def test_the_itk_transform_resamples_the_preoperative_image_to_warped(tmp_path, 
     assert np.median(np.linalg.norm(ras - X[moved], axis=1)) > 5 * np.median(err)
 
 
+def test_a_2d_nifti_case_gets_nifti_outputs_and_a_2d_itk_transform(tmp_path):
+    """A 2D case stored as a one-slice NIfTI (LAS: x flipped) gets displacement.nii.gz, warped.nii.gz and
+    transform_itk.nii.gz with the input's affine and voxel order; ITK reads the transform as 2D, and resampling
+    the image's slice with it gives warped.nii.gz."""
+    sitk = pytest.importorskip("SimpleITK")
+    import nibabel as nib
+
+    from tests.phantoms import brain_phantom
+    from tests.runner import CASE
+
+    img, _, _ = brain_phantom(shape=(70, 56))
+    affine = np.array([[-1.0, 0, 0, 69.0], [0, 1, 0, 0], [0, 0, 1, 5.0], [0, 0, 0, 1]])  # world x = 69 - i
+    nib.save(nib.Nifti1Image(img[::-1, :, None].astype(np.float32), affine), str(tmp_path / "slice.nii.gz"))
+    (tmp_path / "case.toml").write_text(CASE.replace('path = "img.npy"\nspacing = [1.0, 1.0]', 'path = "slice.nii.gz"'))
+    out = tmp_path / "out"
+    p = mtled("run", str(tmp_path / "case.toml"), "--out", str(out), "--quiet", "--set", "solver.tolerance=0.02")
+    assert p.returncode == 0, p.stderr
+    disp, warped = nib.load(str(out / "displacement.nii.gz")), nib.load(str(out / "warped.nii.gz"))
+    assert disp.shape == (70, 56, 1, 2) and warped.shape == (70, 56, 1)
+    for f in (disp, warped, nib.load(str(out / "transform_itk.nii.gz"))):
+        np.testing.assert_allclose(f.affine, affine)
+    with h5py.File(out / "result.h5") as f:
+        field = f["field/displacement"][()]
+    np.testing.assert_allclose(np.asarray(disp.dataobj)[:, :, 0], np.nan_to_num(field).astype(np.float32))
+    field_itk = sitk.ReadImage(str(out / "transform_itk.nii.gz"), sitk.sitkVectorFloat64)
+    assert field_itk.GetDimension() == 2 and field_itk.GetNumberOfComponentsPerPixel() == 2
+    pre = sitk.ReadImage(str(tmp_path / "slice.nii.gz"), sitk.sitkFloat64)[:, :, 0]
+    resampled = sitk.GetArrayFromImage(sitk.Resample(pre, pre, sitk.DisplacementFieldTransform(field_itk), sitk.sitkLinear, 0.0)).T
+    w = np.asarray(warped.dataobj, np.float64)[:, :, 0]
+    np.testing.assert_allclose(resampled[1:-1, 1:-1], w[1:-1, 1:-1], rtol=0, atol=1e-4)  # intensities 0-1
+    assert np.abs(w - img[::-1]).max() > 0.1  # the image did move
+
+
 def test_warp_carries_images_labels_and_points_into_the_predicted_configuration(tmp_path, taichi_f64, capsys):
     """`mtled warp` on a 3D run (an LAS input): the preoperative image comes out as warped.nii.gz; a label map
     keeps its values and dtype; node positions move to where the run moved them."""
