@@ -320,6 +320,7 @@ def test_the_itk_transform_resamples_the_preoperative_image_to_warped(tmp_path, 
     assert np.median(np.linalg.norm(ras - X[moved], axis=1)) > 5 * np.median(err)
 
 
+@pytest.mark.slow
 def test_a_2d_nifti_case_gets_nifti_outputs_and_a_2d_itk_transform(tmp_path):
     """A 2D case stored as a one-slice NIfTI (LAS: x flipped) gets displacement.nii.gz, warped.nii.gz and
     transform_itk.nii.gz with the input's affine and voxel order; ITK reads the transform as 2D, and resampling
