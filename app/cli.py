@@ -124,6 +124,9 @@ def cmd_sweep(args):
             traceback.print_exc()
         print(f"error: sweep: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as exc:  # the cluster is shut down by then; the runs that finished keep their folders
+        print(f"error: interrupted; the runs complete in {out} are kept, and the same command resumes the sweep", file=sys.stderr)
+        return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
     return 0
 
 

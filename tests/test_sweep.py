@@ -294,3 +294,38 @@ def test_a_sweep_on_an_existing_dask_scheduler_gives_the_serial_sweep(tiny):
     err = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(err) == 1 and "--scheduler tcp://127.0.0.1:9: cannot connect" in err[0], p.stderr
     assert {f.name: f.read_bytes() for f in remote.iterdir() if f.is_file()} == before  # the earlier sweep's files kept
+
+
+@pytest.mark.slow
+def test_a_terminated_sweep_stops_its_workers_and_resumes(tiny):
+    """SIGTERM to a Dask sweep while its workers run: exit 143 with one error line saying how to go on, no worker
+    process left, and the same command then completes, running only what was not complete."""
+    out = tiny / "terminated"
+    args = [sys.executable, "-m", "fuzzy_mtled.app", "sweep", str(tiny / "case.toml"), "--vary",
+            "materials.tumour.E=" + ",".join(str(e) for e in range(3000, 9000, 250)), "--set", "solver.tolerance=0.002",
+            "--set", "discretisation.node_spacing=3.0", "--set", "discretisation.cell_size=2.0", "--out", str(out),
+            "--quiet", "--workers", "2"]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=mtled_env())
+    workers = set()
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and p.poll() is None and not (out / "run002" / "result.h5").exists():
+            time.sleep(0.05)
+        assert p.poll() is None, "the sweep ended before it could be stopped"
+        workers = {int(lk.read_text() or 0) for lk in out.glob("run*/.mtled.lock")} - {0}
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert p.returncode == 143 and len(lines) == 1 and "the same command resumes" in lines[0], err
+    time.sleep(2)
+    assert not [w for w in workers if os.path.exists(f"/proc/{w}") and open(f"/proc/{w}/stat").read().split(")")[1].split()[0] != "Z"]
+    done = {d.name for d in out.glob("run*") if (d / "result.h5").exists()}
+    assert 3 <= len(done) < 24
+    again = subprocess.run([a for a in args if a != "--quiet"], capture_output=True, text=True, env=mtled_env(), timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert f"{len(done)} of 24 runs already complete" in again.stderr
+    assert len(_rows(out)) == 24 and all(r["status"] == "converged" for r in _rows(out))
