@@ -60,9 +60,14 @@ class Image:
         voxel order -> the canonical grid."""
         if self.to_input_ornt is None:
             return a
-        from nibabel.orientations import apply_orientation, ornt_transform
+        from nibabel.orientations import apply_orientation
 
-        back = ornt_transform(self.to_input_ornt, np.array([[0, 1], [1, 1], [2, 1]], dtype=float))
+        # to_input_ornt sends canonical axis i to the file's axis T[i, 0], flipped where T[i, 1] = -1: the inverse
+        # sends the file's axis T[i, 0] back to i with the same flip
+        T = np.asarray(self.to_input_ornt)
+        back = np.zeros_like(T, dtype=float)
+        for i, (axis, flip) in enumerate(T):
+            back[int(axis)] = (i, flip)
         a = np.asarray(a)
         if self.dim == 2:
             return apply_orientation(a[:, :, None], back)[:, :, 0]

@@ -283,6 +283,26 @@ def test_a_freesurfer_mgz_reads_as_the_same_nifti(tmp_path):
     np.testing.assert_array_equal(m.to_input(m.data), a)
 
 
+@pytest.mark.parametrize("order", [(0, 1, 2), (1, 0, 2), (2, 0, 1)])
+def test_from_input_undoes_to_input_for_flipped_and_permuted_files(tmp_path, order):
+    """A NIfTI stored with its axes flipped and permuted: the file's array comes back to the canonical grid the
+    model uses (from_input), and goes out again to the file's voxel order (to_input)."""
+    import nibabel as nib
+
+    from fuzzy_mtled.preprocessing.image import load_image
+
+    A = np.zeros((4, 4))
+    A[[0, 1, 2], list(order)] = [-2.0, 2.0, 2.5]  # world axis k along the file's axis order[k]; x flipped
+    A[:3, 3], A[3, 3] = [30.0, -20.0, -10.0], 1.0
+    a = np.random.default_rng(0).random((10, 12, 14)).astype(np.float32)
+    nib.save(nib.Nifti1Image(a, A), str(tmp_path / "t1.nii.gz"))
+    m = load_image(str(tmp_path / "t1.nii.gz"))
+    np.testing.assert_array_equal(m.from_input(a), m.data)
+    np.testing.assert_array_equal(m.to_input(m.from_input(a)), a)
+    field = np.random.default_rng(1).random(a.shape + (3,))
+    np.testing.assert_array_equal(m.to_input(m.from_input(field)), field)
+
+
 def test_an_nrrd_in_lps_reads_as_the_same_nifti(tmp_path):
     """NRRD as 3D Slicer writes it (LPS space, space directions and origin) gives the grid, data, orientation
     and RAS affine of the NIfTI of the same image."""
