@@ -220,7 +220,10 @@ def build_parser():
                     "solver.tolerance=0.005, 'classes.names=[\"a\", \"b\"]'); repeatable; see docs/case-file.md")
     QUIET = dict(action="store_true", help="no progress on stderr")
 
-    def live(parser):
+    def run_options(parser):
+        """What demo and run share: --set, --quiet, and live streaming to a viewer."""
+        parser.add_argument("--set", **SET)
+        parser.add_argument("--quiet", **QUIET)
         g = parser.add_mutually_exclusive_group()
         g.add_argument("--viewer", action="store_true", help="open a rerun viewer and stream the run to it while it solves")
         g.add_argument("--connect", nargs="?", const=VIEWER_URL, metavar="URL",
@@ -231,17 +234,13 @@ def build_parser():
     d.add_argument("--3d", dest="three_d", action="store_true",
                    help="the 3D case instead: the MNI152 volume at 2 mm (app/data/demo3d.toml; about 90 s on 2 cores)")
     d.add_argument("--out", metavar="DIR", help="output folder (default out/demo, with --3d out/demo3d)")
-    d.add_argument("--set", **SET)
-    d.add_argument("--quiet", **QUIET)
-    live(d)
+    run_options(d)
     r = sub.add_parser("run", help="one simulation",
                        description="One simulation: DIR/result.h5, recording.rrd and model.vtu (NIfTI-like inputs: also "
                                    "displacement.nii.gz, warped.nii.gz and transform_itk.nii.gz).")
     r.add_argument("case", metavar="CASE.toml", help="the case file (docs/case-file.md)")
     r.add_argument("--out", metavar="DIR", help="output folder (default out/<case name>); one run at a time")
-    r.add_argument("--set", **SET)
-    r.add_argument("--quiet", **QUIET)
-    live(r)
+    run_options(r)
     s = sub.add_parser("sweep", help="a parameter study: a grid (--vary) or Monte Carlo draws (--sample), on Dask if asked",
                        description="A parameter study. Each run writes DIR/<run-id>/ (result.h5, model.vtu, NIfTI for "
                                    "NIfTI inputs); the sweep writes DIR/sweep.csv (one row per run, with its status), "
