@@ -132,10 +132,10 @@ class Recorder:
         if dim == 3:  # world millimetres are RAS: x right, y anterior, z superior (up)
             self.rec.log(f"{prefix}model", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
-    def _img(self, name, volume, depth=False, vmax=None, static=False):
+    def _img(self, name, volume, depth=False, static=False):
         a = display_slice(volume, self.dim, self.slice_index).astype(np.float32)
         if depth:  # rerun's own colour map and value range: the viewer shows the value under the cursor
-            rng = [0.0, float(vmax if vmax else max(np.nanmax(a), 1e-9))]
+            rng = [0.0, float(max(np.nanmax(a), 1e-9))]
             self.rec.log(f"{self.prefix}image/{name}", rr.DepthImage(np.nan_to_num(a), meter=1.0, colormap="turbo", depth_range=rng), static=static)
         else:
             self.rec.log(f"{self.prefix}image/{name}", rr.Image(a), static=static)
