@@ -102,7 +102,7 @@ class Recorder:
     The convergence series are logged as DESIGN names them (mm) and, for the default view, as log10 of mm under
     ``convergence/log10/`` beside the tolerance (the viewer's plots have no log axis; on a linear one the first
     steps' millimetres hide the tail that decides convergence). 2D model views draw +y upwards like the image
-    views (:func:`display_slice`). The end-of-run images are static, so a viewer shows them at any time.
+    views (:func:`display_slice`), by a mirror transform on the model's entities: their data stay world mm. The end-of-run images are static, so a viewer shows them at any time.
     """
 
     def __init__(self, path: str, dim: int, prefix: str = "", app_id: str = "fuzzy-mtled", stream=None, classes=(),
@@ -131,6 +131,9 @@ class Recorder:
                                                                             widths=1.0 if key == "tolerance" else 2.0), static=True)
         if dim == 3:  # world millimetres are RAS: x right, y anterior, z superior (up)
             self.rec.log(f"{prefix}model", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        else:  # rerun's 2D views draw +y downwards; the image views show anterior up: the same by a mirror, the data in mm
+            for name in ("nodes", "displacement"):
+                self.rec.log(f"{prefix}model/{name}", rr.Transform3D(mat3x3=[[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]]), static=True)
 
     def _img(self, name, volume, depth=False, static=False):
         a = display_slice(volume, self.dim, self.slice_index).astype(np.float32)
@@ -165,10 +168,9 @@ class Recorder:
         self.rec.set_time("step", sequence=step)
         mag = np.linalg.norm(displacement, axis=1)
         colors = colormap(mag, vmax)
-        if self.dim == 2:
-            flip = np.array([1.0, -1.0])  # rerun's 2D views draw +y downwards; the image views show anterior up
-            self.rec.log(f"{self.prefix}model/nodes", rr.Points2D(nodes * flip, colors=colors, radii=0.8))
-            self.rec.log(f"{self.prefix}model/displacement", rr.Arrows2D(origins=nodes * flip, vectors=displacement * flip, colors=colors))
+        if self.dim == 2:  # world mm; drawn anterior up by the mirror logged in __init__
+            self.rec.log(f"{self.prefix}model/nodes", rr.Points2D(nodes, colors=colors, radii=0.8))
+            self.rec.log(f"{self.prefix}model/displacement", rr.Arrows2D(origins=nodes, vectors=displacement, colors=colors))
         else:
             self.rec.log(f"{self.prefix}model/nodes", rr.Points3D(nodes, colors=colors, radii=0.8))
             self.rec.log(f"{self.prefix}model/displacement", rr.Arrows3D(origins=nodes, vectors=displacement, colors=colors))

@@ -51,11 +51,15 @@ def test_run_writes_results_and_recording(tiny):
     # the end-of-run images are static: a viewer that opens the recording at step 0 shows them
     for path in ("/image/displacement_magnitude", "/image/warped"):
         assert rec.stream().filter(content=path, is_static=True).to_chunks(), path
-    # the 2D model is drawn anterior up, as the image views are: +y of the model is -y on rerun's 2D canvas
+    # the 2D model is drawn anterior up, as the image views are: its points are world mm, and a static mirror
+    # y -> -y on the entity turns them over on rerun's 2D canvas (whose +y points down)
     last = rec.stream().filter(content="/model/nodes", is_static=False).to_chunks()[-1].to_record_batch()
     shown = np.array(pc.list_flatten(last.column("Points2D:positions")).to_pylist()[-N:])
     with h5py.File(out / "result.h5") as f:
-        np.testing.assert_allclose(shown, f["nodes/position"][()] * [1.0, -1.0], rtol=1e-6)
+        np.testing.assert_allclose(shown, f["nodes/position"][()], rtol=1e-6)
+    mirror = rec.stream().filter(content="/model/nodes", is_static=True).to_chunks()[0].to_record_batch()
+    m = np.array(pc.list_flatten(mirror.column("Transform3D:mat3x3")).to_pylist()).reshape(3, 3)
+    np.testing.assert_array_equal(np.diag(m), [1.0, -1.0, 1.0])
 
 
 def _series(rec, entity):
