@@ -110,8 +110,14 @@ def nearest_in(points: np.ndarray, x: np.ndarray, surface: np.ndarray, nodes: np
     ``nodes`` (N,) bool. With the contact nodes these are the contact points: the skull holds the approximated
     position of every one of them, not only of the contact nodes (between nodes a node spacing apart the
     approximated surface would otherwise bulge through the skull); with the loaded nodes, the loaded surface."""
-    surf = np.flatnonzero(surface)
-    if not np.any(nodes) or len(surf) == 0 or len(points) == 0:
+    if not np.any(nodes) or not np.any(surface) or len(points) == 0:
         return np.zeros(len(points), bool)
+    return np.asarray(nodes)[nearest_surface_node(points, x, surface)]
+
+
+def nearest_surface_node(points: np.ndarray, x: np.ndarray, surface: np.ndarray) -> np.ndarray:
+    """(K,) int: the index (into ``x`` (N, d) mm) of the surface node (``surface`` (N,) bool) nearest each of
+    ``points`` (K, d) mm."""
+    surf = np.flatnonzero(surface)
     _, near = cKDTree(x[surf]).query(points)
-    return np.asarray(nodes)[surf[near]]
+    return surf[np.asarray(near, np.int64)]

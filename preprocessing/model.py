@@ -61,6 +61,9 @@ class Model:
     classification: Classification | None = field(default=None)
     contact_points: np.ndarray | None = field(default=None)  # (K, d) float64 mm, surface quadrature points held by the skull
     contact_sf: mls.ShapeFunctions | None = field(default=None)  # at contact_points, values only
+    contact_weights: np.ndarray | None = field(default=None)  # (K,) float64 mm^(d-1), length / area of each contact point's element
+    contact_normals: np.ndarray | None = field(default=None)  # (K,) float64, outward unit normal of each contact point's element
+    contact_node: np.ndarray | None = field(default=None)  # (K,) int64, the contact node nearest each contact point (its patch)
     point_memberships: np.ndarray | None = field(default=None)  # (Q, C) float64, memberships at the integration points (eq. 12)
 
     @property
@@ -246,6 +249,7 @@ def build_model(
     surf = domain.surface
     bsf, bkept = mls.shape_functions(surf.points, cloud.positions, radii, domain=vis, gradients=False, drop_singular=True)
     bx, bva = surf.points[bkept], (surf.weights[:, None] * surf.normals)[bkept]
+    ba, bn = surf.weights[bkept], surf.normals[bkept]
     # the loaded part of the surface is integrated on the loaded nodes, where its reactions act (lumped_boundary);
     # the rest on the surface's own points (the contact points among them)
     on_loaded = boundary.nearest_in(bx, cloud.positions, cloud.surface, ld.loaded)
@@ -275,6 +279,7 @@ def build_model(
         )
     kx = bx[held]
     csf = _rows(bsf, held) if held.any() else None
+    knode = boundary.nearest_surface_node(kx, cloud.positions, cloud.surface) if held.any() else None
     return Model(
         dim=d,
         nodes=cloud.positions,
@@ -298,5 +303,8 @@ def build_model(
         classification=classification,
         contact_points=kx,
         contact_sf=csf,
+        contact_weights=ba[held] if held.any() else None,
+        contact_normals=bn[held] if held.any() else None,
+        contact_node=knode,
         point_memberships=u_q,
     )

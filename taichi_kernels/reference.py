@@ -47,44 +47,51 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
     return u + corr / sys.mass[:, None]
 
 
-def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, iterations: int = 2,
-                    lam: np.ndarray | None = None, primal: bool = False, flag: np.ndarray | None = None) -> np.ndarray:
-    """Frictionless rigid skull on approximated positions (see system.py): projected Gauss-Seidel over the
-    contact points, each moved along the skull normal (the multilinear interpolant of the distance field's
-    central-difference gradient, continuous across cells) by the mass-metric projection, by the change of
-    its accumulated correction lam_i = max(lam_i + gap_i, 0) [mm]; ``primal``: plain Kaczmarz instead (a
-    point moves only while it penetrates, lam_i += max(gap_i, 0)). ``lam`` (K,) carries the corrections
-    between the passes of one step (updated in place; default: zeros). Only the points flagged in ``near``
-    (K,) bool are swept (default: all). ``flag`` (K,) bool, the step's first pass: every point is visited and
-    flag[i] set to whether it lies within CONTACT_MARGIN of the skull when its turn comes (lam is zeroed)."""
-    if len(sys.kx) == 0:
+def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, lam: np.ndarray | None = None,
+                    flag: np.ndarray | None = None) -> np.ndarray:
+    """Frictionless rigid skull on approximated positions (see system.py): one projected Gauss-Seidel pass over the
+    contact patches in order. Patch g's mean gap g_g = sum_b w_b (d(x_b) - off_b) (d: the multilinear distance)
+    sets its accumulated correction lam_g = max(lam_g + g_g, 0) [mm], and its points' parameters move by the
+    change along each point's skull normal (the multilinear interpolant of the distance field's central-difference
+    gradient), through ``kcoef``. ``lam`` (G,) carries the corrections between the passes of one step (updated in
+    place; default: zeros). Only the patches flagged in ``near`` (G,) bool are swept (default: all). ``flag`` (G,)
+    bool, the step's first pass: every patch is visited, flag[g] set to whether its mean gap lies within
+    CONTACT_MARGIN of the skull when its turn comes or its lam (the last step's) is positive, and lam zeroed."""
+    G = len(sys.knode)
+    if G == 0:
         return u
     grid = sys.sdf_grid
     grads = np.gradient(grid, *sys.sdf_spacing)
-    lam = np.zeros(len(sys.kx)) if lam is None else lam
+    lam = np.zeros(G) if lam is None else lam
     u = u.copy()
-    for i in range(len(sys.kx)):
-        if near is not None and not near[i]:
+    for g in range(G):
+        if near is not None and not near[g]:
             continue
-        sl = slice(sys.kptr[i], sys.kptr[i + 1])
-        cols = sys.kidx[sl]
-        x = sys.kx[i] + sys.kphi[sl] @ u[cols]
-        for it in range(iterations):
+        gap, moves = 0.0, []
+        for b in range(sys.gptr[g], sys.gptr[g + 1]):
+            sl = slice(sys.kptr[b], sys.kptr[b + 1])
+            x = sys.kx[b] + sys.kphi[sl] @ u[sys.kidx[sl]]
             c = ((x - sys.sdf_origin) / sys.sdf_spacing)[:, None]
-            gap = ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[i]
-            if flag is not None and it == 0:
-                lam[i] = 0.0
-                flag[i] = gap > -CONTACT_MARGIN
-            new = lam[i] + max(gap, 0.0) if primal else max(lam[i] + gap, 0.0)
-            dl = new - lam[i]
-            if dl == 0.0:
-                break
-            lam[i] = new
+            gap += sys.kw[b] * (ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[b])
             n = np.array([ndimage.map_coordinates(gr, c, order=1, mode="nearest")[0] for gr in grads])
-            n /= max(np.linalg.norm(n), 1e-30)
-            u[cols] -= dl * sys.kcoef[sl, None] * n[None, :]
-            x = x - dl * n
+            moves.append((sl, n / max(np.linalg.norm(n), 1e-30)))
+        if flag is not None:
+            flag[g] = gap > -CONTACT_MARGIN or lam[g] > 0.0
+            lam[g] = 0.0
+        dl = max(lam[g] + gap, 0.0) - lam[g]
+        if dl == 0.0:
+            continue
+        lam[g] += dl
+        for sl, n in moves:
+            u[sys.kidx[sl]] -= dl * sys.kcoef[sl, None] * n[None, :]
     return u
+
+
+def patch_gaps(sys: System, u: np.ndarray) -> np.ndarray:
+    """(G,) mm: each contact patch's mean gap sum_b w_b gap_b (<= 0 where the skull holds it; see contact_gaps)."""
+    gap, _ = contact_gaps(sys, u)
+    patch = np.repeat(np.arange(len(sys.knode)), np.diff(sys.gptr))
+    return np.bincount(patch, weights=sys.kw * gap, minlength=len(sys.knode))
 
 
 def contact_positions(sys: System, u: np.ndarray) -> np.ndarray:
@@ -109,16 +116,17 @@ def contact_gaps(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gap, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
-def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: float):
-    """One damped explicit step (eq. 5) with essential BCs and contact. Returns (u_new, f, J, max|du|)."""
+def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: float, lam: np.ndarray | None = None):
+    """One damped explicit step (eq. 5) with essential BCs and contact. Returns (u_new, f, J, max|du|). ``lam``
+    (G,): the contact patches' corrections of the last step (which patches the skull held), updated in place to
+    this step's; default zeros (a first step)."""
     f, J = internal_forces(sys, u)
     u_new = u + alpha * (u - u_prev) + beta * f / sys.mass[:, None]
-    near = np.zeros(len(sys.kx), bool)  # flagged by the step's first pass
-    lam = np.zeros(len(sys.kx))  # the step's contact corrections, carried over the sweeps
+    near = np.zeros(len(sys.knode), bool)  # flagged by the step's first pass
+    lam = np.zeros(len(sys.knode)) if lam is None else lam  # the step's contact corrections, carried over the sweeps
     for sweep in range(PROJECTION_SWEEPS):  # alternating projections, as the kernel
         u_new = impose_essential(sys, u_new, ramp)
         for p in range(CONTACT_PASSES):
-            last = sweep == PROJECTION_SWEEPS - 1 and p == CONTACT_PASSES - 1
             first = sweep == 0 and p == 0
-            u_new = project_contact(sys, u_new, None if first else near, lam=lam, primal=last, flag=near if first else None)
+            u_new = project_contact(sys, u_new, None if first else near, lam=lam, flag=near if first else None)
     return u_new, f, J, float(np.abs(u_new - u).max())

@@ -45,8 +45,8 @@ FORCE_CHUNKS = 4  # CPU: contiguous blocks of integration points, each scatterin
 # bit, is the same on every machine
 
 
-# mm: what rounding may add to a contact point's gap bound (see _contact_point), generously: only points within it
-# of a pass's threshold look their distance up for nothing
+# mm: what rounding may add to a contact patch's gap bound (see _contact_patch), generously: only patches within it
+# of a pass's threshold look their distances up for nothing
 LOOKUP_SLACK = {"f64": 1e-9, "f32": 1e-3}
 
 
@@ -106,7 +106,8 @@ def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pair
     nhi = np.array([s.idx[s.ptr[cut[t]]:s.ptr[cut[t + 1]]].max(initial=-1) for t in range(T)], np.int64)
     nlo = np.minimum(nlo, nhi + 1)  # an empty chunk: an empty range
     noff = np.concatenate([[0], np.cumsum(nhi - nlo + 1)])
-    sizes = (s.dim, N, Q, nnz, len(s.bnode), len(s.bidx), len(s.cnode), len(s.cb), len(s.kx), len(s.kidx), len(s.sdf))
+    sizes = (s.dim, N, Q, nnz, len(s.bnode), len(s.bidx), len(s.cnode), len(s.cb), len(s.knode), len(s.kx), len(s.kidx),
+             len(s.sdf))
     key = (precision, on_cpu, int(max_steps), sizes, chunks, fused, serial_volume, serial_contact, int(noff[-1]),
            colours, n_colours if colours else 0)
     return Layout(serial_surface=bool(on_cpu), serial_volume=serial_volume, serial_contact=serial_contact, chunks=chunks,
@@ -120,12 +121,6 @@ def sdf_slopes(grid: np.ndarray, spacing) -> np.ndarray:
     convex combination of edge slopes. For a distance field L_a ~ 1."""
     g = np.asarray(grid, np.float64)
     return np.array([np.abs(np.diff(g, axis=a)).max(initial=0.0) / float(h) for a, h in enumerate(spacing)])
-
-
-def _pass_kind(sweep: int, p: int) -> tuple[bool, bool]:
-    """(primal, scan) of contact pass p of alternation ``sweep`` (see _constraints_body): the first pass scans,
-    the very last is plain Kaczmarz."""
-    return sweep == PROJECTION_SWEEPS - 1 and p == CONTACT_PASSES - 1, sweep == 0 and p == 0
 
 
 @ti.data_oriented
@@ -157,7 +152,7 @@ class TLEDSolver:
         self.np_real = np.float64 if precision == "f64" else np.float32
         self.d = d = s.dim
         self.max_steps = int(max_steps)
-        self.n_b, self.n_c, self.n_k = len(s.bnode), len(s.cnode), len(s.kx)
+        self.n_b, self.n_c, self.n_k, self.n_g = len(s.bnode), len(s.cnode), len(s.kx), len(s.knode)
         N, Q, nnz = s.n_nodes, s.n_points, len(s.idx)
         fb = ti.FieldsBuilder()
         i32 = ti.i32
@@ -192,23 +187,25 @@ class TLEDSolver:
         self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
         self.res, self.lam = field(ti.f64, (self.n_b, d)), field(ti.f64, (self.n_b, d))
         self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
-        self.koff = field(r, self.n_k)
+        self.koff, self.kw, self.gptr = field(r, self.n_k), field(r, self.n_k), field(i32, self.n_g + 1)
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
-        self.ksplit = field(i32, 2 * CONTACT_LEVELS + 1)  # 0, then the block ends of contact_schedule
-        # the colour sweep: the colours' starts, padded with n_k to whole launches of COLOURS_PER_LAUNCH
+        self.ksplit = field(i32, 2 * CONTACT_LEVELS + 1)  # 0, then the patch block ends of contact_schedule
+        # each contact point's approximated position and unit skull normal at the current pass [mm, -]
+        self.kxc, self.kn = field(ti.f64, self.n_k, d), field(ti.f64, self.n_k, d)
+        # the colour sweep: the colours' starts, padded with n_g to whole launches of COLOURS_PER_LAUNCH
         self.kcol = field(i32, -(-self.n_colours // COLOURS_PER_LAUNCH) * COLOURS_PER_LAUNCH + 1)
-        self.knear = field(i32, self.n_k)  # contact point within CONTACT_MARGIN of the skull this step
+        self.knear = field(i32, self.n_g)  # contact patch within CONTACT_MARGIN of the skull this step
         # the distance grid cell each contact point was in at the last scan, and a sink for the loads that bring
         # those cells back into the cache before the scan (_prefetch_cells)
         self.kcell = field(i32, self.n_k)
         self.kpf = field(r, (self.n_k + PREFETCH_BLOCK - 1) // PREFETCH_BLOCK)
-        # each contact point's accumulated correction within the step [mm] (>= 0, along the skull normal): the
+        # each contact patch's accumulated correction within the step [mm] (>= 0, along the skull normals): the
         # multiplier of the projected Gauss-Seidel contact (see _constraints)
-        self.klam = field(ti.f64, self.n_k)
+        self.klam = field(ti.f64, self.n_g)
         # each contact point's position at its last distance lookup [mm] and its gap there [mm], and the distance
         # grid's slope bound along each axis [mm/mm]: a point that cannot have reached the pass's threshold since
-        # then needs no lookup (_contact_point)
+        # then needs no lookup (_contact_patch)
         self.kxlook, self.kglook = field(ti.f64, self.n_k, d), field(ti.f64, self.n_k)
         self.sdf_slope = field(ti.f64, d)
         self.sdfg, self.sdf_shape = field(r, len(s.sdf), d + 1), field(i32, d)
@@ -254,7 +251,7 @@ class TLEDSolver:
             self._load(self.qT, rows[s.npair])
         self._load(self.ksplit, np.array([0, *s.ksplit], np.int32))
         if self.colours:
-            self._load(self.kcol, np.concatenate([s.kcolour, np.full(self.kcol.shape[0] - len(s.kcolour), self.n_k)]))
+            self._load(self.kcol, np.concatenate([s.kcolour, np.full(self.kcol.shape[0] - len(s.kcolour), self.n_g)]))
         for name, a in zip(("qcut", "nlo", "nhi", "noff"), (plan.cut, plan.nlo, plan.nhi, plan.noff)):
             self._load(getattr(self, name), a)
         grid = s.sdf_grid
@@ -264,7 +261,7 @@ class TLEDSolver:
         self._load(self.wmu, s.w * s.mu)
         self._load(self.wkappa, s.w * s.kappa)
         for name in ("ptr", "idx", "grad", "tgrad", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
-                     "cnode", "cptr", "cb", "cphi", "kx", "koff", "kptr", "kidx", "kphi", "kcoef",
+                     "cnode", "cptr", "cb", "cphi", "kx", "koff", "kw", "gptr", "kptr", "kidx", "kphi", "kcoef",
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
         self._load(self.ainv, s.ainv if self.n_b else np.zeros((d, 1, 1)))
@@ -454,68 +451,71 @@ class TLEDSolver:
         return x
 
     @ti.func
-    def _contact_point(self, i, o, primal: ti.template(), scan: ti.template()):
-        """Contact point i's projection in state slot o (see _constraints): up to two moves along the skull
-        normal, each by the change of its correction (projected Gauss-Seidel, or Kaczmarz when ``primal``).
-        ``scan``: the step's first pass, which visits every point, zeroes its correction and flags it near when
-        it lies within CONTACT_MARGIN of the skull; later passes skip the others. (A point beyond the margin
-        does not move in that pass either: its correction starts at 0 and its gap is negative.) Folding the
-        flagging into the first pass, instead of a parallel scan before it, saved 0.85 ms of the 3D step: the
-        near points' positions and distances were computed twice.
+    def _contact_patch(self, g, o, scan: ti.template()):
+        """Contact patch g's projection in state slot o (see _constraints): its mean gap sum_b w_b gap_b over its
+        points' approximated positions, then one projected Gauss-Seidel update of its correction,
+        lam <- max(lam + gap, 0), whose change moves each point's supporting parameters along the point's skull
+        normal (kcoef). ``scan``: the step's first pass, which visits every patch, zeroes its correction and flags
+        it near when its mean gap lies within CONTACT_MARGIN of the skull or the skull held it at the end of the
+        last step (its correction was positive); later passes skip the others. (A patch left out does not move in
+        that pass either: its correction starts at 0 and its gap is negative.) Why the held ones: the step's later
+        passes and its second essential-BC projection can move a patch by more than the margin, and a held patch
+        left out then (an oblique 3D block at the margin alone) met the skull every other step, chattering
+        0.1 mm a step.
 
-        A point whose gap lies below the pass's threshold (0; -CONTACT_MARGIN in the scan) stays where it is, and
-        is not near in the scan, when its correction is 0 (or the pass is the primal one). Its gap is bounded
-        without a lookup from the last one, kglook + sum_a L_a |x_a - kxlook_a| (sdf_slopes), so only the points
-        that the bound leaves above the threshold look their distance up. Exact: the same points move, by the
-        same lookups (fast_math=False: the 3D state bitwise equal after 60 steps; with fast math, LLVM contracts
-        the kernel differently, 2e-12 mm). A point the scan leaves out keeps its last kcell (only the prefetch
-        reads it). 3D MNI: 12.7 k of the scan's 32 k lookups and ~14 k of each later pass's 19.5 k are left out;
-        the constraints took 0.4-1.0 ms less a step at the converged state (medians of 60-100 steps, solvers side
-        by side in one process)."""
+        A patch whose correction is 0 and whose mean gap lies below the pass's threshold (0; -CONTACT_MARGIN in the
+        scan) stays where it is, and is not near in the scan. Its points' gaps are bounded without a lookup from
+        their last ones, kglook + sum_a L_a |x_a - kxlook_a| (sdf_slopes), and the patch looks its distances up
+        only when the weighted bound reaches the threshold: the same patches move, by the same lookups, as with
+        every lookup made (a skipped patch's normals are not needed: it does not move)."""
         d = ti.static(self.d)
         go = True
         if ti.static(not scan):
-            go = self.knear[i] != 0
+            go = self.knear[g] != 0
         if go:
-            x = self._contact_position(i, o)
+            b0, b1 = self.gptr[g], self.gptr[g + 1]
+            held = False  # the scan: the skull held the patch at the end of the last step
+            if ti.static(scan):
+                held = self.klam[g] > 0.0
+                self.klam[g] = 0.0
+            bound = ti.cast(0.0, ti.f64)
+            for b in range(b0, b1):
+                x = self._contact_position(b, o)
+                self.kxc[b] = x
+                e = self.kglook[b]
+                for a in ti.static(range(d)):
+                    e += self.sdf_slope[a] * ti.abs(x[a] - self.kxlook[b][a])
+                bound += self.kw[b] * e
+            threshold = -CONTACT_MARGIN if ti.static(scan) else 0.0
             look = True
-            if ti.static(primal or scan) or self.klam[i] == 0.0:  # a gap below the threshold leaves it where it is
-                bound = self.kglook[i]
-                for a in ti.static(range(d)):
-                    bound += self.sdf_slope[a] * ti.abs(x[a] - self.kxlook[i][a])
-                threshold = -CONTACT_MARGIN if ti.static(scan) else 0.0
-                if bound < threshold - ti.static(LOOKUP_SLACK[self.precision]):
-                    look = False
-                    if ti.static(scan):
-                        self.klam[i] = 0.0
-                        self.knear[i] = 0
-            for it in range(2):
-                if not look:
-                    break
-                val, g = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
-                gap = ti.cast(val - self.koff[i], ti.f64)
-                self.kglook[i] = gap
-                for a in ti.static(range(d)):
-                    self.kxlook[i][a] = x[a]
+            if not held and self.klam[g] == 0.0 and bound < threshold - ti.static(LOOKUP_SLACK[self.precision]):
+                look = False
                 if ti.static(scan):
-                    if it == 0:
-                        self.kcell[i] = self._sdf_cell(x)
-                        self.klam[i] = 0.0
-                        self.knear[i] = 1 if gap > -CONTACT_MARGIN else 0
-                lam_new = ti.max(self.klam[i] + gap, 0.0)
-                if ti.static(primal):
-                    lam_new = self.klam[i] + ti.max(gap, 0.0)
-                dl = lam_new - self.klam[i]
-                if dl == 0.0:
-                    break
-                self.klam[i] = lam_new
-                dx = ti.cast(dl * g / ti.max(g.norm(), 1e-30), ti.f64)
-                x -= dx
-                for k in range(self.kptr[i], self.kptr[i + 1]):
-                    j = self.kidx[k]
-                    for a in ti.static(range(d)):
-                        # not -=: in the parallel block loop Taichi would make that an atomic
-                        self.u[o, j][a] = self.u[o, j][a] - dx[a] * self.kcoef[k]
+                    self.knear[g] = 0
+            if look:
+                gap = ti.cast(0.0, ti.f64)
+                for b in range(b0, b1):
+                    x = self.kxc[b]
+                    val, n = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                    gb = ti.cast(val - self.koff[b], ti.f64)
+                    self.kglook[b] = gb
+                    self.kxlook[b] = x
+                    if ti.static(scan):
+                        self.kcell[b] = self._sdf_cell(x)
+                    self.kn[b] = ti.cast(n / ti.max(n.norm(), 1e-30), ti.f64)
+                    gap += self.kw[b] * gb
+                if ti.static(scan):
+                    self.knear[g] = 1 if gap > -CONTACT_MARGIN or held else 0
+                dl = ti.max(self.klam[g] + gap, 0.0) - self.klam[g]
+                if dl != 0.0:
+                    self.klam[g] += dl
+                    for b in range(b0, b1):
+                        dx = dl * self.kn[b]
+                        for k in range(self.kptr[b], self.kptr[b + 1]):
+                            j = self.kidx[k]
+                            for a in ti.static(range(d)):
+                                # not -=: in the parallel block loop Taichi would make that an atomic
+                                self.u[o, j][a] = self.u[o, j][a] - dx[a] * self.kcoef[k]
 
     @ti.func
     def _constraints_body(self, step, c, o, ramp):
@@ -528,7 +528,7 @@ class TLEDSolver:
         for _sweep in ti.static(range(PROJECTION_SWEEPS)):
             self._ebc_body(o, ramp)
             for _pass in ti.static(range(CONTACT_PASSES)):
-                self._contact_pass(o, ti.static(_pass_kind(_sweep, _pass)[0]), ti.static(_pass_kind(_sweep, _pass)[1]))
+                self._contact_pass(o, ti.static(_sweep == 0 and _pass == 0))
         self._change_body(step, c, o)
 
     @ti.func
@@ -564,33 +564,30 @@ class TLEDSolver:
                 u[o, j][a] += acc / mass[j]
 
     @ti.func
-    def _contact_pass(self, o, primal: ti.template(), scan: ti.template()):
-        """One pass of the frictionless rigid-skull contact over the points, in index order (Gauss-Seidel: each
-        point sees the corrections of the points before it): serially, or the pairs of blocks of
+    def _contact_pass(self, o, scan: ti.template()):
+        """One pass of the frictionless rigid-skull contact over the patches, in index order (Gauss-Seidel: each
+        patch sees the corrections of the patches before it): serially, or the pairs of blocks of
         contact_schedule two at a time (they share no parameter, so this is still Gauss-Seidel in index order),
         then the rest. A coloured model on a GPU sweeps colour by colour instead (_contact_colours).
 
-        The step's first pass (``scan``) visits every point and flags those within CONTACT_MARGIN of the skull;
-        the later passes sweep only those. Projected Gauss-Seidel on each point's correction within the step,
-        lam <- max(lam + gap, 0): a point that a neighbour's correction pulled off the skull is moved back
-        toward it, so the step lands near the *nearest* feasible state, whatever the predictor's push (Kaczmarz
-        alone lands on a feasible one that depends on it: the contact rattled at a longer time step). The last
-        pass of the last alternation (``primal``) is plain Kaczmarz, lam += max(gap, 0), which leaves no point
-        inside the skull."""
-        n_k = ti.static(self.n_k)
+        The step's first pass (``scan``) visits every patch and flags those within CONTACT_MARGIN of the skull;
+        the later passes sweep only those. Projected Gauss-Seidel on each patch's correction within the step,
+        lam <- max(lam + gap, 0) (Hildreth's method): a patch that a neighbour's correction pulled off the skull
+        is moved back toward it, so the step lands near the nearest feasible state (the mass-metric projection)."""
+        n_g = ti.static(self.n_g)
         if ti.static(self.serial_contact):  # one thread: the same order in one loop (a third of the code
             ti.loop_config(serialize=True)  # to compile, or to load from the cache: 0.5 s of the demo)
-            for i in range(n_k):
-                self._contact_point(i, o, primal, scan)
+            for g in range(n_g):
+                self._contact_patch(g, o, scan)
         else:
             for level in ti.static(range(CONTACT_LEVELS)):
                 ti.loop_config(block_dim=1)
                 for h in range(2):
-                    for i in range(self.ksplit[2 * level + h], self.ksplit[2 * level + h + 1]):
-                        self._contact_point(i, o, primal, scan)
+                    for g in range(self.ksplit[2 * level + h], self.ksplit[2 * level + h + 1]):
+                        self._contact_patch(g, o, scan)
             ti.loop_config(serialize=True)
-            for i in range(self.ksplit[2 * CONTACT_LEVELS], n_k):
-                self._contact_point(i, o, primal, scan)
+            for g in range(self.ksplit[2 * CONTACT_LEVELS], n_g):
+                self._contact_patch(g, o, scan)
 
     @ti.func
     def _sdf_cell(self, x):
@@ -646,14 +643,14 @@ class TLEDSolver:
         self._ebc_body(o, ramp)
 
     @ti.kernel
-    def _contact_colours(self, o: ti.i32, first: ti.i32, primal: ti.template(), scan: ti.template()):
+    def _contact_colours(self, o: ti.i32, first: ti.i32, scan: ti.template()):
         """Colours first .. first + COLOURS_PER_LAUNCH - 1 of a coloured model (system.contact_colours), one
         after the other, each colour's points at once (they share no parameter: the same result as sweeping
         them in index order). One launch holds several colours (each its own parallel loop) so that a pass
         costs ~n_colours / COLOURS_PER_LAUNCH launches, not n_colours."""
         for cc in ti.static(range(COLOURS_PER_LAUNCH)):
-            for i in range(self.kcol[first + cc], self.kcol[first + cc + 1]):
-                self._contact_point(i, o, primal, scan)
+            for g in range(self.kcol[first + cc], self.kcol[first + cc + 1]):
+                self._contact_patch(g, o, scan)
 
     @ti.kernel
     def _change(self, step: ti.i32, c: ti.i32, o: ti.i32):
@@ -664,9 +661,8 @@ class TLEDSolver:
         for sweep in range(PROJECTION_SWEEPS):
             self._ebc(o, ramp)
             for p in range(CONTACT_PASSES):
-                primal, scan = _pass_kind(sweep, p)
                 for first in range(0, self.n_colours, COLOURS_PER_LAUNCH):
-                    self._contact_colours(o, first, primal, scan)
+                    self._contact_colours(o, first, sweep == 0 and p == 0)
         self._change(step, c, o)
 
     @ti.func

@@ -34,6 +34,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 
 # alternations of the essential-BC and contact projections per step (kernel and reference). Two, not three:
 # the third cost 1.5 ms of the 3D step's 10.7 ms of constraints, and dropping it moved the converged
@@ -86,18 +87,22 @@ class System:
     cptr: np.ndarray  # (K+1,) int32
     cb: np.ndarray  # (nnzC,) int32, row b of Phi_B
     cphi: np.ndarray  # (nnzC,) Phi_bj
-    # contact
-    knode: np.ndarray  # (Kn,) int32, contact nodes
-    kx: np.ndarray  # (Kc, d) mm, reference positions of the contact points (contact nodes, or surface points)
+    # contact: patches (one per contact node, see contact_groups) of contact points, stored patch by patch
+    knode: np.ndarray  # (G,) int32, the contact node of each patch, in Gauss-Seidel order
+    gptr: np.ndarray  # (G+1,) int32, patch g holds contact points gptr[g]:gptr[g+1]
+    kx: np.ndarray  # (Kc, d) mm, reference positions of the contact points
+    kw: np.ndarray  # (Kc,) share of each point in its patch's mean gap (length / area fractions, sum 1 per patch)
     koff: np.ndarray  # (Kc,) mm, allowed signed distance of each contact point (initial value, >= 0)
     kptr: np.ndarray  # (Kc+1,) int32, CSR of the contact points' rows of Phi (approximated positions)
     kidx: np.ndarray  # (nnzK,) int32
     kphi: np.ndarray  # (nnzK,) Phi_pk
-    kcoef: np.ndarray  # (nnzK,) mm/mm, share of a unit correction of point p taken by parameter k (sum_k Phi_pk c_pk = 1)
-    # (2 CONTACT_LEVELS,) int32: the ends of the contact point blocks of contact_schedule, swept pair by pair, the two
+    # (nnzK,) mm/mm: w_p Phi_pk / (m_k D_g), parameter k's move per unit correction of point p's patch g, along p's
+    # normal (the mass-metric projection onto the patch's constraint, contact_groups)
+    kcoef: np.ndarray
+    # (2 CONTACT_LEVELS,) int32: the ends of the patch blocks of contact_schedule, swept pair by pair, the two
     # blocks of a pair in parallel (they share no parameter), then the rest; index order is Gauss-Seidel order
     ksplit: np.ndarray
-    # (n_colours + 1,) int32: where the points are in colour order (build_system's colour_contact, for a GPU), the
+    # (n_colours + 1,) int32: where the patches are in colour order (build_system's colour_contact, for a GPU), the
     # start of each colour (contact_colours); (0,) in nested-dissection order
     kcolour: np.ndarray
     # the skull: its signed distance on a grid
@@ -146,26 +151,41 @@ def ebc_inverse(A: np.ndarray) -> np.ndarray:
         return np.linalg.inv(A)
 
 
-def contact_rows(model, mass, node_phi, contact):
-    """Contact points (K, d) mm, their rows of Phi (CSR) and each entry's share of a correction.
+def contact_groups(model, mass, node_phi, contact):
+    """The contact points grouped into patches, one per contact node, and the patches' constraint rows.
 
-    The points are the model's contact points (surface quadrature points; the contact nodes for a model that
-    has none). A correction of point p's approximated position is spread over its supporting parameters in
-    the mass metric, c_pk = (Phi_pk / m_k) / sum_l Phi_pl^2 / m_l: the smallest change of kinetic energy
-    that moves the point (an impulse through the shape functions). Then the reactions are Phi_K^T n lambda,
-    the Lagrange multipliers of the constraint on approximated positions, and a constrained equilibrium is a
-    fixed point of predictor and projection. (Correcting each node through its own parameter alone is
-    not: its fixed points move with the damping.)"""
+    Returns (kx (K, d) mm, Phi (CSR (K, N)), w (K,), group (K,) int, D (G,) 1/mass, gnode (G,) int): the
+    points (the model's contact points, the surface elements' midpoints / centroids nearest a contact node; the
+    contact nodes themselves for a model that has none), their rows of Phi (approximated positions), each point's
+    share of its patch's length / area (w, summing to 1 over a patch), its patch, and per patch
+    D_g = sum_k |sum_(b in g) w_b n_b Phi_bk|^2 / m_k (reference normals n_b): the change of the patch's mean
+    gap per unit of its correction along the mass metric.
+
+    Why patches (a mortar-type constraint, one multiplier per contact node): the skull holds each patch's
+    *mean* signed distance, g_j = sum_(b in j) w_b d(x_b) <= 0, so the contact pressure is one value per contact
+    node spread over its patch. One constraint per surface element (every voxel, against one node per node
+    spacing) over-determines the surface: the Gauss-Seidel projection then has no exact fixed point, and its
+    few passes left the walls of a confined block 0.05-0.17 mm off the skull, chattering in 3D. A linear field
+    on a flat wall satisfies every patch exactly, and a uniform pressure is one multiplier per patch."""
     csf = getattr(model, "contact_sf", None)
     if csf is not None:
         Phi, kx = csf.matrix(model.n_nodes).tocsr(), model.contact_points
+        w, nrm, owner = model.contact_weights, model.contact_normals, model.contact_node
     else:
         Phi, kx = node_phi[contact], model.nodes[contact]
+        w, nrm, owner = np.ones(len(contact)), model.normals[contact], contact.astype(np.int64)
     Phi.sort_indices()
+    gnode, group = np.unique(np.asarray(owner, np.int64), return_inverse=True)
+    group = group.astype(np.int64)
+    area = np.bincount(group, weights=w, minlength=len(gnode))
+    w = np.asarray(w, np.float64) / area[group]
     rows = np.repeat(np.arange(Phi.shape[0]), np.diff(Phi.indptr))
-    wk = Phi.data / mass[Phi.indices]
-    norm = np.bincount(rows, weights=Phi.data * wk, minlength=Phi.shape[0])
-    return kx, Phi, wk / norm[rows]
+    G = len(gnode)
+    D = np.zeros(G)
+    for a in range(model.dim):  # sum_k (sum_b w_b n_ba Phi_bk)^2 / m_k, component by component
+        Ga = sparse.csr_matrix((w[rows] * nrm[rows, a] * Phi.data, (group[rows], Phi.indices)), shape=(G, Phi.shape[1]))
+        D += np.asarray(Ga.multiply(Ga) @ (1.0 / mass)).ravel()
+    return kx, Phi, w, group, D, gnode
 
 
 def _bisect(kx: np.ndarray, inc) -> tuple[np.ndarray, np.ndarray]:
@@ -288,16 +308,27 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     touched = np.flatnonzero(np.diff(PhiT.indptr) > 0).astype(np.int32)
     sub = PhiT[touched]
     contact = np.flatnonzero(model.loading.contact).astype(np.int32)
-    kx, PhiK, kcoef = contact_rows(model, mass, node_phi, contact)
+    kx, PhiK, kw, group, D, gnode = contact_groups(model, mass, node_phi, contact)
+    G, K = len(gnode), len(kx)
+    # the patches' parameter incidence and centres: the Gauss-Seidel schedule orders patches, not points
+    member = sparse.csr_matrix((np.ones(K), (group, np.arange(K))), shape=(G, K))
+    inc = (member @ PhiK).tocsr()
+    inc.sort_indices()
+    centre = (member @ kx) / np.maximum(np.bincount(group, minlength=G), 1)[:, None] if G else np.zeros((0, d))
     if colour_contact:
-        perm, kcolour = contact_colours(PhiK)
-        ksplit = np.full(2 * CONTACT_LEVELS, len(kx), np.int32)  # no blocks: a CPU sweeps them serially, in colour order
+        perm, kcolour = contact_colours(inc)
+        ksplit = np.full(2 * CONTACT_LEVELS, G, np.int32)  # no blocks: a CPU sweeps them serially, in colour order
     else:
-        perm, ksplit = contact_schedule(kx, PhiK)
+        perm, ksplit = contact_schedule(centre, inc)
         kcolour = np.zeros(0, np.int32)
-    coef = PhiK.copy()
-    coef.data = kcoef
-    kx, PhiK, kcoef = kx[perm], PhiK[perm], coef[perm].data  # row slicing keeps each row's entries in order
+    rank = np.empty(G, np.int64)
+    rank[perm] = np.arange(G)
+    order = np.argsort(rank[group], kind="stable")  # the points patch by patch, in the schedule's order
+    kx, PhiK, kw, gsorted = kx[order], PhiK[order], kw[order], rank[group[order]]
+    gptr = np.concatenate([[0], np.cumsum(np.bincount(gsorted, minlength=G))]).astype(np.int32)
+    rows = np.repeat(np.arange(K), np.diff(PhiK.indptr))
+    kcoef = kw[rows] * PhiK.data / (mass[PhiK.indices] * np.maximum(D[perm], 1e-300)[gsorted[rows]])
+    contact = gnode[perm].astype(np.int32)
     koff = np.maximum(model.domain.skull_distance(kx), 0.0) if len(kx) else np.zeros(0)
     return System(
         dim=d,
@@ -325,6 +356,8 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         cb=sub.indices.astype(np.int32),
         cphi=sub.data.astype(np.float64),
         knode=contact,
+        gptr=gptr,
+        kw=kw,
         koff=koff,
         kptr=PhiK.indptr.astype(np.int32),
         kidx=PhiK.indices.astype(np.int32),
