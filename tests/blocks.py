@@ -66,7 +66,10 @@ def write_block_case(folder, block: Block, spacing: float, discretisation: dict 
     its top-face CSV and a case file in ``folder``; one tissue class. Returns the case file's path."""
     d = len(block.size)
     half = np.abs(block.R) @ (block.size / 2) + 4 * spacing  # the box's world bounding box plus a margin
-    n = np.ceil(2 * half / spacing).astype(int) + 1
+    # an even number of voxels a side: the voxel centres lie at half-integer multiples of the spacing from the centre,
+    # so a face at a whole multiple (an axis-aligned box of whole voxels) lies between two rows of centres, where
+    # the mask's smooth surface puts it
+    n = 2 * np.ceil(half / spacing).astype(int) + 2
     origin = block.centre - (n - 1) / 2 * spacing
     grids = np.meshgrid(*[origin[a] + spacing * np.arange(n[a]) for a in range(d)], indexing="ij")
     x = np.stack(grids, -1).reshape(-1, d)

@@ -84,28 +84,44 @@ def test_a_translation_of_the_whole_surface_is_reproduced(tmp_path, taichi_f64, 
     np.testing.assert_allclose(u, np.broadcast_to(t, u.shape), atol=1e-6, rtol=0)
 
 
-def _confined(tmp_path, angles, size=(80.0, 60.0), voxel=1.0, delta=3.0):
-    """A 2D block whose top face is pushed in by ``delta`` mm, the other faces on the frictionless skull, at the
-    default settings: errors [mm] at the nodes at least two voxels from the block's edges."""
-    block = Block(size, rotation(2, angles), delta)
+def _confined(tmp_path, dim, angles, delta, size=None, voxel=1.0):
+    """A block whose top face is pushed in by ``delta`` mm, the other faces on the frictionless skull, at the
+    default settings: (converged, errors [mm] at the nodes at least two voxels from the block's edges)."""
+    size = size or ((80.0, 60.0) if dim == 2 else (40.0, 30.0, 30.0))
+    block = Block(size, rotation(dim, angles), delta)
     path = write_block_case(str(tmp_path / "confined"), block, voxel)
     _, X, u, converged = _run(path, tmp_path / "confined-out")
     far = block.faces_near(X, 2 * voxel) <= 1
     return converged, np.linalg.norm(u - block.exact(X), axis=1)[far]
 
 
-def test_confined_compression_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
-    """The default settings on the axis-aligned block: measured 0.075 mm mean and 0.42 mm at most (at 30 degrees
-    0.063 and 0.36 mm), the largest errors on the walls next to the corners. What is left is the contact's fixed
-    point (see the strict xfail below and docs/solver.md)."""
-    converged, err = _confined(tmp_path, [0.0])
-    assert converged
-    assert err.mean() <= 0.09 and err.max() <= 0.45, (err.mean(), err.max())
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known defect (docs/solver.md, Contact): the "
-                   "contact's few Gauss-Seidel passes leave the fixed point off the constrained equilibrium by the "
-                   "predictor's push, 0.05-0.17 mm at the held walls")
-def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):
-    converged, err = _confined(tmp_path, [0.0])
+@pytest.mark.parametrize("angle", [0.0, 30.0, 52.0])
+def test_confined_compression_at_small_strain_meets_the_patch_test_bar(tmp_path, taichi_f64, angle):
+    """80 x 60 mm, 1 mm voxels, top pushed in 0.3 mm (0.5 % strain): measured 0.0010 / 0.014, 0.0015 / 0.017 and
+    0.0031 / 0.028 mm (mean / max) at 0, 30 and 52 degrees."""
+    converged, err = _confined(tmp_path, 2, [angle], 0.3)
     assert converged and err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
+
+
+def test_confined_compression_at_five_percent_strain_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
+    """The same block pushed in 3 mm: measured 0.018 mm mean and 0.33 mm at most (0.016 / 0.29 at 30 degrees,
+    0.014 / 0.22 at 52), the largest errors a sliding of the walls' nodes near the rounded corners (docs/solver.md)."""
+    converged, err = _confined(tmp_path, 2, [0.0], 3.0)
+    assert converged
+    assert err.mean() <= 0.025 and err.max() <= 0.4, (err.mean(), err.max())
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known defect (docs/solver.md, Contact): at 5 % strain "
+                   "the walls' nodes near the block's rounded corners slide 0.2-0.3 mm")
+def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):
+    converged, err = _confined(tmp_path, 2, [0.0], 3.0)
+    assert converged and err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
+
+
+def test_oblique_3d_block_in_frictionless_walls_converges(tmp_path, taichi_f64):
+    """40 x 30 x 30 mm, 2 mm voxels, rotated 20 / 15 / 10 degrees about z, y, x, top pushed in 1.5 mm (5 % strain),
+    default settings: converged in 675 steps, 0.091 mm mean and 0.56 mm at most off uniaxial strain (the oblique
+    walls' surface keeps a ripple of the staircase, docs/solver.md)."""
+    converged, err = _confined(tmp_path, 3, [20.0, 15.0, 10.0], 1.5, voxel=2.0)
+    assert converged
+    assert err.mean() <= 0.11 and err.max() <= 0.7, (err.mean(), err.max())
