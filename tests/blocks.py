@@ -51,13 +51,23 @@ class Block:
         gap = self.size / 2 - np.abs(self.local(x))
         return (gap <= distance).sum(axis=1)
 
-    def top_points(self, step):
-        """(n, d) mm: a grid of points over the top face, ``step`` mm apart."""
+    def loaded_points(self, step, depth):
+        """(n, d) mm: a grid of points ``step`` mm apart over the top face and over the strips of the side faces
+        within ``depth`` mm of it. A surface node within the loading's match distance of the top face may lie on a
+        side face's top strip (or on the rounded edge between): listing the exact field there too makes every
+        loaded node take the exact displacement, not the top face's."""
         d = len(self.size)
-        axes = [np.arange(-s / 2, s / 2 + 1e-9, step) for s in self.size[:-1]]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d - 1)
-        local = np.concatenate([grid, np.full((len(grid), 1), self.size[-1] / 2)], axis=1)
-        return local @ self.R.T + self.centre
+        half = self.size / 2
+        pts = []
+        for axis in range(d):  # the top face (axis d-1, high side), then both sides of every other axis
+            for side in ((1.0,) if axis == d - 1 else (-1.0, 1.0)):
+                axes = [np.arange(-half[a], half[a] + 1e-9, step) for a in range(d) if a != axis]
+                grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d - 1)
+                local = np.insert(grid, axis, side * half[axis], axis=1)
+                if axis != d - 1:
+                    local = local[local[:, -1] >= half[-1] - depth]
+                pts.append(local)
+        return np.concatenate(pts) @ self.R.T + self.centre
 
 
 def write_block_case(folder, block: Block, spacing: float, discretisation: dict | None = None,
@@ -79,8 +89,9 @@ def write_block_case(folder, block: Block, spacing: float, discretisation: dict 
     os.makedirs(folder, exist_ok=True)
     np.save(os.path.join(folder, "block.npy"), image)
     np.save(os.path.join(folder, "mask.npy"), inside.astype(np.uint8))
-    pts = block.top_points(0.5 * spacing)
-    vec = np.tile(-block.delta * block.R[:, -1], (len(pts), 1))
+    depth = match_distance if match_distance is not None else (discretisation or {}).get("node_spacing", 3.0)
+    pts = block.loaded_points(0.5 * spacing, depth + spacing)
+    vec = block.exact(pts)
     names = ["x", "y", "z"][:d] + ["ux", "uy", "uz"][:d]
     np.savetxt(os.path.join(folder, "top.csv"), np.concatenate([pts, vec], axis=1), delimiter=",",
                header=",".join(names), comments="")

@@ -89,39 +89,42 @@ def _confined(tmp_path, dim, angles, delta, size=None, voxel=1.0):
     default settings: (converged, errors [mm] at the nodes at least two voxels from the block's edges)."""
     size = size or ((80.0, 60.0) if dim == 2 else (40.0, 30.0, 30.0))
     block = Block(size, rotation(dim, angles), delta)
-    path = write_block_case(str(tmp_path / "confined"), block, voxel)
+    # the CSV lists the exact field on the top face and the side faces' top strips; the nodes within a voxel of
+    # them take it, the rest of the surface is on the skull
+    path = write_block_case(str(tmp_path / "confined"), block, voxel, match_distance=voxel)
     _, X, u, converged = _run(path, tmp_path / "confined-out")
     far = block.faces_near(X, 2 * voxel) <= 1
     return converged, np.linalg.norm(u - block.exact(X), axis=1)[far]
 
 
-@pytest.mark.parametrize("angle", [0.0, 30.0, 52.0])
-def test_confined_compression_at_small_strain_meets_the_patch_test_bar(tmp_path, taichi_f64, angle):
-    """80 x 60 mm, 1 mm voxels, top pushed in 0.3 mm (0.5 % strain): measured 0.0010 / 0.014, 0.0015 / 0.017 and
-    0.0031 / 0.028 mm (mean / max) at 0, 30 and 52 degrees."""
-    converged, err = _confined(tmp_path, 2, [angle], 0.3)
+@pytest.mark.parametrize("dim, angles", [(2, [0.0]), (2, [30.0]), (2, [52.0]), (3, [20.0, 15.0, 10.0])])
+def test_confined_compression_at_small_strain_meets_the_patch_test_bar(tmp_path, taichi_f64, dim, angles):
+    """0.5 % strain: 80 x 60 mm, 1 mm voxels, top pushed in 0.3 mm, measured 0.0009 / 0.011, 0.0014 / 0.017 and
+    0.0031 / 0.029 mm (mean / max) at 0, 30 and 52 degrees; 40 x 30 x 30 mm, 2 mm voxels, rotated 20 / 15 / 10
+    degrees about z, y, x, top pushed in 0.15 mm, 0.0057 / 0.035 mm."""
+    converged, err = _confined(tmp_path, dim, angles, 0.3 if dim == 2 else 0.15, voxel=1.0 if dim == 2 else 2.0)
     assert converged and err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
 
 
 def test_confined_compression_at_five_percent_strain_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
-    """The same block pushed in 3 mm: measured 0.018 mm mean and 0.33 mm at most (0.016 / 0.29 at 30 degrees,
-    0.014 / 0.22 at 52), the largest errors a sliding of the walls' nodes near the rounded corners (docs/solver.md)."""
+    """The 2D block pushed in 3 mm: measured 0.018 mm mean and 0.33 mm at most (0.016 / 0.29 at 30 degrees,
+    0.014 / 0.22 at 52), the largest errors a sliding of the walls' nodes next to the bottom corners, where two
+    walls meet (docs/solver.md, Contact)."""
     converged, err = _confined(tmp_path, 2, [0.0], 3.0)
     assert converged
     assert err.mean() <= 0.025 and err.max() <= 0.4, (err.mean(), err.max())
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason="known defect (docs/solver.md, Contact): at 5 % strain "
-                   "the walls' nodes near the block's rounded corners slide 0.2-0.3 mm")
+                   "and nu = 0.49 the walls' nodes next to the corners where two walls meet slide 0.2-0.3 mm")
 def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):
     converged, err = _confined(tmp_path, 2, [0.0], 3.0)
     assert converged and err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
 
 
 def test_oblique_3d_block_in_frictionless_walls_converges(tmp_path, taichi_f64):
-    """40 x 30 x 30 mm, 2 mm voxels, rotated 20 / 15 / 10 degrees about z, y, x, top pushed in 1.5 mm (5 % strain),
-    default settings: converged in 675 steps, 0.091 mm mean and 0.56 mm at most off uniaxial strain (the oblique
-    walls' surface keeps a ripple of the staircase, docs/solver.md)."""
+    """The 3D block pushed in 1.5 mm (5 % strain), default settings: converged in 550 steps, 0.072 mm mean and
+    0.47 mm at most off uniaxial strain."""
     converged, err = _confined(tmp_path, 3, [20.0, 15.0, 10.0], 1.5, voxel=2.0)
     assert converged
-    assert err.mean() <= 0.11 and err.max() <= 0.7, (err.mean(), err.max())
+    assert err.mean() <= 0.09 and err.max() <= 0.6, (err.mean(), err.max())
