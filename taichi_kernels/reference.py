@@ -48,12 +48,12 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
 
 
 def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, lam: np.ndarray | None = None,
-                    flag: np.ndarray | None = None) -> np.ndarray:
+                    flag: np.ndarray | None = None, normals: np.ndarray | None = None) -> np.ndarray:
     """Frictionless rigid skull on approximated positions (see system.py): one projected Gauss-Seidel pass over the
     contact patches in order. Patch g's mean gap g_g = sum_b w_b (d(x_b) - off_b) (d: the multilinear distance)
     sets its accumulated correction lam_g = max(lam_g + g_g, 0) [mm], and its points' parameters move by the
-    change along each point's skull normal (the multilinear interpolant of the distance field's central-difference
-    gradient), through ``kcoef``. ``lam`` (G,) carries the corrections between the passes of one step (updated in
+    change along each point's ``normals`` (K, d) (the skull normals at the end of the last step, contact_normals;
+    default: the reference normals), through ``kcoef``. ``lam`` (G,) carries the corrections between the passes of one step (updated in
     place; default: zeros). Only the patches flagged in ``near`` (G,) bool are swept (default: all). ``flag`` (G,)
     bool, the step's first pass: every patch is visited, flag[g] set to whether its mean gap lies within
     CONTACT_MARGIN of the skull when its turn comes or its lam (the last step's) is positive, and lam zeroed."""
@@ -61,8 +61,8 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
     if G == 0:
         return u
     grid = sys.sdf_grid
-    grads = np.gradient(grid, *sys.sdf_spacing)
     lam = np.zeros(G) if lam is None else lam
+    normals = sys.kn0 if normals is None else normals
     u = u.copy()
     for g in range(G):
         if near is not None and not near[g]:
@@ -73,8 +73,7 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
             x = sys.kx[b] + sys.kphi[sl] @ u[sys.kidx[sl]]
             c = ((x - sys.sdf_origin) / sys.sdf_spacing)[:, None]
             gap += sys.kw[b] * (ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[b])
-            n = np.array([ndimage.map_coordinates(gr, c, order=1, mode="nearest")[0] for gr in grads])
-            moves.append((sl, n / max(np.linalg.norm(n), 1e-30)))
+            moves.append((sl, normals[b]))
         if flag is not None:
             flag[g] = gap > -CONTACT_MARGIN or lam[g] > 0.0
             lam[g] = 0.0
@@ -116,10 +115,21 @@ def contact_gaps(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gap, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
-def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: float, lam: np.ndarray | None = None):
+def contact_normals(sys: System, u: np.ndarray, near: np.ndarray, normals: np.ndarray) -> None:
+    """Set ``normals`` (K, d) of the points of the patches flagged ``near`` (G,) to the unit skull normal at their
+    approximated positions (the multilinear interpolant of the distance field's central-difference gradient)."""
+    _, n = contact_gaps(sys, u)
+    patch = np.repeat(np.arange(len(sys.knode)), np.diff(sys.gptr))
+    sel = near[patch]
+    normals[sel] = n[sel]
+
+
+def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: float, lam: np.ndarray | None = None,
+                    normals: np.ndarray | None = None):
     """One damped explicit step (eq. 5) with essential BCs and contact. Returns (u_new, f, J, max|du|). ``lam``
-    (G,): the contact patches' corrections of the last step (which patches the skull held), updated in place to
-    this step's; default zeros (a first step)."""
+    (G,): the contact patches' corrections of the last step (which patches the skull held), ``normals`` (K, d):
+    the contact points' skull normals at the end of the last step; both updated in place to this step's (default:
+    zeros and the reference normals, a first step)."""
     f, J = internal_forces(sys, u)
     u_new = u + alpha * (u - u_prev) + beta * f / sys.mass[:, None]
     near = np.zeros(len(sys.knode), bool)  # flagged by the step's first pass
@@ -128,5 +138,8 @@ def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: flo
         u_new = impose_essential(sys, u_new, ramp)
         for p in range(CONTACT_PASSES):
             first = sweep == 0 and p == 0
-            u_new = project_contact(sys, u_new, None if first else near, lam=lam, flag=near if first else None)
+            u_new = project_contact(sys, u_new, None if first else near, lam=lam, flag=near if first else None,
+                                    normals=normals)
+    if normals is not None:
+        contact_normals(sys, u_new, near, normals)
     return u_new, f, J, float(np.abs(u_new - u).max())

@@ -191,7 +191,8 @@ class TLEDSolver:
         self.kptr, self.kidx, self.kphi = field(i32, self.n_k + 1), field(i32, len(s.kidx)), field(r, len(s.kphi))
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
         self.ksplit = field(i32, 2 * CONTACT_LEVELS + 1)  # 0, then the patch block ends of contact_schedule
-        # each contact point's approximated position and unit skull normal at the current pass [mm, -]
+        # each contact point's approximated position at the current pass [mm], and the unit skull normal at its
+        # position at the end of the last step (the direction of its corrections, _contact_patch)
         self.kxc, self.kn = field(ti.f64, self.n_k, d), field(ti.f64, self.n_k, d)
         # the colour sweep: the colours' starts, padded with n_g to whole launches of COLOURS_PER_LAUNCH
         self.kcol = field(i32, -(-self.n_colours // COLOURS_PER_LAUNCH) * COLOURS_PER_LAUNCH + 1)
@@ -292,6 +293,7 @@ class TLEDSolver:
         self.u.fill(0)
         self.f.fill(0)
         self.klam.fill(0)
+        self._load(self.kn, self.sys.kn0)
         self.kcell.fill(0)
         self.kxlook.fill(0)
         self.kglook.fill(np.inf)  # no lookup yet: no bound
@@ -454,8 +456,8 @@ class TLEDSolver:
     def _contact_patch(self, g, o, scan: ti.template()):
         """Contact patch g's projection in state slot o (see _constraints): its mean gap sum_b w_b gap_b over its
         points' approximated positions, then one projected Gauss-Seidel update of its correction,
-        lam <- max(lam + gap, 0), whose change moves each point's supporting parameters along the point's skull
-        normal (kcoef). ``scan``: the step's first pass, which visits every patch, zeroes its correction and flags
+        lam <- max(lam + gap, 0), whose change moves each point's supporting parameters along the skull normal at
+        the point's position at the end of the last step (kcoef; _contact_normals). ``scan``: the step's first pass, which visits every patch, zeroes its correction and flags
         it near when its mean gap lies within CONTACT_MARGIN of the skull or the skull held it at the end of the
         last step (its correction was positive); later passes skip the others. (A patch left out does not move in
         that pass either: its correction starts at 0 and its gap is negative.) Why the held ones: the step's later
@@ -496,13 +498,12 @@ class TLEDSolver:
                 gap = ti.cast(0.0, ti.f64)
                 for b in range(b0, b1):
                     x = self.kxc[b]
-                    val, n = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                    val, _n = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                     gb = ti.cast(val - self.koff[b], ti.f64)
                     self.kglook[b] = gb
                     self.kxlook[b] = x
                     if ti.static(scan):
                         self.kcell[b] = self._sdf_cell(x)
-                    self.kn[b] = ti.cast(n / ti.max(n.norm(), 1e-30), ti.f64)
                     gap += self.kw[b] * gb
                 if ti.static(scan):
                     self.knear[g] = 1 if gap > -CONTACT_MARGIN or held else 0
@@ -529,7 +530,21 @@ class TLEDSolver:
             self._ebc_body(o, ramp)
             for _pass in ti.static(range(CONTACT_PASSES)):
                 self._contact_pass(o, ti.static(_sweep == 0 and _pass == 0))
+        self._contact_normals(o)
         self._change_body(step, c, o)
+
+    @ti.func
+    def _contact_normals(self, o):
+        """The skull normal at each point of the near patches at the end of the step (slot o), the direction of
+        its corrections in the next step (see _contact_patch)."""
+        d = ti.static(self.d)
+        ti.loop_config(serialize=self.serial_contact, block_dim=1)
+        for g in range(ti.static(self.n_g)):
+            if self.knear[g] != 0:
+                for b in range(self.gptr[g], self.gptr[g + 1]):
+                    x = self._contact_position(b, o)
+                    _val, n = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                    self.kn[b] = ti.cast(n / ti.max(n.norm(), 1e-30), ti.f64)
 
     @ti.func
     def _ebc_body(self, o, ramp):
@@ -656,6 +671,10 @@ class TLEDSolver:
     def _change(self, step: ti.i32, c: ti.i32, o: ti.i32):
         self._change_body(step, c, o)
 
+    @ti.kernel
+    def _normals(self, o: ti.i32):
+        self._contact_normals(o)
+
     def _constraints_coloured(self, step: int, c: int, o: int, ramp: float):
         """_constraints for the colour sweep: the same projections in the same order, from the host."""
         for sweep in range(PROJECTION_SWEEPS):
@@ -663,6 +682,7 @@ class TLEDSolver:
             for p in range(CONTACT_PASSES):
                 for first in range(0, self.n_colours, COLOURS_PER_LAUNCH):
                     self._contact_colours(o, first, sweep == 0 and p == 0)
+        self._normals(o)
         self._change(step, c, o)
 
     @ti.func

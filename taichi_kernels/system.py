@@ -92,6 +92,7 @@ class System:
     gptr: np.ndarray  # (G+1,) int32, patch g holds contact points gptr[g]:gptr[g+1]
     kx: np.ndarray  # (Kc, d) mm, reference positions of the contact points
     kw: np.ndarray  # (Kc,) share of each point in its patch's mean gap (length / area fractions, sum 1 per patch)
+    kn0: np.ndarray  # (Kc, d) the contact points' reference outward normals (the correction's first direction)
     koff: np.ndarray  # (Kc,) mm, allowed signed distance of each contact point (initial value, >= 0)
     kptr: np.ndarray  # (Kc+1,) int32, CSR of the contact points' rows of Phi (approximated positions)
     kidx: np.ndarray  # (nnzK,) int32
@@ -154,12 +155,12 @@ def ebc_inverse(A: np.ndarray) -> np.ndarray:
 def contact_groups(model, mass, node_phi, contact):
     """The contact points grouped into patches, one per contact node, and the patches' constraint rows.
 
-    Returns (kx (K, d) mm, Phi (CSR (K, N)), w (K,), group (K,) int, D (G,) 1/mass, gnode (G,) int): the
+    Returns (kx (K, d) mm, Phi (CSR (K, N)), w (K,), group (K,) int, D (G,) 1/mass, gnode (G,) int, n (K, d)): the
     points (the model's contact points, the surface elements' midpoints / centroids nearest a contact node; the
     contact nodes themselves for a model that has none), their rows of Phi (approximated positions), each point's
     share of its patch's length / area (w, summing to 1 over a patch), its patch, and per patch
     D_g = sum_k |sum_(b in g) w_b n_b Phi_bk|^2 / m_k (reference normals n_b): the change of the patch's mean
-    gap per unit of its correction along the mass metric.
+    gap per unit of its correction along the mass metric; n the points' reference outward normals.
 
     Why patches (a mortar-type constraint, one multiplier per contact node): the skull holds each patch's
     *mean* signed distance, g_j = sum_(b in j) w_b d(x_b) <= 0, so the contact pressure is one value per contact
@@ -185,7 +186,7 @@ def contact_groups(model, mass, node_phi, contact):
     for a in range(model.dim):  # sum_k (sum_b w_b n_ba Phi_bk)^2 / m_k, component by component
         Ga = sparse.csr_matrix((w[rows] * nrm[rows, a] * Phi.data, (group[rows], Phi.indices)), shape=(G, Phi.shape[1]))
         D += np.asarray(Ga.multiply(Ga) @ (1.0 / mass)).ravel()
-    return kx, Phi, w, group, D, gnode
+    return kx, Phi, w, group, D, gnode, np.asarray(nrm, np.float64)
 
 
 def _bisect(kx: np.ndarray, inc) -> tuple[np.ndarray, np.ndarray]:
@@ -308,7 +309,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     touched = np.flatnonzero(np.diff(PhiT.indptr) > 0).astype(np.int32)
     sub = PhiT[touched]
     contact = np.flatnonzero(model.loading.contact).astype(np.int32)
-    kx, PhiK, kw, group, D, gnode = contact_groups(model, mass, node_phi, contact)
+    kx, PhiK, kw, group, D, gnode, knormal = contact_groups(model, mass, node_phi, contact)
     G, K = len(gnode), len(kx)
     # the patches' parameter incidence and centres: the Gauss-Seidel schedule orders patches, not points
     member = sparse.csr_matrix((np.ones(K), (group, np.arange(K))), shape=(G, K))
@@ -325,6 +326,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     rank[perm] = np.arange(G)
     order = np.argsort(rank[group], kind="stable")  # the points patch by patch, in the schedule's order
     kx, PhiK, kw, gsorted = kx[order], PhiK[order], kw[order], rank[group[order]]
+    kn0 = knormal[order]
     gptr = np.concatenate([[0], np.cumsum(np.bincount(gsorted, minlength=G))]).astype(np.int32)
     rows = np.repeat(np.arange(K), np.diff(PhiK.indptr))
     kcoef = kw[rows] * PhiK.data / (mass[PhiK.indices] * np.maximum(D[perm], 1e-300)[gsorted[rows]])
@@ -357,6 +359,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         cphi=sub.data.astype(np.float64),
         knode=contact,
         gptr=gptr,
+        kn0=kn0,
         kw=kw,
         koff=koff,
         kptr=PhiK.indptr.astype(np.int32),
