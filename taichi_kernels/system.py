@@ -7,27 +7,24 @@
 * **Gather lists** (node -> its pairs, ``nptr``/``npair``): the GPU's force pass writes w_q P_q per point and
   node j sums its own pairs in a fixed order, so forces are bitwise reproducible (no atomics); the CPU's
   scatters per chunk of points instead (taichi_kernels/solver.py).
-* **Contact schedule**: the contact points are stored in nested-dissection order (``contact_schedule``), so
+* **Contact schedule**: the contact patches are stored in nested-dissection order (``contact_schedule``), so
   the Gauss-Seidel sweep runs two parameter-disjoint blocks at a time.
 * **Exact essential BCs**: MLS does not interpolate, so the constraint is on the *approximated*
   displacement at each loaded node b, sum_j Phi_bj u_j = ubar_b. After each explicit update the
   nodal parameters are projected onto that constraint in the metric of M,
   u <- u + M^-1 Phi_B^T (Phi_B M^-1 Phi_B^T)^-1 (ubar - Phi_B u). At a fixed point M^-1 f lies in the
   range of M^-1 Phi_B^T, i.e. the constrained equilibrium (Lagrange multipliers = reactions).
-* **Contact** on approximated positions: every contact point p (the smooth surface's element midpoints or centroids
-  next to contact nodes) must keep x_p = X_p + sum_k Phi_pk u_k inside the skull (signed distance <= its
-  initial offset). A penetrating point is moved back along the skull normal by the mass-metric projection
-  onto its constraint (see ``contact_rows``), one point after the other (Gauss-Seidel, so a point sees its
-  neighbours' corrections); CONTACT_PASSES passes in each of the PROJECTION_SWEEPS alternations with the
-  essential BCs. Each point keeps the step's accumulated correction lam >= 0 and moves by its change,
-  lam <- max(lam + gap, 0) (projected Gauss-Seidel on the multipliers, Hildreth's method): a point that a
-  neighbour's correction pulled off the skull is moved back toward it. The very last pass is plain Kaczmarz
-  (move only while penetrating), which ends the step feasible. Kaczmarz alone lands on *a* feasible point,
-  not the nearest, so its fixed point depends on the size of the predictor's push beta M^-1 f: the converged
-  state moved 0.013 mm with dt / sqrt(2), and at a 1.65x longer step the contact nodes rattled (a cycle of
-  ~0.015 mm per step that both termination checks missed). Holding the faces, not only the nodes
-  a node spacing apart, keeps the approximated surface from
-  bulging through the skull between nodes.
+* **Contact** on approximated positions, one constraint per contact node (``contact_groups``): the contact
+  points (the smooth surface's element midpoints or centroids next to contact nodes) nearest a contact node form
+  its patch, and the skull holds the patch's mean signed distance, sum_b w_b d(x_b) <= 0, x_b = X_b + sum_k
+  Phi_bk u_k. A penetrating patch is moved back by the mass-metric projection onto its constraint, one patch
+  after the other (Gauss-Seidel, so a patch sees its neighbours' corrections); CONTACT_PASSES passes in each of
+  the PROJECTION_SWEEPS alternations with the essential BCs. Each patch keeps the step's accumulated correction
+  lam >= 0 and moves by its change, lam <- max(lam + gap, 0) (projected Gauss-Seidel on the multipliers,
+  Hildreth's method): a patch that a neighbour's correction pulled off the skull is moved back toward it. Every
+  correction runs along the skull normals at the points' positions at the end of the last step, so at a fixed
+  point the reactions are exactly along the constraints' gradients: the fixed point is a constrained
+  equilibrium whatever the predictor's push (docs/solver.md, Contact).
 """
 from __future__ import annotations
 
@@ -36,22 +33,18 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 
-# alternations of the essential-BC and contact projections per step (kernel and reference). Two, not three:
-# the third cost 1.5 ms of the 3D step's 10.7 ms of constraints, and dropping it moved the converged
-# approximated displacement by at most 1.4e-4 mm (demo) and 1.8e-3 mm (3D MNI, tolerance 0.01 mm), with
-# the same step counts (850, 775); one alone leaves the curved-wall test's slow fight
+# alternations of the essential-BC and contact projections per step (kernel and reference): the essential-BC
+# projection moves contact nodes in the loaded nodes' supports, and the second alternation lets the contact
+# answer it within the step (one alone leaves a slowly decaying fight between them: the curved-wall test)
 PROJECTION_SWEEPS = 2
-# passes over the contact points per alternation: projected Gauss-Seidel on the step's corrections, then in the
-# last pass of the last alternation plain Kaczmarz (feasibility). Measured: one PGS pass per
-# alternation (no Kaczmarz) left the phantom and curved-wall tests 0.003-0.015 mm inside the skull; two,
-# ending with Kaczmarz, hold them within 1e-3 mm, as three do, and the verify cases converge in 1150 / 875 /
-# 1175 steps (2000 / 1325 / 1900 with Kaczmarz alone, which needed the point-wise time-step bound). They cost
-# the 3D step ~8 ms (42 -> 51 ms, same hour)
+# passes over the contact patches per alternation (projected Gauss-Seidel on the step's corrections). The passes
+# set how far a held patch's mean gap stays off zero at the fixed point (what the projection leaves): measured
+# 0.002-0.008 mm with two
 CONTACT_PASSES = 2
-# mm: a step sweeps only the contact points this close to the skull after its first essential-BC projection;
-# one step moves a point by well under this (a point it misses is caught by the next step's scan)
+# mm: a step sweeps only the contact patches whose mean gap lies within this of the skull after its first
+# essential-BC projection, or that it held at the end of the last step (a patch it misses is caught by the next step's scan)
 CONTACT_MARGIN = 0.05
-# levels of nested dissection of the contact points (contact_schedule): pairs of blocks the kernel sweeps two at a time
+# levels of nested dissection of the contact patches (contact_schedule): pairs of blocks the kernel sweeps two at a time
 CONTACT_LEVELS = 2
 
 

@@ -107,24 +107,66 @@ def test_confined_compression_at_small_strain_meets_the_patch_test_bar(tmp_path,
 
 
 def test_confined_compression_at_five_percent_strain_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
-    """The 2D block pushed in 3 mm: measured 0.018 mm mean and 0.33 mm at most (0.016 / 0.29 at 30 degrees,
-    0.014 / 0.22 at 52), the largest errors a sliding of the walls' nodes next to the bottom corners, where two
-    walls meet (docs/solver.md, Contact)."""
+    """The 2D block pushed in 3 mm: measured 0.010 mm mean and 0.12 mm at most (0.014 / 0.13 at 30 degrees,
+    0.013 / 0.12 at 52), the largest next to the bottom corners, where two walls meet: the rounded edges change
+    the answer (see the FE comparison below)."""
     converged, err = _confined(tmp_path, 2, [0.0], 3.0)
     assert converged
-    assert err.mean() <= 0.025 and err.max() <= 0.4, (err.mean(), err.max())
+    assert err.mean() <= 0.013 and err.max() <= 0.15, (err.mean(), err.max())
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known defect (docs/solver.md, Contact): at 5 % strain "
-                   "and nu = 0.49 the walls' nodes next to the corners where two walls meet slide 0.2-0.3 mm")
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="at 5 % strain the block's rounded edges change the "
+                   "answer: an FE model of the same surface lies 0.0057 / 0.088 mm from uniaxial strain (docs/solver.md)")
 def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):
     converged, err = _confined(tmp_path, 2, [0.0], 3.0)
     assert converged and err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
 
 
 def test_oblique_3d_block_in_frictionless_walls_converges(tmp_path, taichi_f64):
-    """The 3D block pushed in 1.5 mm (5 % strain), default settings: converged in 550 steps, 0.072 mm mean and
-    0.47 mm at most off uniaxial strain."""
+    """The 3D block pushed in 1.5 mm (5 % strain), default settings: converged in 600 steps, 0.059 mm mean and
+    0.35 mm at most off uniaxial strain."""
     converged, err = _confined(tmp_path, 3, [20.0, 15.0, 10.0], 1.5, voxel=2.0)
     assert converged
-    assert err.mean() <= 0.09 and err.max() <= 0.6, (err.mean(), err.max())
+    assert err.mean() <= 0.075 and err.max() <= 0.45, (err.mean(), err.max())
+
+
+def _outline(surface) -> np.ndarray:
+    """(n, 2) mm: a 2D model's smooth surface (closed segments) as a counter-clockwise polygon."""
+    nxt = {int(a): int(b) for a, b in surface.elements}
+    first = int(surface.elements[0, 0])
+    chain, cur = [first], nxt[first]
+    while cur != first:
+        chain.append(cur)
+        cur = nxt[cur]
+    poly = surface.vertices[chain]
+    area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    return poly if area > 0 else poly[::-1]
+
+
+@pytest.mark.slow
+def test_confined_compression_agrees_with_fe_on_the_same_smooth_surface(tmp_path, taichi_f64):
+    """The 80 x 60 mm block pushed in 3 mm (5 % strain) against a finite-element model of the same geometry: quadratic
+    triangles meshed on the model's own smooth surface (chords 0.5 mm), that surface's distance as the skull, the
+    same exact field on the loaded nodes. The rounded corners make the geometry's answer differ from uniaxial strain
+    (the FE model: 0.0057 mm mean, 0.088 mm at most); the mesh-free model lies 0.0076 / 0.049 mm from it
+    (0.010 / 0.072 at 30 degrees, 0.0084 / 0.085 at 52)."""
+    from scipy.spatial import cKDTree
+
+    from fuzzy_mtled.app.verification.fe import FEModel, SplineField
+    from fuzzy_mtled.app.verification.geometry import Anatomy, curve_mesh
+
+    voxel = 1.0
+    block = Block((80.0, 60.0), rotation(2, [0.0]), 3.0)
+    path = write_block_case(str(tmp_path / "confined"), block, voxel, match_distance=voxel)
+    model = prepare(load_case(path)[0]).model
+    _, X, u, converged = _run(path, tmp_path / "confined-out")
+    assert converged
+    dom = model.domain
+    mesh = curve_mesh(Anatomy(brain=_outline(dom.surface), ventricles=(), tumour_centre=block.centre, tumour_radius=2.0), 4.0, 0.5)
+    tree = cKDTree(block.loaded_points(0.5 * voxel, 2 * voxel))
+    fem = FEModel(mesh, [0.0] + [3000.0] * 3, [0.3] + [0.49] * 3, SplineField(dom.skull, dom.sdf_origin, dom.spacing),
+                  lambda x: tree.query(x)[0] <= voxel, block.exact, order=2)
+    u_fe = fem.interpolate(fem.solve(), X)
+    far = block.faces_near(X, 2 * voxel) <= 1
+    err = np.linalg.norm(u - u_fe, axis=1)[far]
+    assert err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
