@@ -8,7 +8,7 @@ import numpy as np
 from scipy import ndimage
 
 from .neohookean import first_piola_kirchhoff
-from .system import CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_SWEEPS, System
+from .system import CONTACT_MARGIN, CONTACT_PASSES, NORMALS_EVERY, PROJECTION_SWEEPS, System
 
 
 def deformation_gradients(sys: System, u: np.ndarray) -> np.ndarray:
@@ -125,11 +125,12 @@ def contact_normals(sys: System, u: np.ndarray, near: np.ndarray, normals: np.nd
 
 
 def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: float, lam: np.ndarray | None = None,
-                    normals: np.ndarray | None = None):
+                    normals: np.ndarray | None = None, step: int = 0):
     """One damped explicit step (eq. 5) with essential BCs and contact. Returns (u_new, f, J, max|du|). ``lam``
     (G,): the contact patches' corrections of the last step (which patches the skull held), ``normals`` (K, d):
-    the contact points' skull normals at the end of the last step; both updated in place to this step's (default:
-    zeros and the reference normals, a first step)."""
+    the contact points' skull normals at the end of the last update; both updated in place, the normals at the end
+    of a step whose index ``step`` is a multiple of NORMALS_EVERY (default: zeros and the reference normals, a first
+    step)."""
     f, J = internal_forces(sys, u)
     u_new = u + alpha * (u - u_prev) + beta * f / sys.mass[:, None]
     near = np.zeros(len(sys.knode), bool)  # flagged by the step's first pass
@@ -140,6 +141,6 @@ def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: flo
             first = sweep == 0 and p == 0
             u_new = project_contact(sys, u_new, None if first else near, lam=lam, flag=near if first else None,
                                     normals=normals)
-    if normals is not None:
+    if normals is not None and step % NORMALS_EVERY == 0:
         contact_normals(sys, u_new, near, normals)
     return u_new, f, J, float(np.abs(u_new - u).max())

@@ -32,7 +32,7 @@ import numpy as np
 import taichi as ti
 
 from .physics import neo_hookean_pk2, sdf_sample
-from .system import CONTACT_LEVELS, CONTACT_MARGIN, CONTACT_PASSES, PROJECTION_SWEEPS, System
+from .system import CONTACT_LEVELS, CONTACT_MARGIN, CONTACT_PASSES, NORMALS_EVERY, PROJECTION_SWEEPS, System
 
 SERIAL_PAIRS = 200_000  # CPU: below this many support pairs a serial loop beats a parallel one (measured, 2 cores: the
 # 2D demo at 61 k pairs 0.59 ms serial against 1.14 ms parallel, 107 k 1.40 against 1.81, 236 k 2.23 against 2.25)
@@ -530,15 +530,16 @@ class TLEDSolver:
             self._ebc_body(o, ramp)
             for _pass in ti.static(range(CONTACT_PASSES)):
                 self._contact_pass(o, ti.static(_sweep == 0 and _pass == 0))
-        self._contact_normals(o)
+        if step % ti.static(NORMALS_EVERY) == 0:
+            self._contact_normals(o)
         self._change_body(step, c, o)
 
     @ti.func
     def _contact_normals(self, o):
         """The skull normal at each point of the near patches at the end of the step (slot o), the direction of
-        its corrections in the next step (see _contact_patch)."""
+        its corrections in the next NORMALS_EVERY steps (see _contact_patch)."""
         d = ti.static(self.d)
-        ti.loop_config(serialize=self.serial_contact, block_dim=1)
+        ti.loop_config(serialize=self.serial_contact)  # each patch writes its own points' normals: any order
         for g in range(ti.static(self.n_g)):
             if self.knear[g] != 0:
                 for b in range(self.gptr[g], self.gptr[g + 1]):
@@ -682,7 +683,8 @@ class TLEDSolver:
             for p in range(CONTACT_PASSES):
                 for first in range(0, self.n_colours, COLOURS_PER_LAUNCH):
                     self._contact_colours(o, first, sweep == 0 and p == 0)
-        self._normals(o)
+        if step % NORMALS_EVERY == 0:
+            self._normals(o)
         self._change(step, c, o)
 
     @ti.func

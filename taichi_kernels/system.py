@@ -44,6 +44,10 @@ CONTACT_PASSES = 2
 # mm: a step sweeps only the contact patches whose mean gap lies within this of the skull after its first
 # essential-BC projection, or that it held at the end of the last step (a patch it misses is caught by the next step's scan)
 CONTACT_MARGIN = 0.05
+# steps between two updates of the contact points' correction directions (the skull normals at the end of a step,
+# solver._contact_normals): at a fixed point every update gives the same normals, so the fixed point stays exact;
+# updating every step cost 18 ms of the 3D MNI step's ~50 (its 62 k contact points' positions and lookups)
+NORMALS_EVERY = 10
 # levels of nested dissection of the contact patches (contact_schedule): pairs of blocks the kernel sweeps two at a time
 CONTACT_LEVELS = 2
 

@@ -92,7 +92,7 @@ def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel, ste
     for n in range(steps):
         ramp = load_ramp(n, 25)
         sol.step(0.95, 0.5 * s.dt**2, ramp)
-        u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp, lam, normals)[0]
+        u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp, lam, normals, n)[0]
     gap, _ = reference.contact_gaps(s, u)
     assert (gap > -1e-3).sum() >= 5  # in contact
     # the 3D block's rounded top corners part from the skull (the 2D block's walls all stay held)

@@ -123,8 +123,8 @@ def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):
 
 
 def test_oblique_3d_block_in_frictionless_walls_converges(tmp_path, taichi_f64):
-    """The 3D block pushed in 1.5 mm (5 % strain), default settings: converged in 600 steps, 0.059 mm mean and
-    0.35 mm at most off uniaxial strain."""
+    """The 3D block pushed in 1.5 mm (5 % strain), default settings: converged, 0.059 mm mean and
+    0.35 mm at most off uniaxial strain (1425 steps)."""
     converged, err = _confined(tmp_path, 3, [20.0, 15.0, 10.0], 1.5, voxel=2.0)
     assert converged
     assert err.mean() <= 0.075 and err.max() <= 0.45, (err.mean(), err.max())
