@@ -52,7 +52,7 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
     """Frictionless rigid skull on approximated positions (see system.py): one projected Gauss-Seidel pass over the
     contact patches in order. Patch g's mean gap g_g = sum_b w_b (d(x_b) - off_b) (d: the multilinear distance)
     sets its accumulated correction lam_g = max(lam_g + g_g, 0) [mm], and its points' parameters move by the
-    change along each point's ``normals`` (K, d) (the skull normals at the end of the last step, contact_normals;
+    change along each point's ``normals`` (K, d) (the skull normals at the end of a recent step, contact_normals;
     default: the reference normals), through ``kcoef``. ``lam`` (G,) carries the corrections between the passes of one step (updated in
     place; default: zeros). Only the patches flagged in ``near`` (G,) bool are swept (default: all). ``flag`` (G,)
     bool, the step's first pass: every patch is visited, flag[g] set to whether its mean gap lies within

@@ -192,7 +192,7 @@ class TLEDSolver:
         self.kx, self.kcoef = field(ti.f64, (self.n_k, d)), field(r, len(s.kcoef))
         self.ksplit = field(i32, 2 * CONTACT_LEVELS + 1)  # 0, then the patch block ends of contact_schedule
         # each contact point's approximated position at the current pass [mm], and the unit skull normal at its
-        # position at the end of the last step (the direction of its corrections, _contact_patch)
+        # position at the end of a recent step (the direction of its corrections, _contact_patch)
         self.kxc, self.kn = field(ti.f64, self.n_k, d), field(ti.f64, self.n_k, d)
         # the colour sweep: the colours' starts, padded with n_g to whole launches of COLOURS_PER_LAUNCH
         self.kcol = field(i32, -(-self.n_colours // COLOURS_PER_LAUNCH) * COLOURS_PER_LAUNCH + 1)
@@ -457,8 +457,8 @@ class TLEDSolver:
         """Contact patch g's projection in state slot o (see _constraints): its mean gap sum_b w_b gap_b over its
         points' approximated positions, then one projected Gauss-Seidel update of its correction,
         lam <- max(lam + gap, 0), whose change moves each point's supporting parameters along the skull normal at
-        the point's position at the end of the last step (kcoef; _contact_normals). ``scan``: the step's first pass, which visits every patch, zeroes its correction and flags
-        it near when its mean gap lies within CONTACT_MARGIN of the skull or the skull held it at the end of the
+        the point's position at the end of a recent step (kcoef; _contact_normals). ``scan``: the step's first
+        pass, which visits every patch, zeroes its correction and flags it near when its mean gap lies within CONTACT_MARGIN of the skull or the skull held it at the end of the
         last step (its correction was positive); later passes skip the others. (A patch left out does not move in
         that pass either: its correction starts at 0 and its gap is negative.) Why the held ones: the step's later
         passes and its second essential-BC projection can move a patch by more than the margin, and a held patch

@@ -22,7 +22,7 @@
   the PROJECTION_SWEEPS alternations with the essential BCs. Each patch keeps the step's accumulated correction
   lam >= 0 and moves by its change, lam <- max(lam + gap, 0) (projected Gauss-Seidel on the multipliers,
   Hildreth's method): a patch that a neighbour's correction pulled off the skull is moved back toward it. Every
-  correction runs along the skull normals at the points' positions at the end of the last step, so at a fixed
+  correction runs along the skull normals at the points' positions at the end of a recent step, so at a fixed
   point the reactions are exactly along the constraints' gradients: the fixed point is a constrained
   equilibrium whatever the predictor's push (docs/solver.md, Contact).
 """
