@@ -46,7 +46,7 @@ SCHEMA = {
         "visibility": (bool, True),
         "material_sampling": (str, "nearest"),
         "refine_classes": (list, []),  # classes whose neighbourhood gets nodes at half the spacing (off: empty)
-        "refine_band": ((int, float), 6.0),  # mm around them
+        "refine_band": ((int, float), None),  # mm around them; absent: the coarse supports' radius, dilatation x node_spacing
     },
     "loading": {
         "type": (str, REQUIRED),
@@ -266,6 +266,8 @@ def _validate(case, path, names):
     for c in dis["refine_classes"]:
         if c not in names:
             raise InputError(f"{path}: [discretisation] refine_classes: {c!r} is not a class in {names}")
+    if "refine_band" not in dis:
+        dis["refine_band"] = float(dis["dilatation"] * dis["node_spacing"])
     if not (math.isfinite(dis["refine_band"]) and dis["refine_band"] > 0):
         raise InputError(f"{path}: [discretisation] refine_band = {dis['refine_band']}: must be > 0 mm")
     ld = case["loading"]

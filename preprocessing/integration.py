@@ -47,41 +47,35 @@ def _tensor_rule(n: int, d: int) -> tuple[np.ndarray, np.ndarray]:
     return ref, w
 
 
-def build_integration(domain: Domain, cell_size: float, gauss_per_cell: int = 1) -> IntegrationPoints:
+def _cell_points(domain: Domain, corner: np.ndarray, size: float, ref: np.ndarray, refw: np.ndarray, ids: np.ndarray):
+    """The points of the cells of edge ``size`` [mm] at ``corner`` (K, d) with the rule (ref, refw) on [0, 1]^d:
+    positions (P, d), weights (P,) mm^d, cell ids (P,) (``ids`` per cell) and a (P,) bool marking the points of
+    cut cells (whose weights are scaled afterwards)."""
     d = domain.dim
-    s = domain.surface
-    vox = domain.inside_voxels()
-    lo = np.minimum(vox.min(axis=0) - 0.5 * domain.spacing, s.vertices.min(axis=0))
-    hi = np.maximum(vox.max(axis=0) + 0.5 * domain.spacing, s.vertices.max(axis=0))
-    anchor = vox.min(axis=0) - 0.5 * domain.spacing
-    anchor = anchor - np.ceil((anchor - lo) / cell_size) * cell_size
-    ncell = np.ceil((hi - anchor) / cell_size).astype(np.int64)
-    corner = anchor + np.stack(np.unravel_index(np.arange(int(np.prod(ncell))), tuple(ncell)), 1) * cell_size
-    centre = corner + 0.5 * cell_size
+    centre = corner + 0.5 * size
     sdc = domain.signed_distance(centre)
-    half_diag = 0.5 * cell_size * np.sqrt(d)
+    half_diag = 0.5 * size * np.sqrt(d)
     full = sdc <= -half_diag
     cut = np.flatnonzero(~full & (sdc < half_diag))
     full = np.flatnonzero(full)
-    ref, refw = _tensor_rule(gauss_per_cell, d)
-    vol_cell = cell_size**d
+    vol_cell = size**d
     # full cells: the Gauss rule
-    pos_full = (corner[full][:, None, :] + ref[None] * cell_size).reshape(-1, d)
+    pos_full = (corner[full][:, None, :] + ref[None] * size).reshape(-1, d)
     w_full = np.tile(refw * vol_cell, len(full))
-    cell_full = np.repeat(full, len(ref))
+    cell_full = np.repeat(ids[full], len(ref))
     # cut cells: inside volume from sub-cells, shared by the inside Gauss points
     sub = (np.stack(np.meshgrid(*([np.arange(CUT_SAMPLES)] * d), indexing="ij"), -1).reshape(-1, d) + 0.5) / CUT_SAMPLES
-    sub_x = corner[cut][:, None, :] + sub[None] * cell_size  # (cut, S, d)
-    sub_in = domain.contains(sub_x.reshape(-1, d)).reshape(len(cut), -1)
+    sub_x = corner[cut][:, None, :] + sub[None] * size  # (cut, S, d)
+    sub_in = domain.contains(sub_x.reshape(-1, d)).reshape(len(cut), len(sub))
     frac = sub_in.mean(axis=1)
-    gp = corner[cut][:, None, :] + ref[None] * cell_size  # (cut, G, d)
-    gp_in = domain.contains(gp.reshape(-1, d)).reshape(len(cut), -1)
+    gp = corner[cut][:, None, :] + ref[None] * size  # (cut, G, d)
+    gp_in = domain.contains(gp.reshape(-1, d)).reshape(len(cut), len(ref))
     gw = gp_in * refw[None]
     has = (frac > 0) & gw.any(axis=1)
     share = np.where(has[:, None], gw / np.maximum(gw.sum(axis=1, keepdims=True), 1e-300), 0.0) * (frac * vol_cell)[:, None]
     pos_cut = gp[gp_in & has[:, None]]
     w_cut = share[gp_in & has[:, None]]
-    cell_cut = np.repeat(cut, gp_in.shape[1]).reshape(gp_in.shape)[gp_in & has[:, None]]
+    cell_cut = np.repeat(ids[cut], gp_in.shape[1]).reshape(gp_in.shape)[gp_in & has[:, None]]
     lone = np.flatnonzero((frac > 0) & ~has)  # inside volume but no inside Gauss point: one point at the centroid
     if len(lone):
         cnt = sub_in[lone].sum(axis=1)
@@ -92,14 +86,42 @@ def build_integration(domain: Domain, cell_size: float, gauss_per_cell: int = 1)
             cen[k] = members[np.argmin(((members - cen[k]) ** 2).sum(axis=1))]
         pos_cut = np.concatenate([pos_cut, cen])
         w_cut = np.concatenate([w_cut, frac[lone] * vol_cell])
-        cell_cut = np.concatenate([cell_cut, cut[lone]])
+        cell_cut = np.concatenate([cell_cut, ids[cut[lone]]])
+    positions = np.concatenate([pos_full, pos_cut])
+    return (positions, np.concatenate([w_full, w_cut]), np.concatenate([cell_full, cell_cut]),
+            np.concatenate([np.zeros(len(w_full), bool), np.ones(len(w_cut), bool)]))
+
+
+def build_integration(domain: Domain, cell_size: float, gauss_per_cell: int = 1, refine: np.ndarray | None = None) -> IntegrationPoints:
+    """The background grid's points. ``refine`` (*mask shape,) bool: the voxels where the nodes are at half the
+    spacing (:func:`preprocessing.nodes.refine_node_cloud`); a cell whose centre lies in one is split into 2^d
+    cells of half the edge, so the points per node stay those of the coarse grid there. Points of a split cell
+    keep its cell id."""
+    d = domain.dim
+    s = domain.surface
+    vox = domain.inside_voxels()
+    lo = np.minimum(vox.min(axis=0) - 0.5 * domain.spacing, s.vertices.min(axis=0))
+    hi = np.maximum(vox.max(axis=0) + 0.5 * domain.spacing, s.vertices.max(axis=0))
+    anchor = vox.min(axis=0) - 0.5 * domain.spacing
+    anchor = anchor - np.ceil((anchor - lo) / cell_size) * cell_size
+    ncell = np.ceil((hi - anchor) / cell_size).astype(np.int64)
+    corner = anchor + np.stack(np.unravel_index(np.arange(int(np.prod(ncell))), tuple(ncell)), 1) * cell_size
+    ids = np.arange(len(corner))
+    split = np.zeros(len(corner), bool)
+    if refine is not None and refine.any():
+        split = refine[tuple(domain.voxel_index(corner + 0.5 * cell_size).T)]
+    ref, refw = _tensor_rule(gauss_per_cell, d)
+    parts = [_cell_points(domain, corner[~split], cell_size, ref, refw, ids[~split])]
+    if split.any():
+        kids = np.stack(np.meshgrid(*([np.arange(2)] * d), indexing="ij"), -1).reshape(-1, d) * (0.5 * cell_size)
+        fine = (corner[split][:, None, :] + kids[None]).reshape(-1, d)
+        parts.append(_cell_points(domain, fine, 0.5 * cell_size, ref, refw, np.repeat(ids[split], len(kids))))
+    positions, weights, cell, is_cut = (np.concatenate(a) for a in zip(*parts))
+    w_full, w_cut = weights[~is_cut], weights[is_cut]
     # the cut cells' share scaled so that the weights sum to the enclosed volume
     rest = domain.volume - w_full.sum()
     if w_cut.sum() > 0 and rest > 0:
-        w_cut = w_cut * (rest / w_cut.sum())
-    positions = np.concatenate([pos_full, pos_cut])
-    weights = np.concatenate([w_full, w_cut])
-    cell = np.concatenate([cell_full, cell_cut]).astype(np.int64)
+        weights = np.where(is_cut, weights * (rest / w_cut.sum()), weights)
     cidx = np.clip(np.floor((vox - anchor) / cell_size).astype(np.int64), 0, ncell - 1)
     cell_of_voxel = np.ravel_multi_index(tuple(cidx.T), tuple(ncell))
-    return IntegrationPoints(positions=positions, weights=weights, cell=cell, cell_of_voxel=cell_of_voxel)
+    return IntegrationPoints(positions=positions, weights=weights, cell=cell.astype(np.int64), cell_of_voxel=cell_of_voxel)

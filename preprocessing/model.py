@@ -212,13 +212,15 @@ def build_model(
     extent = np.ptp(domain.inside_voxels(), axis=0).min() + float(np.min(image.spacing))
     if node_spacing > extent / 2:
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm is too coarse for a domain {extent:.1f} mm across")
-    if len(refine):
-        cloud = nodes.refine_node_cloud(domain, node_spacing, refinement_region(classification, refine, refine_band, mask, image.spacing))
+    region = refinement_region(classification, refine, refine_band, mask, image.spacing) if len(refine) else None
+    if region is not None and region.any():
+        cloud = nodes.refine_node_cloud(domain, node_spacing, region)
     else:
+        region = None
         cloud = nodes.build_node_cloud(domain, node_spacing)
     if len(cloud.positions) < 2 * (d + 1):
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm leaves only {len(cloud.positions)} nodes")
-    ip = integration.build_integration(domain, cell_size, gauss_per_cell)
+    ip = integration.build_integration(domain, cell_size, gauss_per_cell, refine=region)
     if check_quadrature and (problem := quadrature_problem(len(ip.weights), len(cloud.positions), d, cell_size)):
         raise InputError(f"[discretisation] {problem}")
     radii = mls.support_radii(cloud.positions, dilatation)

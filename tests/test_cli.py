@@ -234,6 +234,16 @@ def test_the_embedded_cases_resolve_from_the_package():
     assert load_case(demo_case_path(True))[0]["discretisation"]["node_spacing"] == 4.0
 
 
+def test_the_refinement_band_follows_the_coarse_supports_unless_given():
+    """refine_band absent: dilatation x node_spacing, the coarse nodes' support radius; given: kept."""
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.cli import demo_case_path
+
+    dis = load_case(demo_case_path(False), ["discretisation.node_spacing=2.5", "discretisation.dilatation=1.8"])[0]["discretisation"]
+    assert dis["refine_band"] == pytest.approx(4.5, rel=1e-12)
+    assert load_case(demo_case_path(False), ["discretisation.refine_band=7.0"])[0]["discretisation"]["refine_band"] == 7.0
+
+
 def _ellipsoid(folder, las: bool):
     """The small 3D brain of the 3D test (24 x 22 x 20 voxels of 2 mm), stored RAS or LAS (x flipped, as scanners
     often write it): the same image in world space. Returns the case path and the affine."""

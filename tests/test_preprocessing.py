@@ -240,6 +240,45 @@ def test_refined_cloud_halves_the_spacing_near_a_class_and_still_reproduces_line
     np.testing.assert_allclose(F, np.broadcast_to(np.eye(2) + A, F.shape), rtol=0, atol=1e-10)
 
 
+def test_refined_cloud_at_the_default_cell_size_has_no_spurious_modes():
+    """The background cells in the refined region are split in 2^d, so the points per node stay those of the
+    coarse grid there: the linear stiffness of a free disc, refined near a marked (equally stiff) core at the
+    default cell size, has the 3 rigid-body modes and then the plain cloud's lowest deformation mode (the uniform
+    cells alone leave nodal patterns that strain no point: negative and near-zero eigenvalues). The weights
+    still sum to the enclosed area."""
+    from scipy.linalg import eigh
+
+    from fuzzy_mtled.preprocessing.image import Image
+    from fuzzy_mtled.preprocessing.model import Classification
+    from fuzzy_mtled.taichi_kernels import reference
+    from fuzzy_mtled.taichi_kernels.system import build_system
+
+    x, y = np.meshgrid(np.arange(70), np.arange(60), indexing="ij")
+    mask = ((x - 35) / 31.0) ** 2 + ((y - 30) / 26.0) ** 2 <= 1
+    u1 = ((x - 35) ** 2 + (y - 30) ** 2 <= 6**2).astype(float)
+    cl = Classification(names=("tissue", "marked"), memberships=np.stack([mask - u1, u1]), centroids=np.zeros((2, 1)), iterations=0)
+    im = Image(mask.astype(float), np.ones(2), np.zeros(2), np.eye(3), "disc")
+    kw = dict(class_E=[3000.0, 3000.0], class_nu=[0.3, 0.3], density=1000.0, node_spacing=4.0, contact=False)
+
+    def lowest_eigenvalues(m, k=4):
+        """The k lowest eigenvalues [1/s^2] of M^-1 K_sym, K by central differences of the internal forces."""
+        sys, n, eps = build_system(m), m.nodes.size, 1e-6
+        K = np.zeros((n, n))
+        for i in range(n):
+            du = np.zeros(n)
+            du[i] = eps
+            K[:, i] = -(reference.internal_forces(sys, du.reshape(-1, 2))[0] - reference.internal_forces(sys, -du.reshape(-1, 2))[0]).ravel() / (2 * eps)
+        return eigh(0.5 * (K + K.T), np.diag(np.repeat(m.mass, 2)), eigvals_only=True)[:k]
+
+    plain = build_model(im, mask, cl, **kw)
+    fine = build_model(im, mask, cl, refine=[1], refine_band=5.0, **kw)
+    assert len(fine.nodes) >= len(plain.nodes) + 50
+    np.testing.assert_allclose(fine.weights.sum(), plain.weights.sum(), rtol=1e-12)
+    lam_plain, lam_fine = lowest_eigenvalues(plain), lowest_eigenvalues(fine)
+    assert np.all(np.abs(lam_fine[:3]) <= 0.02 * lam_plain[3])  # rigid-body modes
+    assert lam_fine[3] >= 0.9 * lam_plain[3]
+
+
 def test_craniotomy_does_not_move_with_the_node_spacing():
     """The craniotomy's centre on the surface is the boundary-face centre nearest the case's centre, so a
     refinement of the nodes loads the same profile: at every loaded node the enforced displacement is the

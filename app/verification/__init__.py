@@ -318,11 +318,9 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     # the image's blur (partial volumes at the narrow ventricles' walls) against the classification
     _, sharp = prepare_case(res.spec, os.path.join(out, f"{res.spec.name}-psf{SHARP_PSF_MM:g}"), psf_sigma_mm=SHARP_PSF_MM)
     record("image blur", f"PSF sigma {SHARP_PSF_MM:g} mm", run_meshfree(sharp, "", [], write=False))
-    # nodes at half the spacing near the ventricles only (their memberships): 3 mm nodes, 1.5 mm near them
-    cell = coarse[:1] + ["discretisation.cell_size=1.0"]
-    record("refinement", "none: nodes 3 mm, cell 1 mm", run_with(cell))
-    record("refinement", "nodes 3 mm, 1.5 mm within 6 mm of the ventricles, cell 1 mm",
-           run_with(cell + ['discretisation.refine_classes=["ventricles"]']))
+    # nodes at half the spacing near the ventricles only (their memberships): 3 mm nodes, 1.5 mm near them, the
+    # cells there split to 1 mm (against the resolution study's 3 mm row)
+    record("refinement", "nodes 3 mm, 1.5 mm within 6 mm of the ventricles", run_with(coarse + ['discretisation.refine_classes=["ventricles"]']))
     # the soft inclusions: ventricles given parenchyma properties in *both* models (coarsest FE mesh)
     E, nu = E_LABEL.copy(), NU_LABEL.copy()
     E[vc.VENTRICLES], nu[vc.VENTRICLES] = E[vc.PARENCHYMA], nu[vc.PARENCHYMA]
