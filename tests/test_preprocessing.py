@@ -279,6 +279,34 @@ def test_refined_cloud_at_the_default_cell_size_has_no_spurious_modes():
     assert lam_fine[3] >= 0.9 * lam_plain[3]
 
 
+def test_refined_3d_cloud_keeps_the_points_per_node_and_the_volume():
+    """3D: the split cells (8 per cell) give the refined band the coarse grid's integration points per node,
+    the weights still sum to the enclosed volume, and an affine field is reproduced exactly (F = I + A)."""
+    from fuzzy_mtled.preprocessing.image import Image
+    from fuzzy_mtled.preprocessing.model import Classification
+    from fuzzy_mtled.taichi_kernels import reference
+    from fuzzy_mtled.taichi_kernels.system import build_system
+
+    x = np.stack(np.meshgrid(*(np.arange(n) for n in (30, 26, 22)), indexing="ij"), -1) * 2.0  # mm, 2 mm voxels
+    c = np.array([29.0, 25.0, 21.0])
+    mask = (((x - c) / [27.0, 23.0, 19.0]) ** 2).sum(-1) <= 1
+    u1 = ((np.linalg.norm(x - c, axis=-1) <= 6.0) & mask).astype(float)
+    cl = Classification(names=("tissue", "marked"), memberships=np.stack([mask - u1, u1]), centroids=np.zeros((2, 1)), iterations=0)
+    im = Image(mask.astype(float), np.full(3, 2.0), np.zeros(3), np.diag([2.0, 2.0, 2.0, 1.0]), "ellipsoid")
+    kw = dict(class_E=[3000.0, 3000.0], class_nu=[0.3, 0.3], density=1000.0, node_spacing=4.0, contact=False)
+    plain = build_model(im, mask, cl, **kw)
+    fine = build_model(im, mask, cl, refine=[1], refine_band=4.0, **kw)
+    np.testing.assert_allclose(fine.weights.sum(), plain.weights.sum(), rtol=1e-12)
+    r_nodes, r_points = np.linalg.norm(fine.nodes - c, axis=1), np.linalg.norm(fine.points - c, axis=1)
+    core = (r_nodes <= 8.0).sum(), (r_points <= 8.0).sum()
+    assert core[0] >= 8 * (np.linalg.norm(plain.nodes - c, axis=1) <= 8.0).sum() * 0.6  # nodes at half the spacing
+    ratio_plain = len(plain.weights) / len(plain.nodes)
+    assert core[1] / core[0] >= 0.8 * ratio_plain
+    A = np.array([[0.02, -0.01, 0.005], [0.015, 0.03, -0.02], [0.0, 0.01, -0.025]])
+    F = reference.deformation_gradients(build_system(fine), fine.nodes @ A.T)
+    np.testing.assert_allclose(F, np.broadcast_to(np.eye(3) + A, F.shape), rtol=0, atol=1e-10)
+
+
 def test_craniotomy_does_not_move_with_the_node_spacing():
     """The craniotomy's centre on the surface is the boundary-face centre nearest the case's centre, so a
     refinement of the nodes loads the same profile: at every loaded node the enforced displacement is the
