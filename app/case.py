@@ -10,6 +10,7 @@ import os
 import tomllib
 
 from fuzzy_mtled.preprocessing import InputError
+from fuzzy_mtled.preprocessing.model import default_refine_band
 
 PAPER_MATERIALS = {
     "parenchyma": {"E": 3000.0, "nu": 0.49},
@@ -46,7 +47,7 @@ SCHEMA = {
         "visibility": (bool, True),
         "material_sampling": (str, "nearest"),
         "refine_classes": (list, []),  # classes whose neighbourhood gets nodes at half the spacing (off: empty)
-        "refine_band": ((int, float), None),  # mm around them; absent: the coarse supports' radius, dilatation x node_spacing
+        "refine_band": ((int, float), None),  # mm around them; absent: preprocessing.model.default_refine_band
     },
     "loading": {
         "type": (str, REQUIRED),
@@ -267,7 +268,7 @@ def _validate(case, path, names):
         if c not in names:
             raise InputError(f"{path}: [discretisation] refine_classes: {c!r} is not a class in {names}")
     if "refine_band" not in dis:
-        dis["refine_band"] = float(dis["dilatation"] * dis["node_spacing"])
+        dis["refine_band"] = default_refine_band(dis["node_spacing"], dis["dilatation"])
     if not (math.isfinite(dis["refine_band"]) and dis["refine_band"] > 0):
         raise InputError(f"{path}: [discretisation] refine_band = {dis['refine_band']}: must be > 0 mm")
     ld = case["loading"]

@@ -27,6 +27,12 @@ def default_cell_size(dim: int, node_spacing: float) -> float:
     return CELL_FRACTION[dim] * float(node_spacing)
 
 
+def default_refine_band(node_spacing: float, dilatation: float) -> float:
+    """mm: the band around a refined class, the coarse nodes' support radius (dilatation x node_spacing [mm]), so
+    no coarse node's support reaches the class."""
+    return float(dilatation) * float(node_spacing)
+
+
 @dataclass(frozen=True)
 class Classification:
     names: tuple  # (C,) str, class names in the case file's order
@@ -185,7 +191,7 @@ def build_model(
     visibility: bool = True,
     material_sampling: str = "nearest",
     refine=(),
-    refine_band: float = 6.0,
+    refine_band: float | None = None,
     loading: dict | None = None,
     contact: bool = True,
     time_step_safety: float = 1.1,
@@ -198,7 +204,8 @@ def build_model(
     of that defect). ``loading`` is ``{"type": "craniotomy", "centre", "radius", "depth"}``,
     ``{"type": "surface-displacements", "points", "vectors", "match_distance", "path"}`` or a
     :class:`boundary.Loading` of the cloud's nodes (the cloud does not depend on the loading). ``refine``: indices
-    of classes near which the nodes are at half the spacing (:func:`refinement_region`).
+    of classes near which the nodes are at half the spacing (:func:`refinement_region`), within ``refine_band``
+    [mm] (default :func:`default_refine_band`).
     """
     d = image.dim
     if cell_size is None:
@@ -212,12 +219,11 @@ def build_model(
     extent = np.ptp(domain.inside_voxels(), axis=0).min() + float(np.min(image.spacing))
     if node_spacing > extent / 2:
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm is too coarse for a domain {extent:.1f} mm across")
-    region = refinement_region(classification, refine, refine_band, mask, image.spacing) if len(refine) else None
-    if region is not None and region.any():
-        cloud = nodes.refine_node_cloud(domain, node_spacing, region)
-    else:
+    band = default_refine_band(node_spacing, dilatation) if refine_band is None else refine_band
+    region = refinement_region(classification, refine, band, mask, image.spacing) if len(refine) else None
+    if region is not None and not region.any():
         region = None
-        cloud = nodes.build_node_cloud(domain, node_spacing)
+    cloud = nodes.build_node_cloud(domain, node_spacing) if region is None else nodes.refine_node_cloud(domain, node_spacing, region)
     if len(cloud.positions) < 2 * (d + 1):
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm leaves only {len(cloud.positions)} nodes")
     ip = integration.build_integration(domain, cell_size, gauss_per_cell, refine=region)

@@ -206,23 +206,29 @@ def test_spacing_too_coarse_is_an_error():
         phantom_model(node_spacing=40.0)
 
 
+def _ellipse_with_a_core(core_name: str):
+    """A 70 x 60 voxel ellipse (1 mm voxels) whose disc of radius 6 mm at the centre is the class ``core_name``
+    (crisp memberships): (Image, mask, Classification)."""
+    from fuzzy_mtled.preprocessing.image import Image
+    from fuzzy_mtled.preprocessing.model import Classification
+
+    x, y = np.meshgrid(np.arange(70), np.arange(60), indexing="ij")
+    mask = ((x - 35) / 31.0) ** 2 + ((y - 30) / 26.0) ** 2 <= 1
+    u1 = (((x - 35) ** 2 + (y - 30) ** 2 <= 6**2) & mask).astype(float)
+    cl = Classification(names=("tissue", core_name), memberships=np.stack([mask - u1, u1]), centroids=np.zeros((2, 1)), iterations=0)
+    return Image(mask.astype(float), np.ones(2), np.zeros(2), np.eye(3), "disc"), mask, cl
+
+
 def test_refined_cloud_halves_the_spacing_near_a_class_and_still_reproduces_linear_fields():
     """refine near a soft disc (memberships of class 1): interior nodes within the band are at half the
     spacing, those far from it at the spacing; MLS on the graded cloud still reproduces an affine field
     exactly (F = I + A at every integration point: the patch test), and the surface nodes are unchanged."""
     from scipy.spatial import cKDTree
 
-    from fuzzy_mtled.preprocessing.image import Image
-    from fuzzy_mtled.preprocessing.model import Classification
     from fuzzy_mtled.taichi_kernels import reference
     from fuzzy_mtled.taichi_kernels.system import build_system
 
-    x, y = np.meshgrid(np.arange(70), np.arange(60), indexing="ij")
-    mask = ((x - 35) / 31.0) ** 2 + ((y - 30) / 26.0) ** 2 <= 1
-    disc = (x - 35) ** 2 + (y - 30) ** 2 <= 6**2
-    u1 = (disc & mask).astype(float)
-    cl = Classification(names=("tissue", "soft"), memberships=np.stack([mask - u1, u1]), centroids=np.zeros((2, 1)), iterations=0)
-    im = Image(mask.astype(float), np.ones(2), np.zeros(2), np.eye(3), "disc")
+    im, mask, cl = _ellipse_with_a_core("soft")
     kw = dict(class_E=[3000.0, 10.0], class_nu=[0.49, 0.1], density=1000.0, node_spacing=4.0, cell_size=1.0)
     plain = build_model(im, mask, cl, **kw)
     fine = build_model(im, mask, cl, refine=[1], refine_band=5.0, **kw)
@@ -248,16 +254,10 @@ def test_refined_cloud_at_the_default_cell_size_has_no_spurious_modes():
     still sum to the enclosed area."""
     from scipy.linalg import eigh
 
-    from fuzzy_mtled.preprocessing.image import Image
-    from fuzzy_mtled.preprocessing.model import Classification
     from fuzzy_mtled.taichi_kernels import reference
     from fuzzy_mtled.taichi_kernels.system import build_system
 
-    x, y = np.meshgrid(np.arange(70), np.arange(60), indexing="ij")
-    mask = ((x - 35) / 31.0) ** 2 + ((y - 30) / 26.0) ** 2 <= 1
-    u1 = ((x - 35) ** 2 + (y - 30) ** 2 <= 6**2).astype(float)
-    cl = Classification(names=("tissue", "marked"), memberships=np.stack([mask - u1, u1]), centroids=np.zeros((2, 1)), iterations=0)
-    im = Image(mask.astype(float), np.ones(2), np.zeros(2), np.eye(3), "disc")
+    im, mask, cl = _ellipse_with_a_core("marked")
     kw = dict(class_E=[3000.0, 3000.0], class_nu=[0.3, 0.3], density=1000.0, node_spacing=4.0, contact=False)
 
     def lowest_eigenvalues(m, k=4):
