@@ -11,6 +11,7 @@ import tomllib
 
 from fuzzy_mtled.preprocessing import InputError
 from fuzzy_mtled.preprocessing.model import default_refine_band
+from fuzzy_mtled.preprocessing.surface import MAX_SIGMA, SURFACE_SIGMA
 
 PAPER_MATERIALS = {
     "parenchyma": {"E": 3000.0, "nu": 0.49},
@@ -48,6 +49,7 @@ SCHEMA = {
         "material_sampling": (str, "nearest"),
         "refine_classes": (list, []),  # classes whose neighbourhood gets nodes at half the spacing (off: empty)
         "refine_band": ((int, float), None),  # mm around them; absent: preprocessing.model.default_refine_band
+        "surface_smoothing": ((int, float), SURFACE_SIGMA),  # voxels, the mask's Gaussian before its surface is taken
     },
     "loading": {
         "type": (str, REQUIRED),
@@ -271,6 +273,9 @@ def _validate(case, path, names):
         dis["refine_band"] = default_refine_band(dis["node_spacing"], dis["dilatation"])
     if not (math.isfinite(dis["refine_band"]) and dis["refine_band"] > 0):
         raise InputError(f"{path}: [discretisation] refine_band = {dis['refine_band']}: must be > 0 mm")
+    if not (math.isfinite(dis["surface_smoothing"]) and 0.0 <= dis["surface_smoothing"] <= MAX_SIGMA):
+        raise InputError(f"{path}: [discretisation] surface_smoothing = {dis['surface_smoothing']}: must be between 0 "
+                         f"and {MAX_SIGMA:g} voxels")
     ld = case["loading"]
     if ld["type"] == "craniotomy":
         if ld.get("centre") is None:

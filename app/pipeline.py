@@ -125,6 +125,7 @@ def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
         material_sampling=dis["material_sampling"],
         refine=[names.index(c) for c in dis["refine_classes"]],
         refine_band=float(dis["refine_band"]),
+        surface_smoothing=float(dis["surface_smoothing"]),
         loading=ld,
         contact=case["contact"]["skull"] == "rigid",
     )

@@ -74,10 +74,39 @@ def craniotomy(nodes, surface, normals, centre, radius: float, depth: float, anc
     return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded, centre=c0.copy())
 
 
+# listed points per surface node in the fit of its displacement (surface_displacements): enough to span a face
+# of the surface in 3D (and both faces at an edge) with some to spare
+FIT_NEIGHBOURS = {2: 6, 3: 12}
+# a direction in which the listed points spread less than this fraction of their widest spread is not fitted:
+# points on a flat face say nothing of the displacement's change along its normal (a curved one's do, and are fitted)
+FIT_SPREAD = 1e-3
+
+
+def linear_fit(x: np.ndarray, points: np.ndarray, vectors: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(n, d) mm: the displacement at ``x`` (n, d) mm by a weighted linear least-squares fit (moving least squares,
+    weights 1 / distance^2) to each point's ``points`` (n, k, d) mm, ``vectors`` (n, k, d) mm at distances ``dist``
+    (n, k) mm. Exact for a linear field in the directions the points span, and at a listed point; in the others
+    (a flat face's normal, a single line of points) the field is taken constant. Why not inverse-distance weighting:
+    it is exact only for a constant, so a linear field listed along a face is off by its gradient times the
+    distance to the nearest listed point (0.011-0.036 mm at the loaded nodes of a block compressed 5 %)."""
+    n, k, d = points.shape
+    X = points - x[:, None, :]
+    h = np.maximum(dist.max(axis=1), 1e-9)[:, None, None]  # mm: the neighbourhood's size (a single listed point: any)
+    Xc = (points - points.mean(axis=1, keepdims=True)) / h
+    _, sv, Vt = np.linalg.svd(Xc, full_matrices=False)  # the points' spread: sv (n, min(k, d)), directions Vt
+    keep = sv > FIT_SPREAD * np.maximum(sv[:, :1], 1e-300)
+    keep &= sv[:, :1] > 1e-9  # all the points at one place: a constant
+    T = Vt * keep[:, :, None]  # (n, r, d) the spanned directions, the others zeroed
+    A = np.concatenate([np.ones((n, k, 1)), np.einsum("nkd,nrd->nkr", X / h, T)], axis=2)  # (n, k, 1 + r)
+    sw = 1.0 / np.maximum(dist, 1e-9 * h[:, :, 0])  # sqrt of the weights 1 / d^2
+    coef = np.linalg.pinv(A * sw[:, :, None], rcond=1e-13) @ (vectors * sw[:, :, None])  # (n, 1 + r, d)
+    return coef[:, 0, :]
+
+
 def surface_displacements(nodes, surface, points, vectors, match_distance: float, path: str = "surface displacements") -> Loading:
     """Measured surface displacements: every surface node whose nearest listed point is within
-    ``match_distance`` [mm] is loaded, with the displacement interpolated (inverse distance, up to 4
-    nearest listed points; exact at a listed point). Other surface nodes are contact nodes."""
+    ``match_distance`` [mm] is loaded, with the displacement fitted to its nearest listed points
+    (:func:`linear_fit`; exact for a linear field and at a listed point). Other surface nodes are contact nodes."""
     points = np.asarray(points, dtype=np.float64)
     vectors = np.asarray(vectors, dtype=np.float64)
     d = nodes.shape[1]
@@ -86,15 +115,13 @@ def surface_displacements(nodes, surface, points, vectors, match_distance: float
     if len(points) == 0:
         raise InputError(f"{path}: no points")
     sidx = np.flatnonzero(surface)
-    k = min(4, len(points))
+    k = min(FIT_NEIGHBOURS[d], len(points))
     dist, idx = cKDTree(points).query(nodes[sidx], k=k)
     dist, idx = dist.reshape(len(sidx), k), idx.reshape(len(sidx), k)
     hit = dist[:, 0] <= match_distance
     if not hit.any():
         raise InputError(f"{path}: no listed point is within match_distance = {match_distance} mm of a surface node")
-    w = 1.0 / np.maximum(dist[hit], 1e-9) ** 2
-    w /= w.sum(axis=1, keepdims=True)
-    u = np.einsum("nk,nkd->nd", w, vectors[idx[hit]])
+    u = linear_fit(nodes[sidx[hit]], points[idx[hit]], vectors[idx[hit]], dist[hit])
     loaded = np.zeros(len(nodes), bool)
     loaded[sidx[hit]] = True
     prescribed = np.zeros_like(nodes)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .surface import Surface, build_surface, signed_distance_grid
+from .surface import SURFACE_SIGMA, Surface, build_surface, signed_distance_grid
 
 PAD = 3  # voxels of outside margin kept around the mask's bounding box in the distance grid
 
@@ -76,12 +76,14 @@ class Domain:
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def make_domain(mask: np.ndarray, spacing, origin) -> Domain:
+def make_domain(mask: np.ndarray, spacing, origin, smoothing: float = SURFACE_SIGMA) -> Domain:
+    """The domain inside the smooth surface of ``mask`` (*shape,) bool, voxel ``spacing`` (d,) mm, voxel 0 at
+    ``origin`` (d,) mm, the mask smoothed by ``smoothing`` voxels before its iso-contour is taken."""
     spacing = np.asarray(spacing, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
     mask = np.asarray(mask, bool)
-    surface = build_surface(mask, spacing, origin)
-    sdf = signed_distance_grid(mask, spacing, origin, surface, PAD)
+    surface = build_surface(mask, spacing, origin, sigma=smoothing)
+    sdf = signed_distance_grid(mask, spacing, origin, surface, PAD, sigma=smoothing)
     # the skull is the initial surface itself: its distance is smooth near it (no staircase to smooth away)
     return Domain(mask=mask, spacing=spacing, origin=origin, sdf=sdf, sdf_origin=origin - PAD * spacing, skull=sdf,
                   surface=surface)

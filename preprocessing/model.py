@@ -7,6 +7,7 @@ import numpy as np
 
 from . import boundary, consistency, fcm, integration, mass, materials, mls, nodes
 from .domain import Domain, boundary_points, make_domain
+from .surface import MAX_SIGMA, SURFACE_SIGMA
 from .errors import InputError
 from .image import Image
 
@@ -192,6 +193,7 @@ def build_model(
     material_sampling: str = "nearest",
     refine=(),
     refine_band: float | None = None,
+    surface_smoothing: float = SURFACE_SIGMA,
     loading: dict | None = None,
     contact: bool = True,
     time_step_safety: float = 1.1,
@@ -205,7 +207,8 @@ def build_model(
     ``{"type": "surface-displacements", "points", "vectors", "match_distance", "path"}`` or a
     :class:`boundary.Loading` of the cloud's nodes (the cloud does not depend on the loading). ``refine``: indices
     of classes near which the nodes are at half the spacing (:func:`refinement_region`), within ``refine_band``
-    [mm] (default :func:`default_refine_band`).
+    [mm] (default :func:`default_refine_band`). ``surface_smoothing`` [voxels]: the Gaussian the mask is smoothed by
+    before its surface is taken (:mod:`preprocessing.surface`), 0 to MAX_SIGMA.
     """
     d = image.dim
     if cell_size is None:
@@ -215,7 +218,9 @@ def build_model(
             raise InputError(f"[discretisation] {key} = {val}: must be > 0")
     if not (isinstance(gauss_per_cell, int) and gauss_per_cell >= 1):
         raise InputError(f"[discretisation] gauss_per_cell = {gauss_per_cell}: must be an integer >= 1")
-    domain = make_domain(mask, image.spacing, image.origin)
+    if not 0.0 <= surface_smoothing <= MAX_SIGMA:
+        raise InputError(f"[discretisation] surface_smoothing = {surface_smoothing}: must be between 0 and {MAX_SIGMA:g} voxels")
+    domain = make_domain(mask, image.spacing, image.origin, smoothing=surface_smoothing)
     extent = np.ptp(domain.inside_voxels(), axis=0).min() + float(np.min(image.spacing))
     if node_spacing > extent / 2:
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm is too coarse for a domain {extent:.1f} mm across")

@@ -1,6 +1,7 @@
 """The brain surface: a smooth sub-voxel surface of the mask, its boundary quadrature and its signed distance.
 
-The surface is the 0.5 iso-contour of the mask smoothed by a Gaussian of SURFACE_SIGMA voxels (a polyline in 2D
+The surface is the 0.5 iso-contour of the mask smoothed by a Gaussian of ``sigma`` voxels (default SURFACE_SIGMA;
+the case file's ``surface_smoothing``; a polyline in 2D
 from ``skimage.measure.find_contours``, a triangle surface in 3D from ``skimage.measure.marching_cubes``), not
 the union of the mask's voxels. Why: a frictionless body pressed against a staircase cannot slide along it
 (every step is a wall), so the voxel union locks the sliding that the skull allows, and a surface whose normals
@@ -12,8 +13,8 @@ motion) and convex corners are rounded over about 2 sigma.
 
 Measured on digitised discs (4 random sub-voxel offsets each; voxels): the normals' rms error is 5.8-6.4 deg at
 sigma = 1 and 2.8-3.8 deg at 1.5 (radii 6-40), the mean radius 0.03 / 0.06 short at radius 20 and 0.08 / 0.19 at
-radius 6. At sigma = 1 the verification cases' brains slid 0.64-0.72 x as far along the skull as a
-finite-element model of the true smooth outline; at 1.5, 0.95-1.01 x, as far as the same mesh-free model given
+radius 6. At sigma = 1 the verification cases' brains slide 0.68-0.79 x as far along the skull as a
+finite-element model of the true smooth outline; at 1.5, 0.97-0.99 x, as far as the same mesh-free model given
 the true outline itself (1.03 x, case 1): what is left is not the surface (README, Verification).
 
 Each segment (triangle) is one boundary quadrature point: its midpoint (centroid), outward unit normal and
@@ -30,6 +31,9 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 SURFACE_SIGMA = 1.5  # voxels: Gaussian smoothing of the mask before its 0.5 iso-contour is taken (see above)
+# voxels: the widest smoothing accepted. Near a concave corner the 0.5 level moves out of the mask by about 0.8
+# sigma, and the padded grids the surface and its distance are taken on keep 2-3 voxels around the mask
+MAX_SIGMA = 2.0
 EXACT_BAND = 3.0  # voxels: within this distance of the surface the signed distance is exact (point-to-element)
 EXACT_NEIGHBOURS = 8  # elements (by centroid) searched for the nearest one within the band
 
@@ -48,10 +52,10 @@ class Surface:
         return self.vertices.shape[1]
 
 
-def smoothed_mask(mask: np.ndarray, pad: int) -> np.ndarray:
-    """(*shape + 2 pad,) float64: the mask as 0/1, padded with zeros, smoothed by SURFACE_SIGMA voxels."""
+def smoothed_mask(mask: np.ndarray, pad: int, sigma: float = SURFACE_SIGMA) -> np.ndarray:
+    """(*shape + 2 pad,) float64: the mask as 0/1, padded with zeros, smoothed by a Gaussian of ``sigma`` voxels."""
     m = np.pad(np.asarray(mask, np.float64), pad)
-    return ndimage.gaussian_filter(m, SURFACE_SIGMA, mode="constant")
+    return ndimage.gaussian_filter(m, sigma, mode="constant")
 
 
 def _orient(points, normals, smooth, origin, spacing):
@@ -64,14 +68,15 @@ def _orient(points, normals, smooth, origin, spacing):
     return flip
 
 
-def build_surface(mask: np.ndarray, spacing, origin, pad: int = 2) -> Surface:
-    """The smooth surface of ``mask`` (*shape,) bool with voxel ``spacing`` (d,) mm and voxel 0 at ``origin``."""
+def build_surface(mask: np.ndarray, spacing, origin, pad: int = 2, sigma: float = SURFACE_SIGMA) -> Surface:
+    """The smooth surface of ``mask`` (*shape,) bool with voxel ``spacing`` (d,) mm and voxel 0 at ``origin``, the
+    mask smoothed by ``sigma`` voxels."""
     from skimage import measure
 
     spacing = np.asarray(spacing, np.float64)
     origin = np.asarray(origin, np.float64)
     d = mask.ndim
-    smooth = smoothed_mask(mask, pad)
+    smooth = smoothed_mask(mask, pad, sigma)
     sorigin = origin - pad * spacing
     if d == 2:
         verts, elems = [], []
@@ -177,11 +182,13 @@ def distance_to_surface(surface: Surface, x: np.ndarray, spacing) -> np.ndarray:
     return out
 
 
-def signed_distance_grid(mask: np.ndarray, spacing, origin, surface: Surface, pad: int) -> np.ndarray:
-    """(*shape + 2 pad,) mm: signed distance to ``surface`` at the padded grid's voxel centres, < 0 inside. The
-    sign is the smoothed mask's side of 0.5 at the centre, which is the side of its iso-contour exactly."""
+def signed_distance_grid(mask: np.ndarray, spacing, origin, surface: Surface, pad: int,
+                         sigma: float = SURFACE_SIGMA) -> np.ndarray:
+    """(*shape + 2 pad,) mm: signed distance to ``surface`` (built with smoothing ``sigma`` voxels) at the padded
+    grid's voxel centres, < 0 inside. The sign is the smoothed mask's side of 0.5 at the centre, which is the side
+    of its iso-contour exactly."""
     spacing = np.asarray(spacing, np.float64)
-    smooth = smoothed_mask(mask, pad)
+    smooth = smoothed_mask(mask, pad, sigma)
     grid = np.indices(smooth.shape).reshape(mask.ndim, -1).T * spacing + (np.asarray(origin) - pad * spacing)
     dist = distance_to_surface(surface, grid, spacing).reshape(smooth.shape)
     return np.where(smooth > 0.5, -dist, dist)

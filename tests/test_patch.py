@@ -84,14 +84,15 @@ def test_a_translation_of_the_whole_surface_is_reproduced(tmp_path, taichi_f64, 
     np.testing.assert_allclose(u, np.broadcast_to(t, u.shape), atol=1e-6, rtol=0)
 
 
-def _confined(tmp_path, dim, angles, delta, size=None, voxel=1.0):
+def _confined(tmp_path, dim, angles, delta, size=None, voxel=1.0, discretisation=None):
     """A block whose top face is pushed in by ``delta`` mm, the other faces on the frictionless skull, at the
-    default settings: (converged, errors [mm] at the nodes at least two voxels from the block's edges)."""
+    default settings (or those of ``discretisation``, a [discretisation] table): (converged, errors [mm] at the nodes
+    at least two voxels from the block's edges)."""
     size = size or ((80.0, 60.0) if dim == 2 else (40.0, 30.0, 30.0))
     block = Block(size, rotation(dim, angles), delta)
     # the CSV lists the exact field on the top face and the side faces' top strips; the nodes within a voxel of
     # them take it, the rest of the surface is on the skull
-    path = write_block_case(str(tmp_path / "confined"), block, voxel, match_distance=voxel)
+    path = write_block_case(str(tmp_path / "confined"), block, voxel, discretisation=discretisation, match_distance=voxel)
     _, X, u, converged = _run(path, tmp_path / "confined-out")
     far = block.faces_near(X, 2 * voxel) <= 1
     return converged, np.linalg.norm(u - block.exact(X), axis=1)[far]
@@ -101,7 +102,7 @@ def _confined(tmp_path, dim, angles, delta, size=None, voxel=1.0):
 def test_confined_compression_at_small_strain_meets_the_patch_test_bar(tmp_path, taichi_f64, dim, angles):
     """0.5 % strain: 80 x 60 mm, 1 mm voxels, top pushed in 0.3 mm, measured 0.0009 / 0.011, 0.0014 / 0.017 and
     0.0031 / 0.029 mm (mean / max) at 0, 30 and 52 degrees; 40 x 30 x 30 mm, 2 mm voxels, rotated 20 / 15 / 10
-    degrees about z, y, x, top pushed in 0.15 mm, 0.0057 / 0.035 mm."""
+    degrees about z, y, x, top pushed in 0.15 mm, 0.0055 / 0.035 mm."""
     converged, err = _confined(tmp_path, dim, angles, 0.3 if dim == 2 else 0.15, voxel=1.0 if dim == 2 else 2.0)
     assert converged and err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
 
@@ -123,8 +124,8 @@ def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):
 
 
 def test_oblique_3d_block_in_frictionless_walls_converges(tmp_path, taichi_f64):
-    """The 3D block pushed in 1.5 mm (5 % strain), default settings: converged, 0.059 mm mean and
-    0.35 mm at most off uniaxial strain (1425 steps)."""
+    """The 3D block pushed in 1.5 mm (5 % strain), default settings: converged, 0.058 mm mean and
+    0.35 mm at most off uniaxial strain (1525 steps)."""
     converged, err = _confined(tmp_path, 3, [20.0, 15.0, 10.0], 1.5, voxel=2.0)
     assert converged
     assert err.mean() <= 0.075 and err.max() <= 0.45, (err.mean(), err.max())
@@ -148,8 +149,8 @@ def test_confined_compression_agrees_with_fe_on_the_same_smooth_surface(tmp_path
     """The 80 x 60 mm block pushed in 3 mm (5 % strain) against a finite-element model of the same geometry: quadratic
     triangles meshed on the model's own smooth surface (chords 0.5 mm), that surface's distance as the skull, the
     same exact field on the loaded nodes. The rounded corners make the geometry's answer differ from uniaxial strain
-    (the FE model: 0.0057 mm mean, 0.088 mm at most); the mesh-free model lies 0.0076 / 0.049 mm from it
-    (0.010 / 0.072 at 30 degrees, 0.0084 / 0.085 at 52)."""
+    (the FE model: 0.0057 mm mean, 0.088 mm at most); the mesh-free model lies 0.0075 / 0.047 mm from it
+    (0.0098 / 0.073 at 30 degrees, 0.0078 / 0.081 at 52)."""
     from scipy.spatial import cKDTree
 
     from fuzzy_mtled.app.verification.fe import FEModel, SplineField

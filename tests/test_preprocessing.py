@@ -9,6 +9,7 @@ from fuzzy_mtled.preprocessing.fcm import fuzzy_c_means
 from fuzzy_mtled.preprocessing.integration import build_integration
 from fuzzy_mtled.preprocessing.mask import compute_mask
 from tests.models import phantom_model
+from tests.blocks import write_block_case
 from tests.phantoms import brain_phantom
 
 
@@ -55,6 +56,42 @@ def test_the_smooth_surface_of_a_voxelised_disc():
     near = np.abs(dom.sdf) < 3.0
     np.testing.assert_allclose(g[near], 1.0, atol=0.05)
     np.testing.assert_allclose(dom.signed_distance(s.points), 0.0, atol=0.02)
+
+
+@pytest.mark.parametrize("sigma, off", [(0.0, (0.0, 0.0, 0.0)), (1.0, (0.051, 0.0033, 8.6e-5)),
+                                         (1.5, (0.217, 0.055, 0.0096)), (2.0, (0.478, 0.196, 0.066))])
+def test_the_surface_smoothing_rounds_a_convex_corner_and_keeps_flat_faces(sigma, off):
+    """A 30 x 30 voxel square: on an axis-aligned face the surface lies on the voxel face (smoothing a half-space
+    keeps its 0.5 level), except near the corners, which the smoothing rounds: the face's point 2 / 3 / 4 voxels from
+    a corner lies ``off`` voxel outside the surface (docs/solver.md). Without smoothing only the corner voxel's
+    chamfer is cut."""
+    mask = np.zeros((40, 40), bool)
+    mask[5:35, 5:35] = True
+    dom = make_domain(mask, (1.0, 1.0), (0.0, 0.0), smoothing=sigma)
+    k = np.array([2.0, 3.0, 4.0, 10.0])  # voxels from the corner (4.5, 34.5) along the face x = 4.5
+    gap = dom.signed_distance(np.stack([np.full_like(k, 4.5), 34.5 - k], axis=1))
+    np.testing.assert_allclose(gap[:3], off, rtol=0.03, atol=1e-5)
+    np.testing.assert_allclose(gap[3], 0.0, atol=1e-9)
+
+
+def test_the_case_files_surface_smoothing_reaches_the_model(tmp_path):
+    """``[discretisation] surface_smoothing`` [voxels] is the smoothing of the model's surface: the same domain as
+    make_domain's with it. The 24 x 18 mm block loses at its four corners what a square does (measured 3.786 and 8.144
+    mm^2 at 1 and 1.5 voxels: each corner is cut like a quarter disc of radius 2.1 and 3.1 voxels, about 2 sigma)."""
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.pipeline import prepare
+    from tests.blocks import Block, rotation
+
+    path = write_block_case(str(tmp_path), Block([24.0, 18.0], rotation(2, [0.0]), 0.3), 1.0)
+    vol = {}
+    for sigma in (1.0, 1.5):
+        case = load_case(path, [f"discretisation.surface_smoothing={sigma}"])[0]
+        m = prepare(case).model
+        vol[sigma] = m.domain.volume
+        ref = make_domain(m.domain.mask, m.domain.spacing, m.domain.origin, smoothing=sigma)
+        np.testing.assert_allclose(m.domain.sdf, ref.sdf, atol=1e-12)
+    assert load_case(path)[0]["discretisation"]["surface_smoothing"] == 1.5
+    np.testing.assert_allclose(432.0 - np.array([vol[1.0], vol[1.5]]), [3.786, 8.144], rtol=1e-3)
 
 
 def test_divergence_theorem_on_a_linear_field():
@@ -305,6 +342,43 @@ def test_refined_3d_cloud_keeps_the_points_per_node_and_the_volume():
     A = np.array([[0.02, -0.01, 0.005], [0.015, 0.03, -0.02], [0.0, 0.01, -0.025]])
     F = reference.deformation_gradients(build_system(fine), fine.nodes @ A.T)
     np.testing.assert_allclose(F, np.broadcast_to(np.eye(3) + A, F.shape), rtol=0, atol=1e-10)
+
+
+def test_listed_surface_displacements_of_a_linear_field_are_reproduced_at_the_nodes():
+    """The loaded nodes' displacements come from a weighted linear fit to the nearest listed points: a linear field
+    listed on a curved surface (a 2D arc, a 3D spherical cap, points irregular) is reproduced at nodes between them
+    (to 1e-6 mm: a few points' normal spread is a thousandth of their spread along the surface); on a flat face
+    it is exact in the face and constant along the normal; any field is exact at a listed point."""
+    from fuzzy_mtled.preprocessing.boundary import surface_displacements
+
+    rng = np.random.default_rng(3)
+    for d in (2, 3):
+        G, c = rng.normal(0.0, 0.03, (d, d)), rng.normal(0.0, 0.5, d)
+        if d == 2:
+            t = rng.uniform(0.0, 1.2, (2, 200))
+            P, X = (20.0 * np.stack([np.cos(t), np.sin(t)], axis=-1))
+        else:
+            a, b = rng.uniform(0.0, 0.6, (2, 2, 3000))
+            P, X = 30.0 * np.stack([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), np.cos(a)], axis=-1)
+        X = X[:40]
+        ld = surface_displacements(X, np.ones(len(X), bool), P, P @ G.T + c, 2.0)
+        assert ld.loaded.all()
+        np.testing.assert_allclose(ld.prescribed, X @ G.T + c, atol=1e-6)
+    # a flat face z = 0 (3D), nodes 0.2 mm off it: the in-face variation, none along the normal
+    g = np.stack(np.meshgrid(np.arange(-5.0, 5.1, 0.5), np.arange(-5.0, 5.1, 0.5), indexing="ij"), -1).reshape(-1, 2)
+    P = np.concatenate([g, np.zeros((len(g), 1))], axis=1)
+    G = np.array([[0.01, 0.02, 0.03], [0.0, -0.02, 0.04], [0.05, 0.0, -0.01]])
+    X = np.array([[0.3, 0.1, -0.2], [-1.2, 2.7, 0.2]])
+    ld = surface_displacements(X, np.ones(2, bool), P, P @ G.T, 1.0)
+    np.testing.assert_allclose(ld.prescribed, (X * [1.0, 1.0, 0.0]) @ G.T, atol=1e-12)
+    # at a listed point, any field
+    V = rng.normal(size=P.shape)
+    ld = surface_displacements(P[[7, 100]], np.ones(2, bool), P, V, 1.0)
+    np.testing.assert_allclose(ld.prescribed, V[[7, 100]], atol=1e-9)
+    # a single listed point: its displacement, at the nodes within match_distance of it
+    ld = surface_displacements(P[:3], np.ones(3, bool), P[:1], V[:1], 0.6)
+    np.testing.assert_array_equal(ld.loaded, [True, True, False])
+    np.testing.assert_allclose(ld.prescribed[:2], V[[0, 0]], atol=1e-12)
 
 
 def test_craniotomy_does_not_move_with_the_node_spacing():

@@ -112,6 +112,8 @@ BAD_INPUTS = {
                              "refine_classes: 'csf' is not a class in"),
     "refine band <= 0": ([("node_spacing = 4.0", 'node_spacing = 4.0\nrefine_classes = ["ventricles"]\nrefine_band = 0.0')], {},
                          "refine_band = 0.0: must be > 0 mm"),
+    "smoothing too wide": ([("node_spacing = 4.0", "node_spacing = 4.0\nsurface_smoothing = 3.0")], {},
+                           "surface_smoothing = 3.0: must be between 0 and 2 voxels"),
     "init vs classes": ([("init = [0.5, 0.1, 0.9]", "init = [0.5, 0.1]")], {}, "init"),
     "init vs channels": ([("init = [0.5, 0.1, 0.9]", "init = [[0.5, 0.1], [0.1, 0.2], [0.9, 0.3]]")], {}, "init"),
     # loading
