@@ -132,6 +132,18 @@ def strain_sampling_ratio(sf, node_sf, weights: np.ndarray, n_nodes: int, nodal:
     return at_nodes / max(at_points, floor)
 
 
+def strain_excess_node(sf, node_sf, weights: np.ndarray, n_nodes: int, nodal: np.ndarray) -> int:
+    """The node where the strain sampled at the nodes most exceeds the points' (the arguments of
+    :func:`strain_sampling_ratio`): argmax_j V_j |E(x_j)|^2 - sum_q w_q phi_j(x_q) |E(x_q)|^2, each point's share
+    of the integrated strain handed to its nodes by the shape functions (which sum to one). Why: where a failing
+    ratio comes from tells its cause (a pattern spread over the cloud, or a kink at one place)."""
+    rows = np.repeat(np.arange(sf.n_points), sf.counts())
+    share = sf.phi * (weights * green_strain_norm(sf.gradient(nodal)))[rows]
+    V = np.bincount(sf.indices, weights=sf.phi * weights[rows], minlength=n_nodes)
+    excess = V * green_strain_norm(node_sf.gradient(nodal)) - np.bincount(sf.indices, weights=share, minlength=n_nodes)
+    return int(np.argmax(excess))
+
+
 class SolveFailed(RuntimeError):
     """The solve diverged or did not converge; ``result`` keeps the diagnostics so far."""
 
@@ -336,10 +348,13 @@ def check_strain_sampling(run: Relaxation, model) -> Relaxation:
     run.strain_ratio = strain_sampling_ratio(model.sf, model.node_sf, model.weights, model.n_nodes, run.nodal)
     if run.strain_ratio > STRAIN_RATIO_LIMIT:
         run.converged = False
+        j = strain_excess_node(model.sf, model.node_sf, model.weights, model.n_nodes, run.nodal)
+        where = "a loaded" if model.loading.loaded[j] else "a contact" if model.loading.contact[j] else "a"
         raise SolveFailed(
             f"spurious mode: at step {run.steps} the strain sampled at the nodes is {run.strain_ratio:.2f} times the "
-            f"strain at the integration points (a smooth displacement gives about 1, the limit is {STRAIN_RATIO_LIMIT}): "
-            "the quadrature leaves a nodal pattern unstrained; use a smaller [discretisation] cell_size or a larger "
-            "gauss_per_cell", run)
+            f"strain at the integration points (a smooth displacement gives about 1, the limit is {STRAIN_RATIO_LIMIT}), "
+            f"most at {where} node at x = {np.round(model.nodes[j], 2).tolist()} mm: the quadrature leaves a nodal "
+            "pattern unstrained (use a smaller [discretisation] cell_size or a larger gauss_per_cell), or the state "
+            "kinks there (where loaded and contact nodes meet: check the loading and its match_distance)", run)
     return run
 

@@ -87,8 +87,8 @@ def linear_fit(x: np.ndarray, points: np.ndarray, vectors: np.ndarray, dist: np.
     weights 1 / distance^2) to each point's ``points`` (n, k, d) mm, ``vectors`` (n, k, d) mm at distances ``dist``
     (n, k) mm. Exact for a linear field in the directions the points span, and at a listed point; in the others
     (a flat face's normal, a single line of points) the field is taken constant. Why not inverse-distance weighting:
-    it is exact only for a constant, so a linear field listed along a face is off by its gradient times the
-    distance to the nearest listed point (0.011-0.036 mm at the loaded nodes of a block compressed 5 %)."""
+    it is exact only for a constant, so a linear field listed along a face is off by up to its gradient times the
+    distance to the nearest listed point."""
     n, k, d = points.shape
     X = points - x[:, None, :]
     h = np.maximum(dist.max(axis=1), 1e-9)[:, None, None]  # mm: the neighbourhood's size (a single listed point: any)

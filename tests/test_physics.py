@@ -300,6 +300,21 @@ def test_the_strain_check_passes_smooth_fields_and_flags_patterns_the_points_do_
     assert ratio(one, 1e-3 * Vt[-4].reshape(one.n_nodes, 2) / np.abs(Vt[-4]).max()) > 2 * STRAIN_RATIO_LIMIT
 
 
+def test_the_strain_check_names_where_the_nodes_see_more_strain_than_the_points():
+    """strain_excess_node: a linear field with one node's parameters kinked; the node it names lies within one
+    node spacing of the kink, inside the block and on its boundary (measured 0-4 mm, 3 mm nodes)."""
+    from fuzzy_mtled.app.solve import strain_excess_node
+
+    m = block_model(shape=(15, 10, 0), spacing=2.0, node_spacing=3.0, cell_size=2.0)
+    X = m.nodes
+    u = X @ np.array([[0.002, -0.001], [0.0015, -0.003]]).T
+    for k in range(0, m.n_nodes, 7):
+        v = u.copy()
+        v[k] += [0.05, -0.03]
+        j = strain_excess_node(m.sf, m.node_sf, m.weights, m.n_nodes, v)
+        assert np.linalg.norm(X[j] - X[k]) <= 1.5 * 3.0, (k, j)
+
+
 def test_a_state_over_the_strain_limit_fails_and_writes_nothing(tmp_path, taichi_f64, monkeypatch):
     """The check runs after termination in every run: with the limit below the tiny phantom's own ratio (about 1)
     the run fails as not converged, naming the ratio, and leaves no result file."""
@@ -316,6 +331,6 @@ def test_a_state_over_the_strain_limit_fails_and_writes_nothing(tmp_path, taichi
     ok = run_case(case, text, str(tmp_path / "ok"), progress=False)
     assert 0.9 <= ok.strain_ratio <= 1.2
     monkeypatch.setattr(solve, "STRAIN_RATIO_LIMIT", 0.5 * ok.strain_ratio)
-    with pytest.raises(solve.SolveFailed, match="spurious mode: .* the strain sampled at the nodes is"):
+    with pytest.raises(solve.SolveFailed, match=r"spurious mode: .* the strain sampled at the nodes is .* node at x = \["):
         run_case(case, text, str(tmp_path / "bad"), progress=False)
     assert not (tmp_path / "bad" / "result.h5").exists()
