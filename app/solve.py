@@ -112,6 +112,15 @@ def green_strain_norm(G: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nij->n", E, E)
 
 
+def _strain_terms(sf, node_sf, weights: np.ndarray, n_nodes: int, nodal: np.ndarray):
+    """The two rules' terms of the strain of nodal parameters ``nodal`` (N, d) mm: (V (N,) mm^d the node volumes
+    sum_q w_q phi_j(x_q), |E|^2 at the nodes (N,), w_q |E(x_q)|^2 at the points (Q,), the points' row of each
+    shape-function pair)."""
+    rows = np.repeat(np.arange(sf.n_points), sf.counts())
+    V = np.bincount(sf.indices, weights=sf.phi * weights[rows], minlength=n_nodes)
+    return V, green_strain_norm(node_sf.gradient(nodal)), weights * green_strain_norm(sf.gradient(nodal)), rows
+
+
 def strain_sampling_ratio(sf, node_sf, weights: np.ndarray, n_nodes: int, nodal: np.ndarray) -> float:
     """The strain of nodal parameters ``nodal`` (N, d) mm integrated with the nodes as quadrature points over the
     strain integrated with the integration points: sum_j V_j |E(x_j)|^2 / sum_q w_q |E(x_q)|^2, with the node
@@ -122,10 +131,8 @@ def strain_sampling_ratio(sf, node_sf, weights: np.ndarray, n_nodes: int, nodal:
     being exact for it); a pattern of the nodes that the integration points do not strain (a near-zero-energy
     mode of the quadrature, which relaxation neither restores nor sees moving) strains the nodes and raises it.
     1 where the body is unstrained (rms strain under 1e-6)."""
-    rows = np.repeat(np.arange(sf.n_points), sf.counts())
-    V = np.bincount(sf.indices, weights=sf.phi * weights[rows], minlength=n_nodes)
-    at_points = float(np.sum(weights * green_strain_norm(sf.gradient(nodal))))
-    at_nodes = float(np.sum(V * green_strain_norm(node_sf.gradient(nodal))))
+    V, at_node, at_point, _ = _strain_terms(sf, node_sf, weights, n_nodes, nodal)
+    at_points, at_nodes = float(np.sum(at_point)), float(np.sum(V * at_node))
     floor = 1e-12 * float(weights.sum())
     if at_points <= floor and at_nodes <= floor:
         return 1.0
@@ -137,11 +144,9 @@ def strain_excess_node(sf, node_sf, weights: np.ndarray, n_nodes: int, nodal: np
     :func:`strain_sampling_ratio`): argmax_j V_j |E(x_j)|^2 - sum_q w_q phi_j(x_q) |E(x_q)|^2, each point's share
     of the integrated strain handed to its nodes by the shape functions (which sum to one). Why: where a failing
     ratio comes from tells its cause (a pattern spread over the cloud, or a kink at one place)."""
-    rows = np.repeat(np.arange(sf.n_points), sf.counts())
-    share = sf.phi * (weights * green_strain_norm(sf.gradient(nodal)))[rows]
-    V = np.bincount(sf.indices, weights=sf.phi * weights[rows], minlength=n_nodes)
-    excess = V * green_strain_norm(node_sf.gradient(nodal)) - np.bincount(sf.indices, weights=share, minlength=n_nodes)
-    return int(np.argmax(excess))
+    V, at_node, at_point, rows = _strain_terms(sf, node_sf, weights, n_nodes, nodal)
+    share = np.bincount(sf.indices, weights=sf.phi * at_point[rows], minlength=n_nodes)
+    return int(np.argmax(V * at_node - share))
 
 
 class SolveFailed(RuntimeError):
