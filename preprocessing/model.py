@@ -7,9 +7,9 @@ import numpy as np
 
 from . import boundary, consistency, fcm, integration, mass, materials, mls, nodes
 from .domain import Domain, boundary_points, make_domain
-from .surface import MAX_SIGMA, SURFACE_SIGMA
 from .errors import InputError
 from .image import Image
+from .surface import MAX_SIGMA, SURFACE_SIGMA
 
 # Fewer integration points per node than this (by dimension) leaves the quadrature rank-poor: nodal patterns
 # that strain no integration point cost almost no energy, so dynamic relaxation barely damps them. Measured in

@@ -8,8 +8,8 @@ from fuzzy_mtled.preprocessing.domain import boundary_integral, make_domain
 from fuzzy_mtled.preprocessing.fcm import fuzzy_c_means
 from fuzzy_mtled.preprocessing.integration import build_integration
 from fuzzy_mtled.preprocessing.mask import compute_mask
+from tests.blocks import Block, rotation, write_block_case
 from tests.models import phantom_model
-from tests.blocks import write_block_case
 from tests.phantoms import brain_phantom
 
 
@@ -80,7 +80,6 @@ def test_the_case_files_surface_smoothing_reaches_the_model(tmp_path):
     mm^2 at 1 and 1.5 voxels: each corner is cut like a quarter disc of radius 2.1 and 3.1 voxels, about 2 sigma)."""
     from fuzzy_mtled.app.case import load_case
     from fuzzy_mtled.app.pipeline import prepare
-    from tests.blocks import Block, rotation
 
     path = write_block_case(str(tmp_path), Block([24.0, 18.0], rotation(2, [0.0]), 0.3), 1.0)
     vol = {}
