@@ -50,6 +50,7 @@ SCHEMA = {
         "refine_classes": (list, []),  # classes whose neighbourhood gets nodes at half the spacing (off: empty)
         "refine_band": ((int, float), None),  # mm around them; absent: preprocessing.model.default_refine_band
         "surface_smoothing": ((int, float), SURFACE_SIGMA),  # voxels, the mask's Gaussian before its surface is taken
+        "surface_fairing": (bool, True),  # the surface faired within the voxels' corridor (preprocessing/fairing.py)
     },
     "loading": {
         "type": (str, REQUIRED),
@@ -251,9 +252,6 @@ def _validate(case, path, names):
         )
         if not shape_ok:
             raise InputError(f"{path}: [classes] init: expected {C} centroid(s) of {nch} channel value(s) (one per class in names)")
-        if not all(0.0 <= x <= 1.0 for x in flat):
-            raise InputError(f"{path}: [classes] init = {init}: centroids are in the normalised intensity unit, [0, 1] "
-                             "(each channel's range inside the mask)")
     if not cls["fuzziness"] > 1:
         raise InputError(f"{path}: [classes] fuzziness = {cls['fuzziness']}: must be > 1")
     dis = case["discretisation"]

@@ -126,6 +126,7 @@ def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
         refine=[names.index(c) for c in dis["refine_classes"]],
         refine_band=float(dis["refine_band"]),
         surface_smoothing=float(dis["surface_smoothing"]),
+        surface_fairing=bool(dis["surface_fairing"]),
         loading=ld,
         contact=case["contact"]["skull"] == "rigid",
     )

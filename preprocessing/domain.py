@@ -76,14 +76,15 @@ class Domain:
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def make_domain(mask: np.ndarray, spacing, origin, smoothing: float = SURFACE_SIGMA) -> Domain:
+def make_domain(mask: np.ndarray, spacing, origin, smoothing: float = SURFACE_SIGMA, fairing: bool = True) -> Domain:
     """The domain inside the smooth surface of ``mask`` (*shape,) bool, voxel ``spacing`` (d,) mm, voxel 0 at
-    ``origin`` (d,) mm, the mask smoothed by ``smoothing`` voxels before its iso-contour is taken."""
+    ``origin`` (d,) mm: the mask smoothed by ``smoothing`` voxels, its iso-contour taken and, with ``fairing``, faired
+    (:func:`preprocessing.surface.build_surface`)."""
     spacing = np.asarray(spacing, dtype=np.float64)
     origin = np.asarray(origin, dtype=np.float64)
     mask = np.asarray(mask, bool)
-    surface = build_surface(mask, spacing, origin, sigma=smoothing)
-    sdf = signed_distance_grid(mask, spacing, origin, surface, PAD, sigma=smoothing)
+    surface = build_surface(mask, spacing, origin, sigma=smoothing, fair=fairing)
+    sdf = signed_distance_grid(mask, spacing, origin, surface, PAD, sigma=smoothing, faired=fairing)
     # the skull is the initial surface itself: its distance is smooth near it (no staircase to smooth away)
     return Domain(mask=mask, spacing=spacing, origin=origin, sdf=sdf, sdf_origin=origin - PAD * spacing, skull=sdf,
                   surface=surface)

@@ -38,8 +38,47 @@ def default_refine_band(node_spacing: float, dilatation: float) -> float:
 class Classification:
     names: tuple  # (C,) str, class names in the case file's order
     memberships: np.ndarray  # (C, *image shape) float64, u in [0, 1], 0 outside the mask
-    centroids: np.ndarray  # (C, channels) float64, normalised intensity
+    centroids: np.ndarray  # (C, channels) float64, final centroids, image intensity units
     iterations: int  # FCM iterations
+    init: np.ndarray | None = None  # (C, channels) float64, initial centroids, image intensity units
+    fixed: np.ndarray | None = None  # (C,) bool, classes held at their initial centroid (semi-supervised)
+    voxel_volume: float = 1.0  # mm^d
+
+    def report(self) -> list[dict]:
+        """Per class: ``name``, ``init`` and ``centroid`` (image units), ``fixed``, ``volume`` (mm^d, the sum of its
+        memberships times the voxel volume), ``fraction`` (of the brain), ``core_voxels`` (voxels where it has the
+        largest membership) and ``core_membership`` (its mean membership there: 1 for a crisp class)."""
+        C = len(self.names)
+        inside = self.memberships.sum(axis=0) > 0
+        u = self.memberships[:, inside].T  # (n, C)
+        core = fcm.core(u) if len(u) else np.zeros(0, np.int64)
+        total = float(u.sum()) * self.voxel_volume
+        rows = []
+        for k, name in enumerate(self.names):
+            mine = core == k
+            vol = float(u[:, k].sum()) * self.voxel_volume
+            rows.append({
+                "name": name,
+                "init": None if self.init is None else self.init[k].tolist(),
+                "centroid": self.centroids[k].tolist(),
+                "fixed": bool(self.fixed[k]) if self.fixed is not None else False,
+                "volume": vol,
+                "fraction": vol / total if total > 0 else 0.0,
+                "core_voxels": int(mine.sum()),
+                "core_membership": float(u[mine, k].mean()) if mine.any() else 0.0,
+            })
+        return rows
+
+    def report_text(self, unit: str) -> str:
+        """The report as lines for a log; ``unit`` the volume's (mm^2 or mm^3)."""
+        def vals(v):
+            return "-" if v is None else ", ".join(f"{x:.4g}" for x in v)
+        lines = []
+        for r in self.report():
+            lines.append(f"  {r['name']}: centroid {vals(r['centroid'])} (init {vals(r['init'])}{', fixed' if r['fixed'] else ''}), "
+                         f"volume {r['volume']:.4g} {unit} ({100 * r['fraction']:.2f} %), core {r['core_voxels']} voxels "
+                         f"of mean membership {r['core_membership']:.2f}")
+        return "\n".join(lines)
 
 
 @dataclass(frozen=True)
@@ -158,24 +197,54 @@ def refinement_region(classification: Classification, classes, band: float, mask
     return (ndimage.distance_transform_edt(~core, sampling=spacing) <= band) & mask
 
 
-def classify(image: Image, channels: list, mask: np.ndarray, names, init, m: float = 2.0, tol: float = 1e-6) -> Classification:
-    """Fuzzy c-means on the voxels inside ``mask`` (one or several channels, normalised to [0, 1])."""
+def classify(image: Image, channels: list, mask: np.ndarray, names, init, m: float = 2.0, tol: float = 1e-6,
+             fixed=(), seeds: dict | None = None, check: bool = True) -> Classification:
+    """Fuzzy c-means on the voxels inside ``mask``, one or several channels.
+
+    ``init`` (C,) or (C, channels): the initial centroids in the image's own intensities (None: spread over the
+    quantiles, in the order of ``names``). ``fixed``: names of classes held at their init; ``seeds``: name -> (*image
+    shape) bool region whose median intensity is that class's centroid, held fixed (semi-supervised FCM). With
+    ``check``, a class that lost its identity (:func:`fcm.identity_problem`) is an InputError naming it."""
     stack = np.stack([image.data] + list(channels))
     C = len(names)
     if C > 1 and all(np.ptp(ch[mask]) <= 1e-12 * max(float(np.abs(ch[mask]).max()), 1e-300) for ch in stack):
         raise InputError(f"{image.path}: no contrast inside the mask (every voxel is {float(stack[0][mask][0]):.6g}): "
                          f"{C} tissue classes cannot be told apart")
-    x = fcm.normalise_intensities(stack, mask)
+    scale = fcm.intensity_scale(stack, mask)
+    x = fcm.normalise_intensities(stack, mask, scale)
+    held = np.zeros(C, bool)
     if init is None or len(init) == 0:
         v0 = fcm.default_init(x, C)
+        if fixed:
+            raise InputError(f"[classes] fixed = {list(fixed)}: a fixed class needs its init (give [classes] init)")
     else:
-        v0 = np.asarray(init, dtype=np.float64).reshape(C, -1) if np.ndim(init) == 2 else np.asarray(init, float)[:, None]
-        if v0.shape != (C, x.shape[1]):
+        v = np.asarray(init, dtype=np.float64)
+        v = v.reshape(C, -1) if v.ndim == 2 else v[:, None]
+        if v.shape != (C, x.shape[1]):
             raise InputError(f"[classes] init: expected {C} centroids of {x.shape[1]} channel value(s), got {np.shape(init)}")
-    res = fcm.fuzzy_c_means(x, v0, m=m, tol=tol)
+        v0 = scale.forward(v)
+    for name in fixed:
+        if name not in names:
+            raise InputError(f"[classes] fixed: {name!r} is not a class in {list(names)}")
+        held[list(names).index(name)] = True
+    for name, region in (seeds or {}).items():
+        if name not in names:
+            raise InputError(f"[classes] seeds: {name!r} is not a class in {list(names)}")
+        sel = np.asarray(region, bool) & mask
+        if not sel.any():
+            raise InputError(f"[classes] seeds {name}: the seed region holds no voxel of the brain mask")
+        k = list(names).index(name)
+        v0[k] = scale.forward(np.median(stack[:, sel], axis=1))
+        held[k] = True
+    res = fcm.fuzzy_c_means(x, v0, m=m, tol=tol, fixed=held)
+    if check and (problem := fcm.identity_problem(names, v0, res.centroids, res.memberships, held,
+                                                  scale.inverse(v0), scale.inverse(res.centroids))):
+        raise InputError(f"[classes] {problem}")
     full = np.zeros((C,) + mask.shape)
     full[:, mask] = res.memberships.T
-    return Classification(names=tuple(names), memberships=full, centroids=res.centroids, iterations=res.iterations)
+    return Classification(names=tuple(names), memberships=full, centroids=scale.inverse(res.centroids),
+                          iterations=res.iterations, init=scale.inverse(v0), fixed=held,
+                          voxel_volume=float(np.prod(image.spacing)))
 
 
 def build_model(
@@ -194,6 +263,7 @@ def build_model(
     refine=(),
     refine_band: float | None = None,
     surface_smoothing: float = SURFACE_SIGMA,
+    surface_fairing: bool = True,
     loading: dict | None = None,
     contact: bool = True,
     time_step_safety: float = 1.1,
@@ -208,7 +278,8 @@ def build_model(
     :class:`boundary.Loading` of the cloud's nodes (the cloud does not depend on the loading). ``refine``: indices
     of classes near which the nodes are at half the spacing (:func:`refinement_region`), within ``refine_band``
     [mm] (default :func:`default_refine_band`). ``surface_smoothing`` [voxels]: the Gaussian the mask is smoothed by
-    before its surface is taken (:mod:`preprocessing.surface`), 0 to MAX_SIGMA.
+    before its surface is taken (:mod:`preprocessing.surface`), 0 to MAX_SIGMA; ``surface_fairing``: that surface faired to
+    the smoothest one that keeps every voxel on its side (:mod:`preprocessing.fairing`).
     """
     d = image.dim
     if cell_size is None:
@@ -220,7 +291,7 @@ def build_model(
         raise InputError(f"[discretisation] gauss_per_cell = {gauss_per_cell}: must be an integer >= 1")
     if not 0.0 <= surface_smoothing <= MAX_SIGMA:
         raise InputError(f"[discretisation] surface_smoothing = {surface_smoothing}: must be between 0 and {MAX_SIGMA:g} voxels")
-    domain = make_domain(mask, image.spacing, image.origin, smoothing=surface_smoothing)
+    domain = make_domain(mask, image.spacing, image.origin, smoothing=surface_smoothing, fairing=surface_fairing)
     extent = np.ptp(domain.inside_voxels(), axis=0).min() + float(np.min(image.spacing))
     if node_spacing > extent / 2:
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm is too coarse for a domain {extent:.1f} mm across")

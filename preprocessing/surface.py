@@ -68,10 +68,50 @@ def _orient(points, normals, smooth, origin, spacing):
     return flip
 
 
-def build_surface(mask: np.ndarray, spacing, origin, pad: int = 2, sigma: float = SURFACE_SIGMA) -> Surface:
-    """The smooth surface of ``mask`` (*shape,) bool with voxel ``spacing`` (d,) mm and voxel 0 at ``origin``, the
-    mask smoothed by ``sigma`` voxels."""
+def _contours(smooth: np.ndarray, spacing, sorigin, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The closed 0.5 contours of ``smooth`` (padded 2D grid, voxel 0 at ``sorigin`` mm) as polylines of vertices
+    (V, 2) mm about ``step`` mm apart (equal arc length), segments (S, 2) and each segment's contour (S,)."""
     from skimage import measure
+
+    verts, elems = [], []
+    n0 = 0
+    for c in measure.find_contours(smooth, 0.5):
+        if not np.allclose(c[0], c[-1]) or len(c) < 4:
+            continue  # the grid is padded: every contour of the mask closes
+        x = sorigin + c * spacing
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(x, axis=0), axis=1))])
+        n = max(int(round(arc[-1] / step)), 3)
+        t = np.arange(n) * arc[-1] / n
+        verts.append(np.stack([np.interp(t, arc, x[:, 0]), np.interp(t, arc, x[:, 1])], axis=1))
+        idx = np.arange(n)
+        elems.append(np.stack([idx, np.roll(idx, -1)], axis=1) + n0)
+        n0 += n
+    comp = np.concatenate([np.full(len(e), i) for i, e in enumerate(elems)])
+    return np.concatenate(verts), np.concatenate(elems).astype(np.int64), comp
+
+
+def _level(smooth: np.ndarray, spacing, sorigin):
+    """The smoothed mask's 0.5 level as a function of points (n, d) mm: (values (n,), gradients (n, d) [1/mm]),
+    by cubic spline interpolation."""
+    coef = ndimage.spline_filter(smooth, order=3)
+    grads = [g / h for g, h in zip(np.gradient(smooth), spacing)]
+    gcoef = [ndimage.spline_filter(g, order=3) for g in grads]
+
+    def level(x):
+        q = ((x - sorigin) / spacing).T
+        val = ndimage.map_coordinates(coef, q, order=3, prefilter=False) - 0.5
+        return val, np.stack([ndimage.map_coordinates(c, q, order=3, prefilter=False) for c in gcoef], axis=1)
+    return level
+
+
+def build_surface(mask: np.ndarray, spacing, origin, pad: int = 2, sigma: float = SURFACE_SIGMA, fair: bool = True) -> Surface:
+    """The smooth surface of ``mask`` (*shape,) bool with voxel ``spacing`` (d,) mm and voxel 0 at ``origin``: the
+    0.5 contour of the mask smoothed by ``sigma`` voxels (in 2D resampled to one element per voxel; in 3D the marching
+    cubes' triangles relaxed to a well-shaped mesh on it), then, with ``fair``, moved to the fairest surface that
+    keeps every voxel on its side (:mod:`preprocessing.fairing`)."""
+    from skimage import measure
+
+    from . import fairing
 
     spacing = np.asarray(spacing, np.float64)
     origin = np.asarray(origin, np.float64)
@@ -79,43 +119,29 @@ def build_surface(mask: np.ndarray, spacing, origin, pad: int = 2, sigma: float 
     smooth = smoothed_mask(mask, pad, sigma)
     sorigin = origin - pad * spacing
     if d == 2:
-        verts, elems = [], []
-        n0 = 0
-        for c in measure.find_contours(smooth, 0.5):
-            closed = np.allclose(c[0], c[-1])
-            pts = c[:-1] if closed else c
-            if len(pts) < 3:
-                continue
-            idx = np.arange(len(pts))
-            seg = np.stack([idx, np.roll(idx, -1)], axis=1) if closed else np.stack([idx[:-1], idx[1:]], axis=1)
-            verts.append(sorigin + pts * spacing)
-            elems.append(seg + n0)
-            n0 += len(pts)
-        V = np.concatenate(verts)
-        S = np.concatenate(elems).astype(np.int64)
-        a, b = V[S[:, 0]], V[S[:, 1]]
-        t = b - a
-        w = np.linalg.norm(t, axis=1)
-        n = np.stack([t[:, 1], -t[:, 0]], axis=1)
+        V, S, comp = _contours(smooth, spacing, sorigin, float(np.min(spacing)))
     else:
         V, S, _, _ = measure.marching_cubes(smooth, 0.5, spacing=tuple(spacing))
         V = V.astype(np.float64) + sorigin
         S = S.astype(np.int64)
-        a, b, c = V[S[:, 0]], V[S[:, 1]], V[S[:, 2]]
-        n = np.cross(b - a, c - a)
-        w = 0.5 * np.linalg.norm(n, axis=1)
+        V = fairing.relax(V, S, _level(smooth, spacing, sorigin))
+    n, w = fairing.element_measures(V, S)
     keep = w > 1e-12 * float(np.max(spacing)) ** (d - 1)
-    S, n, w = S[keep], n[keep], w[keep]
-    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    S, n = S[keep], n[keep]
     P = V[S].mean(axis=1)
+    flip = _orient(P, n.copy(), smooth, sorigin, spacing)
     if d == 3:  # marching cubes winds all triangles alike: orient them together, by the majority
-        flip = _orient(P, n.copy(), smooth, sorigin, spacing)
         if flip.mean() > 0.5:
-            n = -n
-            S = S[:, ::-1]
-    else:  # contours wind one way or the other: orient each one
-        flip = _orient(P, n, smooth, sorigin, spacing)
-        S[flip] = S[flip][:, ::-1]
+            S = S[:, ::-1].copy()
+    else:  # a contour winds one way or the other: orient each one, by its majority
+        comp = comp[keep]
+        turn = np.bincount(comp, weights=flip) > 0.5 * np.bincount(comp)
+        S[turn[comp]] = S[turn[comp]][:, ::-1]
+    if fair:
+        points, side = fairing.corridor(mask, spacing, origin)
+        V = fairing.fair(V, S, points, side)
+    n, w = fairing.element_measures(V, S)
+    P = V[S].mean(axis=1)
     volume = float(np.sum(w * np.einsum("ij,ij->i", P, n)) / d)
     return Surface(vertices=V, elements=S, points=P, normals=n, weights=w, volume=volume)
 
@@ -183,12 +209,12 @@ def distance_to_surface(surface: Surface, x: np.ndarray, spacing) -> np.ndarray:
 
 
 def signed_distance_grid(mask: np.ndarray, spacing, origin, surface: Surface, pad: int,
-                         sigma: float = SURFACE_SIGMA) -> np.ndarray:
-    """(*shape + 2 pad,) mm: signed distance to ``surface`` (built with smoothing ``sigma`` voxels) at the padded
-    grid's voxel centres, < 0 inside. The sign is the smoothed mask's side of 0.5 at the centre, which is the side
-    of its iso-contour exactly."""
+                         sigma: float = SURFACE_SIGMA, faired: bool = True) -> np.ndarray:
+    """(*shape + 2 pad,) mm: signed distance to ``surface`` at the padded grid's voxel centres, < 0 inside. The sign
+    is the side of the surface: for a faired surface the mask itself (the fairing keeps every voxel on its side), for
+    the smoothed mask's contour (``sigma`` voxels) the smoothed mask's side of 0.5."""
     spacing = np.asarray(spacing, np.float64)
-    smooth = smoothed_mask(mask, pad, sigma)
-    grid = np.indices(smooth.shape).reshape(mask.ndim, -1).T * spacing + (np.asarray(origin) - pad * spacing)
-    dist = distance_to_surface(surface, grid, spacing).reshape(smooth.shape)
-    return np.where(smooth > 0.5, -dist, dist)
+    inside = np.pad(np.asarray(mask, bool), pad) if faired else smoothed_mask(mask, pad, sigma) > 0.5
+    grid = np.indices(inside.shape).reshape(mask.ndim, -1).T * spacing + (np.asarray(origin) - pad * spacing)
+    dist = distance_to_surface(surface, grid, spacing).reshape(inside.shape)
+    return np.where(inside, -dist, dist)

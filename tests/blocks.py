@@ -112,3 +112,45 @@ def write_block_case(folder, block: Block, spacing: float, discretisation: dict 
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
     return path
+
+
+def write_rotation_case(folder, dim: int, radius: float, spacing: float, angle: float, patch: float = 30.0):
+    """A uniform disc (2D) or ball (3D) of ``radius`` mm drawn at ``spacing`` mm voxels (centre off the voxel grid), in
+    a skull of its own shape, a cap of its surface (``patch`` degrees about the top, +y) listed with the displacement of
+    a rigid rotation by ``angle`` degrees about its centre (in 3D about the z axis). The exact answer is that rotation
+    everywhere: it is stress free, and it moves the surface along itself. Returns (case path, centre (d,), R (d, d))."""
+    n = 2 * int(np.ceil(radius / spacing)) + 10
+    centre = np.full(dim, 0.3 * spacing)
+    origin = -(n - 1) / 2 * spacing * np.ones(dim)
+    grids = np.meshgrid(*[origin[a] + spacing * np.arange(n) for a in range(dim)], indexing="ij")
+    x = np.stack(grids, -1).reshape(-1, dim)
+    inside = (np.linalg.norm(x - centre, axis=1) <= radius).reshape((n,) * dim)
+    rng = np.random.default_rng(0)
+    image = np.where(inside, 1.0 + 0.05 * rng.standard_normal(inside.shape), 0.0)
+    os.makedirs(folder, exist_ok=True)
+    np.save(os.path.join(folder, "ball.npy"), image)
+    np.save(os.path.join(folder, "mask.npy"), inside.astype(np.uint8))
+    R = rotation(dim, [angle])
+    # the listed points: the true sphere's cap within ``patch`` degrees of +y, about half a voxel apart
+    step = 0.5 * spacing / radius
+    if dim == 2:
+        t = np.arange(-np.radians(patch), np.radians(patch) + 1e-12, step)
+        unit = np.stack([np.sin(t), np.cos(t)], axis=1)
+    else:
+        g = np.arange(-np.sin(np.radians(patch)), np.sin(np.radians(patch)) + 1e-12, step)
+        a, b = np.meshgrid(g, g, indexing="ij")
+        keep = a**2 + b**2 <= np.sin(np.radians(patch)) ** 2
+        unit = np.stack([a[keep], np.sqrt(1 - a[keep] ** 2 - b[keep] ** 2), b[keep]], axis=1)
+    pts = centre + radius * unit
+    vec = (pts - centre) @ (R - np.eye(dim)).T
+    names = ["x", "y", "z"][:dim] + ["ux", "uy", "uz"][:dim]
+    np.savetxt(os.path.join(folder, "cap.csv"), np.concatenate([pts, vec], axis=1), delimiter=",",
+               header=",".join(names), comments="")
+    lines = ["[image]", 'path = "ball.npy"', 'mask = "mask.npy"', f"spacing = {[spacing] * dim!r}",
+             f"origin = {origin.tolist()!r}", "", "[classes]", 'names = ["tissue"]', "init = [1.0]", "",
+             "[materials]", "tissue = { E = 3000.0, nu = 0.49 }", "", "[loading]", 'type = "surface-displacements"',
+             'path = "cap.csv"']
+    path = os.path.join(folder, "case.toml")
+    with open(path, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return path, centre, R

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fuzzy_mtled.preprocessing import InputError, fcm
+from fuzzy_mtled.preprocessing import InputError
 from fuzzy_mtled.preprocessing.boundary import craniotomy_profile, loading_normals
 from fuzzy_mtled.preprocessing.mls import shape_functions
 
@@ -210,7 +210,7 @@ def prepare_case(spec: vc.CaseSpec, case_dir: str, psf_sigma_mm: float = vc.PSF_
     write_nifti(os.path.join(case_dir, "image.nii.gz"), truth.image, truth.affine)
     write_nifti(os.path.join(case_dir, "mask.nii.gz"), truth.mask.astype(np.float32), truth.affine)
     write_nifti(os.path.join(case_dir, "labels.nii.gz"), truth.labels.astype(np.float32), truth.affine)
-    x = fcm.normalise_intensities(truth.image[None], truth.mask)[:, 0]
+    x = truth.image[truth.mask]
     lab = truth.labels[truth.mask]
     init = [float(np.median(x[lab == k])) for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]
     path = os.path.join(case_dir, "case.toml")

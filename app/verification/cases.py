@@ -153,7 +153,7 @@ def make_truth(spec: CaseSpec, psf_sigma_mm: float = PSF_SIGMA_MM, noise: float 
 
 def case_toml(spec: CaseSpec, truth: Truth, init) -> str:
     """The mesh-free case file for ``spec`` (image.nii.gz and mask.nii.gz beside it); ``init`` the initial
-    centroids (normalised intensity) of ventricles, parenchyma, tumour."""
+    centroids (image intensity) of ventricles, parenchyma, tumour."""
     c = truth.craniotomy_centre
     return f"""# mtled verify: {spec.name}. Rendered from known labels (see app/verification/cases.py).
 [image]
@@ -162,7 +162,7 @@ mask = "mask.nii.gz"
 
 [classes]
 names = ["ventricles", "parenchyma", "tumour"]
-init = [{init[0]:.4f}, {init[1]:.4f}, {init[2]:.4f}]
+init = [{init[0]:.1f}, {init[1]:.1f}, {init[2]:.1f}]   # image intensities
 fuzziness = {FUZZINESS}   # crisper than the usual 2 (app/verification/cases.py)
 
 [materials]

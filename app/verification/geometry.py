@@ -24,6 +24,10 @@ SEGMENT_MM = 0.5  # mm, chord length of the true curves (the FE mesh's edge leng
 BRAIN_SMOOTHING_MM = 2.0
 VENTRICLE_SMOOTHING_MM = 1.0
 UPSAMPLE = 4  # the masks are smoothed and contoured on a grid this many times finer than the voxels
+# mm: the shortest wavelength kept along the true curves (a truncated Fourier series of each curve by arc length).
+# The contour of a smoothed voxel mask still carries that grid's staircase ripple, attenuated, in phase with the
+# image the mesh-free model is given; a true anatomy must not share the image's grid
+FOURIER_MM = 10.0
 PARTIAL_VOLUME_SAMPLES = 4  # per voxel and axis: the rendered image's partial volumes (cases.make_truth)
 
 
@@ -51,10 +55,21 @@ def circle(centre, radius: float, step: float = SEGMENT_MM) -> np.ndarray:
     return np.asarray(centre, float) + radius * np.stack([np.cos(a), np.sin(a)], axis=1)
 
 
+def fourier_smooth(p: np.ndarray, cutoff_mm: float = FOURIER_MM) -> np.ndarray:
+    """The closed polygon p (n, 2) as the truncated Fourier series of its arc-length parametrisation, keeping the
+    harmonics whose wavelength is at least ``cutoff_mm``: a smooth curve, the same whatever grid p was drawn on."""
+    q = resample_closed(p, 0.25 * SEGMENT_MM)
+    z = np.fft.rfft(q, axis=0)
+    length = float(np.sum(np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1)))
+    z[int(np.floor(length / cutoff_mm)) + 1:] = 0.0
+    return np.fft.irfft(z, n=len(q), axis=0)
+
+
 def smooth_outlines(mask: np.ndarray, spacing, origin, sigma_mm: float, min_area: float = 0.0) -> list:
     """The closed 0.5 iso-contours (n_i, 2) mm of ``mask`` (voxel centres at origin + index * spacing) smoothed by
-    a Gaussian of ``sigma_mm``, computed on a grid UPSAMPLE times finer, resampled at SEGMENT_MM, largest first;
-    contours enclosing less than ``min_area`` mm^2 are left out."""
+    a Gaussian of ``sigma_mm``, computed on a grid UPSAMPLE times finer, with the wavelengths under FOURIER_MM
+    removed (:func:`fourier_smooth`), resampled at SEGMENT_MM, largest first; contours enclosing less than
+    ``min_area`` mm^2 are left out."""
     spacing, origin = np.asarray(spacing, float), np.asarray(origin, float)
     fine = np.kron(np.asarray(mask, float), np.ones((UPSAMPLE, UPSAMPLE)))
     f = np.pad(ndimage.gaussian_filter(fine, sigma_mm * UPSAMPLE / spacing), 1)
@@ -62,7 +77,7 @@ def smooth_outlines(mask: np.ndarray, spacing, origin, sigma_mm: float, min_area
     for c in measure.find_contours(f, 0.5):
         x = origin + ((c - 1 + 0.5) / UPSAMPLE - 0.5) * spacing  # fine pixel k's centre: voxel (k + 1/2) / UPSAMPLE - 1/2
         if np.linalg.norm(x[0] - x[-1]) < 1e-9 and abs(polygon_area(x[:-1])) >= min_area:
-            out.append(resample_closed(x[:-1], SEGMENT_MM))
+            out.append(resample_closed(fourier_smooth(x[:-1]), SEGMENT_MM))
     return sorted(out, key=lambda p: -abs(polygon_area(p)))
 
 
