@@ -38,6 +38,8 @@ SCHEMA = {
         "names": (list, ["parenchyma", "ventricles", "tumour"]),
         "init": (list, []),
         "fuzziness": ((int, float), 2.0),
+        "fixed": (list, []),  # classes held at their init (semi-supervised FCM)
+        "seeds": (dict, {}),  # class -> { centre = [...], radius = ... } (mm) or { mask = "roi.nii.gz" }: its centroid, held
     },
     "materials": {"density": ((int, float), 1000.0)},  # plus one table per class name
     "discretisation": {
@@ -252,6 +254,26 @@ def _validate(case, path, names):
         )
         if not shape_ok:
             raise InputError(f"{path}: [classes] init: expected {C} centroid(s) of {nch} channel value(s) (one per class in names)")
+    for c in cls["fixed"]:
+        if c not in names:
+            raise InputError(f"{path}: [classes] fixed: {c!r} is not a class in {names}")
+    if cls["fixed"] and not init:
+        raise InputError(f"{path}: [classes] fixed = {cls['fixed']}: a fixed class is held at its init: give [classes] init")
+    for c, seed in cls["seeds"].items():
+        where = f"{path}: [classes] seeds {c}"
+        if c not in names:
+            raise InputError(f"{path}: [classes] seeds: {c!r} is not a class in {names}")
+        if not isinstance(seed, dict) or not (set(seed) == {"mask"} or set(seed) == {"centre", "radius"}):
+            raise InputError(f"{where}: expected {{ centre = [...], radius = ... }} (mm) or {{ mask = \"roi.nii.gz\" }}, got {seed!r}")
+        if "mask" in seed:
+            if not isinstance(seed["mask"], str) or not seed["mask"]:
+                raise InputError(f"{where}: mask: expected a path")
+            seed["mask"] = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(path)), seed["mask"]))
+        else:
+            _numbers(f"{where} centre", seed["centre"], (2, 3))
+            _numbers(f"{where} radius", [seed["radius"]])
+            if not seed["radius"] > 0:
+                raise InputError(f"{where}: radius = {seed['radius']}: must be > 0 mm")
     if not cls["fuzziness"] > 1:
         raise InputError(f"{path}: [classes] fuzziness = {cls['fuzziness']}: must be > 1")
     dis = case["discretisation"]

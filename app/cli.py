@@ -34,6 +34,9 @@ def demo_case_path(three_d: bool = False) -> str:
 
 
 def _summary(s, out):
+    cls = s.model.classification
+    if cls is not None and hasattr(cls, "report_text"):
+        print("classes:\n" + cls.report_text(f"mm^{s.model.dim}"))
     print(
         f"nodes {s.nodes}, integration points {s.integration_points}, steps {s.steps}, "
         f"converged {s.converged}, peak displacement {s.peak_displacement_mm:.3f} mm, "

@@ -86,12 +86,29 @@ def load_inputs(case: dict) -> tuple[Image, list, np.ndarray]:
     return image, channels, mask
 
 
+def seed_region(case: dict, image: Image, seed: dict) -> np.ndarray:
+    """(*image shape,) bool: a ``[classes] seeds`` entry's voxels, a sphere (world mm) or a mask on the image's grid."""
+    if "mask" in seed:
+        img = case["image"]
+        sl = img.get("slice")
+        m = load_image(seed["mask"], spacing=img["spacing"] or None, origin=img["origin"] or None,
+                       slice_axis=sl["axis"] if sl else None, slice_index=sl["index"] if sl else None)
+        return check_mask(m.data, image.data.shape, seed["mask"])
+    centre = np.asarray(seed["centre"], np.float64)
+    if len(centre) != image.dim:
+        raise InputError(f"[classes] seeds: centre = {seed['centre']}: needs {image.dim} coordinates for this {image.dim}D image")
+    x = image.origin + np.indices(image.data.shape).reshape(image.dim, -1).T * image.spacing
+    return (np.linalg.norm(x - centre, axis=1) <= float(seed["radius"])).reshape(image.data.shape)
+
+
 def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
     """Everything up to the solver-ready model. ``memberships`` (C, *image shape), when given, replaces
     the FCM memberships (e.g. a hard segmentation as one-hot memberships, for comparison studies)."""
     image, channels, mask = load_inputs(case)
     cls = case["classes"]
-    classification = classify(image, channels, mask, cls["names"], cls["init"] or None, m=float(cls["fuzziness"]))
+    seeds = {name: seed_region(case, image, seed) for name, seed in cls["seeds"].items()}
+    classification = classify(image, channels, mask, cls["names"], cls["init"] or None, m=float(cls["fuzziness"]),
+                              fixed=cls["fixed"], seeds=seeds, check=memberships is None)
     if memberships is not None:
         classification = replace(classification, memberships=np.where(mask, np.asarray(memberships, np.float64), 0.0))
     mats = case["materials"]

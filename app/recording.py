@@ -96,6 +96,17 @@ _NAMES = {"max_displacement_change": "max |u(n+1) - u(n)| [mm]", "estimated_erro
           "tolerance": "tolerance [mm]"}
 
 
+def classification_markdown(classification) -> str:
+    """The classification report (preprocessing.model.Classification.report) as a markdown table."""
+    def vals(v):
+        return "-" if v is None else ", ".join(f"{x:.4g}" for x in v)
+    rows = ["| class | init | centroid | fixed | volume fraction | core voxels | core membership |", "|---|---|---|---|---|---|---|"]
+    for r in classification.report():
+        rows.append(f"| {r['name']} | {vals(r['init'])} | {vals(r['centroid'])} | {'yes' if r['fixed'] else 'no'} | "
+                    f"{100 * r['fraction']:.2f} % | {r['core_voxels']} | {r['core_membership']:.2f} |")
+    return "\n".join(rows)
+
+
 class Recorder:
     """One recording stream, saved to ``path``; entity paths under ``prefix`` ("" or "sweep/<id>/").
 
@@ -149,6 +160,9 @@ class Recorder:
         self._img("preoperative", image, static=True)
         for name, u in zip(classification.names, classification.memberships):
             self._img(f"membership/{name}", u, static=True)
+        if hasattr(classification, "report"):
+            self.rec.log(f"{self.prefix}classification/report", rr.TextDocument(classification_markdown(classification),
+                                                                                 media_type=rr.MediaType.MARKDOWN), static=True)
 
     def convergence(self, first_step: int, max_change: np.ndarray, estimated_error: np.ndarray):
         steps = np.arange(first_step, first_step + len(max_change))

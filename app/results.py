@@ -73,6 +73,7 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
             own = (lambda a, lead=0: a) if image is None else image.to_input
             m = ds("classification/membership", own(model.classification.memberships, lead=1), "1")
             m.attrs["classes"] = np.array(model.classification.names, dtype=h5py.string_dtype())
+            write_classification_report(f, model.classification, model.dim)
             ds("field/displacement", own(field), "mm")
             ds("field/warped_image", own(warped), "image intensity")
             if image is not None:
@@ -86,6 +87,22 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def write_classification_report(f, classification, dim: int) -> None:
+    """``/classification/report``: per class (in the order of ``names``) its initial and final centroids (image
+    intensity units, one column per channel), whether it was held fixed, its volume (the sum of its memberships, mm^d)
+    and share of the brain, its core's voxel count (voxels where it has the largest membership) and mean membership."""
+    rows = classification.report()
+    g = f.create_group("classification/report")
+    names = [r["name"].encode() for r in rows]
+    g.create_dataset("names", data=np.array(names, dtype=h5py.string_dtype("utf-8", max(len(n) for n in names))))
+    for key, unit in (("init", "image intensity"), ("centroid", "image intensity")):
+        if all(r[key] is not None for r in rows):
+            g.create_dataset(key, data=np.array([r[key] for r in rows], np.float64)).attrs["unit"] = unit
+    for key, dtype, unit in (("fixed", bool, "1"), ("volume", np.float64, f"mm^{dim}"), ("fraction", np.float64, "1"),
+                             ("core_voxels", np.int64, "1"), ("core_membership", np.float64, "1")):
+        g.create_dataset(key, data=np.array([r[key] for r in rows], dtype)).attrs["unit"] = unit
 
 
 def save_nifti(img, path: str) -> None:

@@ -68,9 +68,10 @@ def _orient(points, normals, smooth, origin, spacing):
     return flip
 
 
-def _contours(smooth: np.ndarray, spacing, sorigin, step: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _contours(smooth: np.ndarray, spacing, sorigin, step: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The closed 0.5 contours of ``smooth`` (padded 2D grid, voxel 0 at ``sorigin`` mm) as polylines of vertices
-    (V, 2) mm about ``step`` mm apart (equal arc length), segments (S, 2) and each segment's contour (S,)."""
+    (V, 2) mm, where they cross the grid's edges or, with ``step``, about ``step`` mm apart (equal arc length), segments
+    (S, 2) and each segment's contour (S,)."""
     from skimage import measure
 
     verts, elems = [], []
@@ -79,10 +80,14 @@ def _contours(smooth: np.ndarray, spacing, sorigin, step: float) -> tuple[np.nda
         if not np.allclose(c[0], c[-1]) or len(c) < 4:
             continue  # the grid is padded: every contour of the mask closes
         x = sorigin + c * spacing
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(x, axis=0), axis=1))])
-        n = max(int(round(arc[-1] / step)), 3)
-        t = np.arange(n) * arc[-1] / n
-        verts.append(np.stack([np.interp(t, arc, x[:, 0]), np.interp(t, arc, x[:, 1])], axis=1))
+        if step is None:
+            x = x[:-1]
+        else:
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(x, axis=0), axis=1))])
+            t = np.arange(max(int(round(arc[-1] / step)), 3)) * arc[-1] / max(int(round(arc[-1] / step)), 3)
+            x = np.stack([np.interp(t, arc, x[:, 0]), np.interp(t, arc, x[:, 1])], axis=1)
+        n = len(x)
+        verts.append(x)
         idx = np.arange(n)
         elems.append(np.stack([idx, np.roll(idx, -1)], axis=1) + n0)
         n0 += n
@@ -119,7 +124,8 @@ def build_surface(mask: np.ndarray, spacing, origin, pad: int = 2, sigma: float 
     smooth = smoothed_mask(mask, pad, sigma)
     sorigin = origin - pad * spacing
     if d == 2:
-        V, S, comp = _contours(smooth, spacing, sorigin, float(np.min(spacing)))
+        # the fairing's curvature wants elements of one size: a voxel's, along the contour
+        V, S, comp = _contours(smooth, spacing, sorigin, float(np.min(spacing)) if fair else None)
     else:
         V, S, _, _ = measure.marching_cubes(smooth, 0.5, spacing=tuple(spacing))
         V = V.astype(np.float64) + sorigin

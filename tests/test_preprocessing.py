@@ -38,59 +38,121 @@ def test_integration_weights_sum_to_the_enclosed_area_and_first_moments(gauss):
 
 
 def test_the_smooth_surface_of_a_voxelised_disc():
-    """The 0.5 iso-contour of the smoothed mask of a disc of radius 20 mm (1 mm voxels): closed (its vector areas
-    sum to zero), enclosing pi r^2 of its mean radius within 0.5 %, its points within 0.15 mm of that circle and its
-    normals within 7 degrees of the radial direction (measured 0.135 mm and 5.6 degrees, rms 3.0; with a one-voxel
-    smoothing 0.23 mm and 13.5 degrees: the digital disc's flat runs; docs/solver.md); the signed distance grid is
-    the distance to it."""
+    """The faired surface of a disc of radius 20 mm (1 mm voxels) is that circle: closed (its vector areas sum to
+    zero), its points within 0.005 mm of one circle whose radius is 20 mm within 0.02 mm (the chords' sagitta), its
+    normals within 0.1 degree of the radial direction (measured 0.0012 mm, 19.993 mm, 0.011 degree); the signed distance
+    grid is the distance to it."""
     x, y = np.meshgrid(np.arange(50) - 24.5, np.arange(50) - 24.5, indexing="ij")
     dom = make_domain(x**2 + y**2 <= 20.0**2, (1.0, 1.0), (-24.5, -24.5))
     s = dom.surface
     np.testing.assert_allclose((s.weights[:, None] * s.normals).sum(axis=0), 0.0, atol=1e-9)
     r = np.linalg.norm(s.points, axis=1)
-    assert np.abs(r - r.mean()).max() <= 0.15 and abs(r.mean() - 20.0) <= 0.3, (r.min(), r.max())
-    np.testing.assert_allclose(s.volume, np.pi * r.mean() ** 2, rtol=5e-3)
+    assert np.abs(r - r.mean()).max() <= 0.005 and abs(r.mean() - 20.0) <= 0.02, (r.min(), r.max())
+    np.testing.assert_allclose(s.volume, np.pi * r.mean() ** 2, rtol=1e-3)
     radial = s.points / r[:, None]
-    assert np.degrees(np.arccos(np.clip(np.einsum("sd,sd->s", radial, s.normals), -1, 1))).max() <= 7.0
+    assert np.degrees(np.arccos(np.clip(np.einsum("sd,sd->s", radial, s.normals), -1, 1))).max() <= 0.1
     g = np.linalg.norm(np.stack(np.gradient(dom.sdf, *dom.spacing)), axis=0)
     near = np.abs(dom.sdf) < 3.0
     np.testing.assert_allclose(g[near], 1.0, atol=0.05)
-    np.testing.assert_allclose(dom.signed_distance(s.points), 0.0, atol=0.02)
+    np.testing.assert_allclose(dom.signed_distance(s.points), 0.0, atol=0.01)
+
+
+def _quadric_slope_error(surface, centre, axes, R=None):
+    """(rms, max): the angle [rad] between each element's normal and the true normal of the ellipse / ellipsoid
+    sum ((R^T (x - centre)) / axes)^2 = 1 at the element's centroid scaled onto it, rms weighted by the elements'
+    measure."""
+    R = np.eye(len(axes)) if R is None else R
+    q = (surface.points - centre) @ R
+    on = q / np.sqrt(np.sum((q / axes) ** 2, axis=1))[:, None]
+    n = (on / np.asarray(axes) ** 2) @ R.T
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    ang = np.arccos(np.clip(np.einsum("sd,sd->s", n, surface.normals), -1.0, 1.0))
+    return float(np.sqrt(np.sum(surface.weights * ang**2) / surface.weights.sum())), float(ang.max())
+
+
+@pytest.mark.parametrize("axes, angle", [((40.0, 40.0), 0.0), ((20.0, 20.0), 0.0), ((10.0, 10.0), 0.0),
+                                         ((36.0, 27.0), 0.63), ((45.0, 30.0), 1.62), ((80.0, 60.0), 2.41)])
+def test_the_faired_surface_of_a_digitised_circle_or_ellipse_has_no_staircase_ripple(axes, angle):
+    """Digitised circles and ellipses (1 mm voxels, centres off the grid, the ellipses at an angle to it): the normals'
+    rms error is at most 0.01 rad (measured 0.0002-0.0069; the smoothed mask's 0.5 contour alone: 0.046-0.063,
+    docs/solver.md), and every voxel centre lies on its own side of the surface."""
+    from fuzzy_mtled.preprocessing.surface import build_surface, distance_to_surface
+
+    a = np.asarray(axes)
+    n = int(2 * a.max() + 14)
+    centre = np.array([a.max() + 6.31, a.max() + 6.77])
+    c, s_ = np.cos(angle), np.sin(angle)
+    R = np.array([[c, -s_], [s_, c]])
+    x = np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2).astype(float)
+    mask = (np.sum((((x - centre) @ R) / a) ** 2, axis=1) <= 1.0).reshape(n, n)
+    surf = build_surface(mask, (1.0, 1.0), (0.0, 0.0))
+    rms, worst = _quadric_slope_error(surf, centre, a, R)
+    assert rms <= 0.01, (rms, worst)
+    # every voxel on its own side: the side of the nearest element, for the centres within two voxels of the surface
+    d = distance_to_surface(surf, x, (1.0, 1.0))
+    near = d < 2.0
+    from scipy.spatial import cKDTree
+
+    _, k = cKDTree(surf.points).query(x[near], k=1)
+    side = np.einsum("nd,nd->n", x[near] - surf.points[k], surf.normals[k]) > 0
+    wrong = side == mask.ravel()[near]
+    assert not wrong[d[near] > 1e-3].any()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("axes", [(15.0, 15.0, 15.0), (24.0, 20.0, 17.0)])
+def test_the_faired_surface_of_a_digitised_sphere_or_ellipsoid_has_no_staircase_ripple(axes):
+    """A digitised sphere and ellipsoid (1 mm voxels): the normals' rms error is at most 0.01 rad (measured 0.0064 and
+    0.0065; the smoothed mask's 0.5 contour alone: 0.034 and 0.037)."""
+    from fuzzy_mtled.preprocessing.surface import build_surface
+
+    a = np.asarray(axes)
+    shape = tuple(int(2 * v + 14) for v in a)
+    centre = a + 6 + np.array([0.55, 0.72, 0.6])
+    g = np.meshgrid(*[np.arange(k) for k in shape], indexing="ij")
+    mask = sum(((g[i] - centre[i]) / a[i]) ** 2 for i in range(3)) <= 1.0
+    surf = build_surface(mask, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    rms, worst = _quadric_slope_error(surf, centre, a)
+    assert rms <= 0.01, (rms, worst)
 
 
 @pytest.mark.parametrize("sigma, off", [(0.0, (0.0, 0.0, 0.0)), (1.0, (0.051, 0.0033, 8.6e-5)),
                                          (1.5, (0.217, 0.055, 0.0096)), (2.0, (0.478, 0.196, 0.066))])
 def test_the_surface_smoothing_rounds_a_convex_corner_and_keeps_flat_faces(sigma, off):
-    """A 30 x 30 voxel square: on an axis-aligned face the surface lies on the voxel face (smoothing a half-space
-    keeps its 0.5 level), except near the corners, which the smoothing rounds: the face's point 2 / 3 / 4 voxels from
-    a corner lies ``off`` voxel outside the surface (docs/solver.md). Without smoothing only the corner voxel's
-    chamfer is cut."""
+    """Without fairing, a 30 x 30 voxel square: on an axis-aligned face the smoothed mask's contour lies on the voxel
+    face (smoothing a half-space keeps its 0.5 level), except near the corners, which the smoothing rounds: the
+    face's point 2 / 3 / 4 voxels from a corner lies ``off`` voxel outside the surface (docs/solver.md). Without
+    smoothing only the corner voxel's chamfer is cut."""
     mask = np.zeros((40, 40), bool)
     mask[5:35, 5:35] = True
-    dom = make_domain(mask, (1.0, 1.0), (0.0, 0.0), smoothing=sigma)
+    dom = make_domain(mask, (1.0, 1.0), (0.0, 0.0), smoothing=sigma, fairing=False)
     k = np.array([2.0, 3.0, 4.0, 10.0])  # voxels from the corner (4.5, 34.5) along the face x = 4.5
     gap = dom.signed_distance(np.stack([np.full_like(k, 4.5), 34.5 - k], axis=1))
     np.testing.assert_allclose(gap[:3], off, rtol=0.03, atol=1e-5)
     np.testing.assert_allclose(gap[3], 0.0, atol=1e-9)
 
 
-def test_the_case_files_surface_smoothing_reaches_the_model(tmp_path):
-    """``[discretisation] surface_smoothing`` [voxels] is the smoothing of the model's surface: the same domain as
-    make_domain's with it. The 24 x 18 mm block loses at its four corners what a square does (measured 3.786 and 8.144
-    mm^2 at 1 and 1.5 voxels: each corner is cut like a quarter disc of radius 2.1 and 3.1 voxels, about 2 sigma)."""
+def test_the_case_files_surface_keys_reach_the_model(tmp_path):
+    """``[discretisation] surface_smoothing`` [voxels] and ``surface_fairing`` make the model's surface: the same domain
+    as make_domain's with them. Unfaired, the 24 x 18 mm block loses at its four corners what a square does
+    (measured 3.786 and 8.144 mm^2 at 1 and 1.5 voxels: each corner is cut like a quarter disc of radius 2.1 and 3.1
+    voxels, about 2 sigma); faired, every voxel stays on its side (its faces may move within their voxels, so its area
+    stays within half a voxel of the perimeter, 42 mm^2, of the voxels': measured 437.3 mm^2)."""
     from fuzzy_mtled.app.case import load_case
     from fuzzy_mtled.app.pipeline import prepare
 
     path = write_block_case(str(tmp_path), Block([24.0, 18.0], rotation(2, [0.0]), 0.3), 1.0)
     vol = {}
-    for sigma in (1.0, 1.5):
-        case = load_case(path, [f"discretisation.surface_smoothing={sigma}"])[0]
+    for sigma, fair in ((1.0, False), (1.5, False), (1.5, True)):
+        case = load_case(path, [f"discretisation.surface_smoothing={sigma}", f"discretisation.surface_fairing={str(fair).lower()}"])[0]
         m = prepare(case).model
-        vol[sigma] = m.domain.volume
-        ref = make_domain(m.domain.mask, m.domain.spacing, m.domain.origin, smoothing=sigma)
+        vol[sigma, fair] = m.domain.volume
+        ref = make_domain(m.domain.mask, m.domain.spacing, m.domain.origin, smoothing=sigma, fairing=fair)
         np.testing.assert_allclose(m.domain.sdf, ref.sdf, atol=1e-12)
-    assert load_case(path)[0]["discretisation"]["surface_smoothing"] == 1.5
-    np.testing.assert_allclose(432.0 - np.array([vol[1.0], vol[1.5]]), [3.786, 8.144], rtol=1e-3)
+    d = load_case(path)[0]["discretisation"]
+    assert d["surface_smoothing"] == 1.5 and d["surface_fairing"] is True
+    np.testing.assert_allclose(432.0 - np.array([vol[1.0, False], vol[1.5, False]]), [3.786, 8.144], rtol=1e-3)
+    assert abs(vol[1.5, True] - 432.0) < 0.5 * 84.0 and vol[1.5, True] != vol[1.5, False], vol
 
 
 def test_divergence_theorem_on_a_linear_field():
@@ -215,8 +277,9 @@ def test_craniotomy_loads_the_surface_near_the_centre_inward():
 
 def test_craniotomy_direction_follows_the_surface_not_the_voxel_staircase():
     """On a voxelised ellipse the loading normal is within 3 degrees of the exact ellipse normal at every
-    boundary face, and turns like it from face to face (within 1 degree); the skull's one-voxel normal
-    turns by several degrees more at the steps, which sheared the surface layer under a 7 mm load."""
+    boundary face, and turns like it from face to face (within 1 degree); so does the skull's own normal, the faired
+    surface's (the smoothed mask's contour alone turned by several degrees more at the steps, which sheared the
+    surface layer under a 7 mm load)."""
     from fuzzy_mtled.preprocessing.boundary import loading_normals
     from fuzzy_mtled.preprocessing.domain import boundary_points
 
@@ -234,7 +297,7 @@ def test_craniotomy_direction_follows_the_surface_not_the_voxel_staircase():
 
     excess = turn(n) - turn(exact)
     raw_excess = turn(dom.outward_normal(ring)) - turn(exact)
-    assert np.abs(excess).max() < 1.0 and raw_excess.max() > 3.0, (np.abs(excess).max(), raw_excess.max())
+    assert np.abs(excess).max() < 1.0 and np.abs(raw_excess).max() < 1.0, (np.abs(excess).max(), raw_excess.max())
 
 
 def test_spacing_too_coarse_is_an_error():
@@ -399,8 +462,8 @@ def test_craniotomy_does_not_move_with_the_node_spacing():
         np.testing.assert_allclose(np.linalg.norm(ld.prescribed[ld.loaded], axis=1), craniotomy_profile(s, 8.0, 3.0),
                                    rtol=1e-12)
     np.testing.assert_allclose(centres, [centres[0]] * 3, atol=1e-12)
-    # on the top face (where the top surface nodes lie), within half a voxel of straight below the given centre
-    assert abs(centres[0][0] - centre[0]) <= 0.5 and centres[0][1] == pytest.approx(m.nodes[:, 1].max(), abs=1e-9)
+    # on the surface, within half a voxel of straight below the given centre
+    assert abs(centres[0][0] - centre[0]) <= 0.5 and abs(m.domain.signed_distance(centres[0][None])[0]) < 0.01
 
 
 def test_a_freesurfer_mgz_reads_as_the_same_nifti(tmp_path):

@@ -133,8 +133,15 @@ BAD_INPUTS = {
     # classification
     "no contrast in the mask": ([(*PATH, 'path = "flat.npy"')], {"flat.npy": lambda i, m: np.where(m, 0.5, 0.0)},
                                 "no contrast inside the mask"),
-    "init above 1": ([("init = [0.5, 0.1, 0.9]", "init = [0.5, 0.1, 1.9]")], {}, "[0, 1]"),
-    "init below 0": ([("init = [0.5, 0.1, 0.9]", "init = [0.5, -0.1, 0.9]")], {}, "[0, 1]"),
+    # an init that names the classes wrongly: FCM moves "tumour" to the parenchyma's intensity
+    "classes swap": ([("init = [0.5, 0.1, 0.9]", "init = [0.45, 0.95, 0.7]")], {},
+                     "class 'tumour' ended at 0.4921, nearer the init of 'parenchyma' (0.45) than its own (0.7)"),
+    "fixed without init": ([("init = [0.5, 0.1, 0.9]", 'fixed = ["tumour"]')], {}, "a fixed class is held at its init"),
+    "fixed unknown class": ([("init = [0.5, 0.1, 0.9]", 'init = [0.5, 0.1, 0.9]\nfixed = ["csf"]')], {}, "fixed: 'csf' is not a class"),
+    "seed outside the brain": ([("init = [0.5, 0.1, 0.9]", "init = [0.5, 0.1, 0.9]\nseeds = { tumour = { centre = [500.0, 500.0], radius = 3.0 } }")],
+                               {}, "seeds tumour: the seed region holds no voxel of the brain mask"),
+    "seed shape": ([("init = [0.5, 0.1, 0.9]", "init = [0.5, 0.1, 0.9]\nseeds = { tumour = { radius = 3.0 } }")], {},
+                   "seeds tumour: expected { centre = [...], radius = ... }"),
     # non-finite numbers (TOML spells them inf and nan)
     "tolerance inf": ([("max_steps = 4000", "max_steps = 4000\ntolerance = inf")], {}, "[solver] tolerance = inf: must be a finite number"),
     "E nan": ([("[solver]", "[materials]\ntumour = { E = nan, nu = 0.49 }\n\n[solver]")], {}, "[materials] tumour.E = nan: must be a finite"),

@@ -26,8 +26,9 @@ VENTRICLE_SMOOTHING_MM = 1.0
 UPSAMPLE = 4  # the masks are smoothed and contoured on a grid this many times finer than the voxels
 # mm: the shortest wavelength kept along the true curves (a truncated Fourier series of each curve by arc length).
 # The contour of a smoothed voxel mask still carries that grid's staircase ripple, attenuated, in phase with the
-# image the mesh-free model is given; a true anatomy must not share the image's grid
-FOURIER_MM = 10.0
+# image the mesh-free model is given, and a true anatomy must not share the image's grid: the MNI mask's flattest
+# stretches step once in up to ~15 voxels (1 mm), so wavelengths under 16 mm go
+FOURIER_MM = 16.0
 PARTIAL_VOLUME_SAMPLES = 4  # per voxel and axis: the rendered image's partial volumes (cases.make_truth)
 
 
