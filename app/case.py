@@ -10,6 +10,7 @@ import os
 import tomllib
 
 from fuzzy_mtled.preprocessing import InputError
+from fuzzy_mtled.preprocessing.materials import MIXING_RULES
 from fuzzy_mtled.preprocessing.model import default_refine_band
 from fuzzy_mtled.preprocessing.surface import MAX_SIGMA, SURFACE_SIGMA
 
@@ -41,7 +42,7 @@ SCHEMA = {
         "fixed": (list, []),  # classes held at their init (semi-supervised FCM)
         "seeds": (dict, {}),  # class -> { centre = [...], radius = ... } (mm) or { mask = "roi.nii.gz" }: its centroid, held
     },
-    "materials": {"density": ((int, float), 1000.0)},  # plus one table per class name
+    "materials": {"density": ((int, float), 1000.0), "mixing": (str, "linear")},  # plus one table per class name
     "discretisation": {
         "node_spacing": ((int, float), 3.0),
         "cell_size": ((int, float), None),  # absent: preprocessing.model.default_cell_size (follows node_spacing)
@@ -208,6 +209,8 @@ def resolve(raw: dict, path: str) -> dict:
         if not (-1.0 < nu < 0.5):
             raise InputError(f"{path}: [materials] {n}.nu = {nu}: must lie in (-1, 0.5)")
         case["materials"][n] = {"E": float(E), "nu": float(nu)}
+    if case["materials"]["mixing"] not in MIXING_RULES:
+        raise InputError(f"{path}: [materials] mixing = {case['materials']['mixing']!r}: use one of {', '.join(MIXING_RULES)}")
     if not case["materials"]["density"] > 0:
         raise InputError(f"{path}: [materials] density = {case['materials']['density']}: must be > 0")
     _validate(case, path, names)

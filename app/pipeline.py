@@ -140,6 +140,7 @@ def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
         dilatation=float(dis["dilatation"]),
         visibility=bool(dis["visibility"]),
         material_sampling=dis["material_sampling"],
+        mixing=mats["mixing"],
         refine=[names.index(c) for c in dis["refine_classes"]],
         refine_band=float(dis["refine_band"]),
         surface_smoothing=float(dis["surface_smoothing"]),

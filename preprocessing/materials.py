@@ -9,6 +9,32 @@ def blend(memberships: np.ndarray, class_values: np.ndarray) -> np.ndarray:
     return np.asarray(memberships) @ np.asarray(class_values, dtype=np.float64)
 
 
+MIXING_RULES = ("linear", "harmonic", "compliance")
+
+
+def mix(memberships: np.ndarray, class_E, class_nu, rule: str = "linear") -> tuple[np.ndarray, np.ndarray]:
+    """(E (Q,) Pa, nu (Q,)) at points with ``memberships`` (Q, C) of classes with ``class_E`` (C,) Pa and
+    ``class_nu`` (C,):
+
+    * ``linear``: E = sum_k u_k E_k and nu = sum_k u_k nu_k (paper eq. 12), the Voigt-like mean;
+    * ``harmonic``: 1 / E = sum_k u_k / E_k, nu = sum_k u_k nu_k;
+    * ``compliance``: the shear and bulk compliances mixed, 1 / mu = sum_k u_k / mu_k and 1 / kappa = sum_k u_k /
+      kappa_k (the Reuss mean of a mixture under uniform stress), E and nu from them.
+
+    The linear rule lets a stiff class dominate a partial-volume point; the other two let the soft one."""
+    u = np.asarray(memberships, np.float64)
+    E_k, nu_k = np.asarray(class_E, np.float64), np.asarray(class_nu, np.float64)
+    if rule == "linear":
+        return blend(u, E_k), blend(u, nu_k)
+    if rule == "harmonic":
+        return 1.0 / blend(u, 1.0 / E_k), blend(u, nu_k)
+    if rule == "compliance":
+        mu = 1.0 / blend(u, 1.0 / shear_modulus(E_k, nu_k))
+        kappa = 1.0 / blend(u, 1.0 / bulk_modulus(E_k, nu_k))
+        return 9.0 * kappa * mu / (3.0 * kappa + mu), (3.0 * kappa - 2.0 * mu) / (2.0 * (3.0 * kappa + mu))
+    raise ValueError(f"mixing rule {rule!r}: use one of {MIXING_RULES}")
+
+
 def shear_modulus(E, nu):
     """Initial shear modulus mu = E / (2 (1 + nu)) [Pa] from Young's modulus E [Pa] and Poisson's ratio nu [1]."""
     return np.asarray(E) / (2.0 * (1.0 + np.asarray(nu)))

@@ -260,6 +260,7 @@ def build_model(
     dilatation: float = 2.0,
     visibility: bool = True,
     material_sampling: str = "nearest",
+    mixing: str = "linear",
     refine=(),
     refine_band: float | None = None,
     surface_smoothing: float = SURFACE_SIGMA,
@@ -351,8 +352,9 @@ def build_model(
         u_q = materials.memberships_at_points(domain, u_inside, ip.positions, cells=ip.cell, cell_of_voxel=ip.cell_of_voxel)
     else:
         raise InputError(f"[discretisation] material_sampling = {material_sampling!r}: use 'nearest' or 'cell-average'")
-    E = materials.blend(u_q, class_E)
-    nu = materials.blend(u_q, class_nu)
+    if mixing not in materials.MIXING_RULES:
+        raise InputError(f"[materials] mixing = {mixing!r}: use one of {', '.join(materials.MIXING_RULES)}")
+    E, nu = materials.mix(u_q, class_E, class_nu, mixing)
     dt_q = mass.point_time_steps(sf, E, nu, density)
     lm = mass.lumped_mass(sf, ip.weights, density, len(cloud.positions))
     if np.any(lm <= 0):

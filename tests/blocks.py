@@ -73,7 +73,12 @@ class Block:
 def write_block_case(folder, block: Block, spacing: float, discretisation: dict | None = None,
                      solver: dict | None = None, match_distance: float | None = None) -> str:
     """The block as an .npy image (intensity 1 inside, a little texture so the classification has contrast),
-    its top-face CSV and a case file in ``folder``; one tissue class. Returns the case file's path."""
+    its top-face CSV and a case file in ``folder``; one tissue class. Returns the case file's path.
+
+    The surface is the smoothed mask's contour, unfaired (``surface_fairing = false`` unless ``discretisation`` says
+    otherwise): the faired surface of a box's mask is not a box (near a corner its faces move within their voxels,
+    docs/solver.md), and the exact answers here need flat faces."""
+    discretisation = {"surface_fairing": False, **(discretisation or {})}
     d = len(block.size)
     half = np.abs(block.R) @ (block.size / 2) + 4 * spacing  # the box's world bounding box plus a margin
     # an even number of voxels a side: the voxel centres lie at half-integer multiples of the spacing from the centre,
@@ -89,7 +94,7 @@ def write_block_case(folder, block: Block, spacing: float, discretisation: dict 
     os.makedirs(folder, exist_ok=True)
     np.save(os.path.join(folder, "block.npy"), image)
     np.save(os.path.join(folder, "mask.npy"), inside.astype(np.uint8))
-    depth = match_distance if match_distance is not None else (discretisation or {}).get("node_spacing", 3.0)
+    depth = match_distance if match_distance is not None else discretisation.get("node_spacing", 3.0)
     pts = block.loaded_points(0.5 * spacing, depth + spacing)
     vec = block.exact(pts)
     names = ["x", "y", "z"][:d] + ["ux", "uy", "uz"][:d]
@@ -97,6 +102,8 @@ def write_block_case(folder, block: Block, spacing: float, discretisation: dict 
                header=",".join(names), comments="")
 
     def toml(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
         return repr(v) if not isinstance(v, (list, tuple)) else "[" + ", ".join(map(repr, v)) + "]"
 
     lines = ["[image]", 'path = "block.npy"', 'mask = "mask.npy"', f"spacing = {toml([spacing] * d)}",

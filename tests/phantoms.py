@@ -33,7 +33,8 @@ CASE3D = """
 path = "vol.nii.gz"
 
 [classes]
-init = [0.5, 0.1, 0.9]
+names = ["parenchyma", "ventricles"]   # no tumour in this image: a class with no tissue of its own is refused
+init = [0.5, 0.1]
 
 [discretisation]
 node_spacing = 4.0
@@ -68,3 +69,22 @@ def ellipsoid_case(folder, shape=(30, 26, 22)):
     top = affine[:3, :3] @ np.array([(n[0] - 1) / 2 + 0.45 * n[0], (n[1] - 1) / 2, (n[2] - 1) / 2]) + affine[:3, 3]
     (folder / "case.toml").write_text(CASE3D.format(cx=top[0], cy=top[1], cz=top[2]))
     return n, affine
+
+
+def small_tumour_phantom(shape=(64, 72, 56), tumour_radius=4.0, seed=0):
+    """A 3D ellipsoid brain (2 mm voxels) whose tissues read 0.45 / 0.95 / 0.70 (parenchyma, ventricles, tumour, a
+    T2-like contrast) with a small spherical tumour (``tumour_radius`` voxels: 280 voxels, 0.3 % of the brain, at 4),
+    blurred by 0.7 voxel, noise 0.02. Returns (image, mask, labels) with labels 0 parenchyma, 1 ventricles, 2 tumour
+    (-1 outside), and the tumour's centre (voxel index)."""
+    g = np.meshgrid(*[np.arange(k) - (k - 1) / 2 for k in shape], indexing="ij")
+    brain = (g[0] / 28) ** 2 + (g[1] / 32) ** 2 + (g[2] / 24) ** 2 <= 1
+    vent = (g[0] / 4) ** 2 + (g[1] / 10) ** 2 + (g[2] / 5) ** 2 <= 1
+    centre = np.array([15.0, 10.0, 5.0])
+    tum = ((g[0] - centre[0]) ** 2 + (g[1] - centre[1]) ** 2 + (g[2] - centre[2]) ** 2) <= tumour_radius**2
+    labels = np.where(brain, 0, -1)
+    labels[vent & brain] = 1
+    labels[tum & brain] = 2
+    img = np.where(brain, np.array([0.45, 0.95, 0.70])[np.maximum(labels, 0)], 0.0)
+    img = ndimage.gaussian_filter(img, 0.7) + 0.02 * np.random.default_rng(seed).standard_normal(shape)
+    img[~brain] = 0.0
+    return img, brain, labels, centre + (np.array(shape) - 1) / 2

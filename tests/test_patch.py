@@ -171,3 +171,30 @@ def test_confined_compression_agrees_with_fe_on_the_same_smooth_surface(tmp_path
     far = block.faces_near(X, 2 * voxel) <= 1
     err = np.linalg.norm(u - u_fe, axis=1)[far]
     assert err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
+
+
+def _rotation(tmp_path, dim, radius, voxel):
+    """The disc / ball of :func:`tests.blocks.write_rotation_case` turned by 3 degrees at the default settings:
+    (converged, errors [mm] of the nodes' displacement against the rotation)."""
+    from tests.blocks import write_rotation_case
+
+    path, centre, R = write_rotation_case(str(tmp_path / "turned"), dim, radius, voxel, 3.0)
+    _, X, u, converged = _run(path, tmp_path / "turned-out")
+    return converged, np.linalg.norm(u - (X - centre) @ (R - np.eye(dim)).T, axis=1)
+
+
+def test_a_disc_turned_in_its_own_skull_turns_rigidly(tmp_path, taichi_f64):
+    """A disc of radius 40 mm (1 mm voxels) whose surface cap (60 degrees) is turned by 3 degrees (2.1 mm at the
+    rim): the exact answer is that rotation everywhere, the rest of the surface sliding along the skull. Within
+    0.01 mm on average and 0.1 mm at most (measured 0.0036 / 0.011 mm; with the smoothed mask's contour as the surface
+    and skull, unfaired, 0.069 / 0.24 mm: the staircase's ripple holds the sliding back)."""
+    converged, err = _rotation(tmp_path, 2, 40.0, 1.0)
+    assert converged and err.mean() <= 0.01 and err.max() <= 0.1, (err.mean(), err.max())
+
+
+@pytest.mark.slow
+def test_a_ball_turned_in_its_own_skull_turns_rigidly(tmp_path, taichi_f64):
+    """A ball of radius 30 mm (2 mm voxels, 3 mm nodes) whose cap is turned by 3 degrees about z: within 0.01 mm on
+    average and 0.1 mm at most (measured 0.0055 / 0.012 mm; unfaired 0.019 / 0.15 mm)."""
+    converged, err = _rotation(tmp_path, 3, 30.0, 2.0)
+    assert converged and err.mean() <= 0.01 and err.max() <= 0.1, (err.mean(), err.max())

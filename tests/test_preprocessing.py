@@ -6,11 +6,12 @@ import pytest
 from fuzzy_mtled.preprocessing import InputError, build_model, classify, load_image
 from fuzzy_mtled.preprocessing.domain import boundary_integral, make_domain
 from fuzzy_mtled.preprocessing.fcm import fuzzy_c_means
+from fuzzy_mtled.preprocessing.image import Image
 from fuzzy_mtled.preprocessing.integration import build_integration
 from fuzzy_mtled.preprocessing.mask import compute_mask
 from tests.blocks import Block, rotation, write_block_case
 from tests.models import phantom_model
-from tests.phantoms import brain_phantom
+from tests.phantoms import brain_phantom, small_tumour_phantom
 
 
 def disc_domain(spacing=(1.0, 1.0)):
@@ -153,6 +154,46 @@ def test_the_case_files_surface_keys_reach_the_model(tmp_path):
     assert d["surface_smoothing"] == 1.5 and d["surface_fairing"] is True
     np.testing.assert_allclose(432.0 - np.array([vol[1.0, False], vol[1.5, False]]), [3.786, 8.144], rtol=1e-3)
     assert abs(vol[1.5, True] - 432.0) < 0.5 * 84.0 and vol[1.5, True] != vol[1.5, False], vol
+
+
+def test_init_is_in_the_images_own_intensities():
+    """The same image in other units (x 700 + 30) with its init in those units classifies the same; the centroids come
+    back in the image's units (the working scale is the 1st-99th percentile inside the mask, so one hot voxel does not
+    move it)."""
+    img, mask, _ = brain_phantom(shape=(70, 56))
+    names = ["parenchyma", "ventricles", "tumour"]
+    ref = classify(Image(img, np.ones(2), np.zeros(2), np.eye(3), "p"), [], mask, names, [0.5, 0.1, 0.9])
+    hot = img * 700.0 + 30.0
+    other = classify(Image(hot, np.ones(2), np.zeros(2), np.eye(3), "p"), [], mask, names, [380.0, 100.0, 660.0])
+    np.testing.assert_allclose(other.memberships, ref.memberships, atol=1e-5)
+    np.testing.assert_allclose(other.centroids, ref.centroids * 700.0 + 30.0, rtol=1e-5)
+    np.testing.assert_allclose(other.init.ravel(), [380.0, 100.0, 660.0], rtol=1e-12)
+
+
+@pytest.mark.parametrize("radius, hold", [(4.0, {"fixed": ["tumour"]}), (2.8, {"fixed": ["tumour"]}),
+                                          (2.8, {"seeds": "sphere"})])
+def test_a_small_tumour_held_by_its_centroid_stays_a_tumour(radius, hold):
+    """A tumour of 0.3 % (radius 4 voxels) or 0.1 % (2.8) of a 3D brain whose intensity lies between two large
+    classes: plain FCM absorbs it (its centroid ends at the parenchyma's: refused, naming the class); held at its init
+    or at a seed sphere's median intensity, its core (the tumour's voxels a voxel inside its boundary, clear of the
+    partial volumes) has a median tumour membership of at least 0.9."""
+    img, mask, labels, centre = small_tumour_phantom(tumour_radius=radius)
+    im = Image(img, np.full(3, 2.0), np.zeros(3), np.eye(4), "phantom")
+    names = ["parenchyma", "ventricles", "tumour"]
+    assert (labels == 2).sum() / mask.sum() < (0.004 if radius == 4.0 else 0.0015)
+    with pytest.raises(InputError, match="class 'tumour' ended at"):
+        classify(im, [], mask, names, [0.45, 0.95, 0.70])
+    if hold.get("seeds"):
+        seed = np.linalg.norm(np.indices(mask.shape).reshape(3, -1).T - centre, axis=1).reshape(mask.shape) <= 1.5
+        cl = classify(im, [], mask, names, [0.45, 0.95, 0.40], seeds={"tumour": seed})
+    else:
+        cl = classify(im, [], mask, names, [0.45, 0.95, 0.70], **hold)
+    from scipy import ndimage
+
+    core = ndimage.binary_erosion(labels == 2)
+    assert core.sum() >= 20 and np.median(cl.memberships[2][core]) >= 0.9, np.median(cl.memberships[2][core])
+    report = {r["name"]: r for r in cl.report()}
+    assert report["tumour"]["fixed"] and report["tumour"]["core_voxels"] >= 0.5 * (labels == 2).sum()
 
 
 def test_divergence_theorem_on_a_linear_field():

@@ -127,8 +127,8 @@ BAD_INPUTS = {
                                "lines 2 and 4 give the same point [64.0, 28.0] different displacements"),
     "craniotomy depth < 0": ([("depth = 3.0", "depth = -3.0")], {}, "depth = -3.0: must be > 0 mm"),
     "craniotomy depth 0": ([("depth = 3.0", "depth = 0.0")], {}, "depth = 0.0: must be > 0 mm"),
-    # a boundary point 1.8 mm from the nearest surface node (4 mm nodes): a 1 mm craniotomy there loads none
-    "craniotomy loads no node": ([("centre = [64.0, 28.0]", "centre = [41.5, 4.59]"), ("radius = 15.0", "radius = 1.0")], {},
+    # a boundary point 2.0 mm from the nearest surface node (4 mm nodes): a 1 mm craniotomy there loads none
+    "craniotomy loads no node": ([("centre = [64.0, 28.0]", "centre = [59.54, 13.22]"), ("radius = 15.0", "radius = 1.0")], {},
                                  "loads no surface node"),
     # classification
     "no contrast in the mask": ([(*PATH, 'path = "flat.npy"')], {"flat.npy": lambda i, m: np.where(m, 0.5, 0.0)},
