@@ -75,7 +75,7 @@ def _quadric_slope_error(surface, centre, axes, R=None):
                                          ((36.0, 27.0), 0.63), ((45.0, 30.0), 1.62), ((80.0, 60.0), 2.41)])
 def test_the_faired_surface_of_a_digitised_circle_or_ellipse_has_no_staircase_ripple(axes, angle):
     """Digitised circles and ellipses (1 mm voxels, centres off the grid, the ellipses at an angle to it): the normals'
-    rms error is at most 0.01 rad (measured 0.0002-0.0069; the smoothed mask's 0.5 contour alone: 0.046-0.063,
+    rms error is at most 0.01 rad (measured 0.0004-0.0069; the smoothed mask's 0.5 contour alone: 0.047-0.063,
     docs/solver.md), and every voxel centre lies on its own side of the surface."""
     from fuzzy_mtled.preprocessing.surface import build_surface, distance_to_surface
 
