@@ -1,21 +1,15 @@
 """The brain surface: a smooth sub-voxel surface of the mask, its boundary quadrature and its signed distance.
 
-The surface is the 0.5 iso-contour of the mask smoothed by a Gaussian of ``sigma`` voxels (default SURFACE_SIGMA;
-the case file's ``surface_smoothing``; a polyline in 2D
-from ``skimage.measure.find_contours``, a triangle surface in 3D from ``skimage.measure.marching_cubes``), not
-the union of the mask's voxels. Why: a frictionless body pressed against a staircase cannot slide along it
-(every step is a wall), so the voxel union locks the sliding that the skull allows, and a surface whose normals
-still wobble with the staircase locks part of it. Smoothing a half-space's indicator keeps its 0.5 level on the
-voxel face (a flat, axis-aligned wall stays exact). A digitised oblique wall of slope p/q is a staircase of
-period q voxels, whose harmonics the smoothing suppresses by exp(-(2 pi sigma / q)^2 / 2): 0.45 at q = 5 for
-sigma = 1, 0.17 for sigma = 1.5. Curved outlines shrink by about sigma^2 / (2 R) (the heat flow's curvature
-motion) and convex corners are rounded over about 2 sigma.
-
-Measured on digitised discs (4 random sub-voxel offsets each; voxels): the normals' rms error is 5.8-6.4 deg at
-sigma = 1 and 2.8-3.8 deg at 1.5 (radii 6-40), the mean radius 0.03 / 0.06 short at radius 20 and 0.08 / 0.19 at
-radius 6. At sigma = 1 the verification cases' brains slide 0.68-0.79 x as far along the skull as a
-finite-element model of the true smooth outline; at 1.5, 0.97-0.99 x, as far as the same mesh-free model given
-the true outline itself (1.03 x, case 1): what is left is not the surface (README, Verification).
+Why a surface and not the voxels: a frictionless body pressed against a staircase cannot slide along it (every step
+is a wall), and a surface whose normals still wobble with the staircase holds part of the sliding back. The surface
+starts as the 0.5 iso-contour of the mask smoothed by a Gaussian of ``sigma`` voxels (default SURFACE_SIGMA; the
+case file's ``surface_smoothing``): a polyline in 2D from ``skimage.measure.find_contours`` (resampled to one element
+per voxel), a triangle surface in 3D from ``skimage.measure.marching_cubes`` (relaxed to well-shaped triangles on the
+contour). That contour keeps a ripple of the staircase: a digitised oblique wall of slope p/q is a staircase of
+period q voxels, whose harmonics the smoothing only damps, by exp(-(2 pi sigma / q)^2 / 2), and it rounds convex
+corners over about 2 sigma. It is then faired (:mod:`preprocessing.fairing`): moved to the surface of least
+curvature variation that keeps every voxel centre on its own side, which has no ripple (digitised circles, ellipses
+and spheres come back with normals within 0.007 rad rms; docs/solver.md).
 
 Each segment (triangle) is one boundary quadrature point: its midpoint (centroid), outward unit normal and
 length (area). The midpoint rule integrates linear fields exactly on it, so sum_b a_b n_b = 0 and
