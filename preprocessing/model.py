@@ -272,8 +272,9 @@ def build_model(
 ) -> Model:
     """Node cloud, integration grid, materials, MLS shape functions, mass, time step and loading.
 
-    ``cell_size`` [mm] defaults to :func:`default_cell_size`. A model with fewer than MIN_POINTS_PER_NODE integration
-    points per node is an InputError saying what to change (``check_quadrature=False``: built anyway, for studies
+    ``cell_size`` [mm] defaults to :func:`default_cell_size`, smaller where that leaves fewer than MIN_POINTS_PER_NODE
+    integration points per node (a small domain at a coarse spacing). A given cell size that leaves fewer is an
+    InputError saying what to change (``check_quadrature=False``: built anyway, for studies
     of that defect). ``loading`` is ``{"type": "craniotomy", "centre", "radius", "depth"}``,
     ``{"type": "surface-displacements", "points", "vectors", "match_distance", "path"}`` or a
     :class:`boundary.Loading` of the cloud's nodes (the cloud does not depend on the loading). ``refine``: indices
@@ -283,7 +284,8 @@ def build_model(
     the smoothest one that keeps every voxel on its side (:mod:`preprocessing.fairing`).
     """
     d = image.dim
-    if cell_size is None:
+    follow = cell_size is None  # the default cell size follows the node spacing, and the cloud (below)
+    if follow:
         cell_size = default_cell_size(d, node_spacing)
     for key, val in (("node_spacing", node_spacing), ("cell_size", cell_size), ("dilatation", dilatation)):
         if not val > 0:
@@ -304,7 +306,13 @@ def build_model(
     if len(cloud.positions) < 2 * (d + 1):
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm leaves only {len(cloud.positions)} nodes")
     ip = integration.build_integration(domain, cell_size, gauss_per_cell, refine=region)
-    if check_quadrature and (problem := quadrature_problem(len(ip.weights), len(cloud.positions), d, cell_size)):
+    ratio = len(ip.weights) / len(cloud.positions)
+    if follow and ratio < MIN_POINTS_PER_NODE[d]:
+        # a small domain at a coarse spacing has many surface nodes for its volume: the default cells shrink until the
+        # quadrature is well-posed (the points scale with cell_size^-d)
+        cell_size *= 0.95 * (ratio / MIN_POINTS_PER_NODE[d]) ** (1.0 / d)
+        ip = integration.build_integration(domain, cell_size, gauss_per_cell, refine=region)
+    if check_quadrature and (problem := quadrature_problem(len(ip.weights), len(cloud.positions), d, None if follow else cell_size)):
         raise InputError(f"[discretisation] {problem}")
     radii = mls.support_radii(cloud.positions, dilatation)
     vis = domain if visibility else None

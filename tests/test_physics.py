@@ -135,6 +135,19 @@ def test_one_integration_point_per_node_is_refused_with_what_to_change():
     assert m.n_points >= 1.5 * m.n_nodes
 
 
+@pytest.mark.slow
+def test_the_default_cell_size_is_well_posed_on_a_small_domain_at_a_coarse_spacing():
+    """A 40 mm cube (1 mm voxels) at 5 mm nodes: its many surface nodes for its volume leave cells of 5/8 of the node
+    spacing at 2.7 integration points per node, fewer than 3 in 3D; the default cells shrink until there are 3, and
+    the model is built. The same cell size given is refused, naming the cell size that would do."""
+    from fuzzy_mtled.preprocessing import InputError
+
+    m = block_model(shape=(40, 40, 40), spacing=1.0, node_spacing=5.0, cell_size=None, check_quadrature=True)
+    assert m.n_points >= 3.0 * m.n_nodes
+    with pytest.raises(InputError, match=r"fewer than 3.0 in 3D.*cell_size <= "):
+        block_model(shape=(40, 40, 40), spacing=1.0, node_spacing=5.0, cell_size=3.125, check_quadrature=True)
+
+
 def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(taichi_f64):
     """Paper materials (parenchyma 3000/0.49, ventricles 10/0.1, tumour 6000/0.49) on a blurred phantom,
     craniotomy loading, rigid skull: converged in <= 2000 steps, contact nodes stay inside the skull."""
