@@ -196,6 +196,26 @@ def test_a_small_tumour_held_by_its_centroid_stays_a_tumour(radius, hold):
     assert report["tumour"]["fixed"] and report["tumour"]["core_voxels"] >= 0.5 * (labels == 2).sum()
 
 
+def test_the_mixing_rules_blend_the_classes_as_their_formulas_say():
+    """A point half ventricle (10 Pa, 0.1), half parenchyma (3000 Pa, 0.49): eq. 12 gives E = 1505 Pa; the harmonic rule
+    1 / E = 0.5 / 10 + 0.5 / 3000 (19.93 Pa); the compliance rule mixes 1 / mu and 1 / kappa and recovers E and nu from
+    them (its mu is the harmonic mean of the mu's). Pure classes keep their own values under every rule."""
+    from fuzzy_mtled.preprocessing.materials import bulk_modulus, mix, shear_modulus
+
+    u = np.array([[0.5, 0.5], [1.0, 0.0], [0.0, 1.0]])
+    E_k, nu_k = [10.0, 3000.0], [0.1, 0.49]
+    for rule in ("linear", "harmonic", "compliance"):
+        E, nu = mix(u, E_k, nu_k, rule)
+        np.testing.assert_allclose(E[1:], E_k, rtol=1e-12)
+        np.testing.assert_allclose(nu[1:], nu_k, rtol=1e-12)
+    np.testing.assert_allclose(mix(u, E_k, nu_k, "linear")[0][0], 1505.0)
+    np.testing.assert_allclose(mix(u, E_k, nu_k, "harmonic")[0][0], 1.0 / (0.5 / 10.0 + 0.5 / 3000.0))
+    E, nu = mix(u, E_k, nu_k, "compliance")
+    mu_k, kappa_k = shear_modulus(np.array(E_k), np.array(nu_k)), bulk_modulus(np.array(E_k), np.array(nu_k))
+    np.testing.assert_allclose(shear_modulus(E[0], nu[0]), 1.0 / np.mean(1.0 / mu_k), rtol=1e-12)
+    np.testing.assert_allclose(bulk_modulus(E[0], nu[0]), 1.0 / np.mean(1.0 / kappa_k), rtol=1e-12)
+
+
 def test_divergence_theorem_on_a_linear_field():
     """sum_q w_q div v = flux of v through the smooth surface, v(x) = A x + b."""
     dom = disc_domain(spacing=(0.8, 1.2))

@@ -27,8 +27,10 @@ UPSAMPLE = 4  # the masks are smoothed and contoured on a grid this many times f
 # mm: the shortest wavelength kept along the true curves (a truncated Fourier series of each curve by arc length).
 # The contour of a smoothed voxel mask still carries that grid's staircase ripple, attenuated, in phase with the
 # image the mesh-free model is given, and a true anatomy must not share the image's grid: the MNI mask's flattest
-# stretches step once in up to ~15 voxels (1 mm), so wavelengths under 16 mm go
-FOURIER_MM = 16.0
+# stretches step once in up to ~15 voxels (1 mm), so wavelengths under 16 mm go; the ventricles, a few voxels
+# wide and away from the skull, keep theirs down to 4 mm
+BRAIN_FOURIER_MM = 16.0
+VENTRICLE_FOURIER_MM = 4.0
 PARTIAL_VOLUME_SAMPLES = 4  # per voxel and axis: the rendered image's partial volumes (cases.make_truth)
 
 
@@ -56,7 +58,7 @@ def circle(centre, radius: float, step: float = SEGMENT_MM) -> np.ndarray:
     return np.asarray(centre, float) + radius * np.stack([np.cos(a), np.sin(a)], axis=1)
 
 
-def fourier_smooth(p: np.ndarray, cutoff_mm: float = FOURIER_MM) -> np.ndarray:
+def fourier_smooth(p: np.ndarray, cutoff_mm: float) -> np.ndarray:
     """The closed polygon p (n, 2) as the truncated Fourier series of its arc-length parametrisation, keeping the
     harmonics whose wavelength is at least ``cutoff_mm``: a smooth curve, the same whatever grid p was drawn on."""
     q = resample_closed(p, 0.25 * SEGMENT_MM)
@@ -66,9 +68,9 @@ def fourier_smooth(p: np.ndarray, cutoff_mm: float = FOURIER_MM) -> np.ndarray:
     return np.fft.irfft(z, n=len(q), axis=0)
 
 
-def smooth_outlines(mask: np.ndarray, spacing, origin, sigma_mm: float, min_area: float = 0.0) -> list:
+def smooth_outlines(mask: np.ndarray, spacing, origin, sigma_mm: float, cutoff_mm: float, min_area: float = 0.0) -> list:
     """The closed 0.5 iso-contours (n_i, 2) mm of ``mask`` (voxel centres at origin + index * spacing) smoothed by
-    a Gaussian of ``sigma_mm``, computed on a grid UPSAMPLE times finer, with the wavelengths under FOURIER_MM
+    a Gaussian of ``sigma_mm``, computed on a grid UPSAMPLE times finer, with the wavelengths under ``cutoff_mm``
     removed (:func:`fourier_smooth`), resampled at SEGMENT_MM, largest first; contours enclosing less than
     ``min_area`` mm^2 are left out."""
     spacing, origin = np.asarray(spacing, float), np.asarray(origin, float)
@@ -78,7 +80,7 @@ def smooth_outlines(mask: np.ndarray, spacing, origin, sigma_mm: float, min_area
     for c in measure.find_contours(f, 0.5):
         x = origin + ((c - 1 + 0.5) / UPSAMPLE - 0.5) * spacing  # fine pixel k's centre: voxel (k + 1/2) / UPSAMPLE - 1/2
         if np.linalg.norm(x[0] - x[-1]) < 1e-9 and abs(polygon_area(x[:-1])) >= min_area:
-            out.append(resample_closed(fourier_smooth(x[:-1]), SEGMENT_MM))
+            out.append(resample_closed(fourier_smooth(x[:-1], cutoff_mm), SEGMENT_MM))
     return sorted(out, key=lambda p: -abs(polygon_area(p)))
 
 
