@@ -106,8 +106,7 @@ def true_anatomy(spec: CaseSpec):
     spacing = np.abs(np.diag(affine)[:2]).astype(np.float64)
     origin = affine[:2, 3].astype(np.float64)
     brain = geometry.smooth_outlines(mask, spacing, origin, geometry.BRAIN_SMOOTHING_MM, geometry.BRAIN_FOURIER_MM)[0]
-    walls = tuple(geometry.smooth_outlines(ventricles, spacing, origin, geometry.VENTRICLE_SMOOTHING_MM,
-                                           geometry.VENTRICLE_FOURIER_MM, min_area=10.0))
+    walls = tuple(geometry.smooth_outlines(ventricles, spacing, origin, geometry.VENTRICLE_SMOOTHING_MM, min_area=10.0))
     a = geometry.Anatomy(brain=brain, ventricles=walls, tumour_centre=np.asarray(spec.tumour_centre, float),
                          tumour_radius=float(spec.tumour_radius))
     geometry.check_separated(a, spec.name)  # also: the tumour stays inside the brain

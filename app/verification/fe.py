@@ -338,14 +338,20 @@ class FEModel:
                     inc /= 2
                     if inc < min_fraction / load_steps:
                         raise FEFailed(f"FE Newton failed at load fraction {s:.3f} (relative residual {res:.2e})")
-            for i, (k, e) in enumerate(stages[1:]):  # intermediate states need not be converged tightly
+            todo, prev, halvings = list(stages[1:]), stages[0], 0
+            while todo:  # intermediate states need not be converged tightly
+                k, e = todo[0]
                 self.k_pen, self.eps = k, e
-                ok, v, it, res = self._newton(u, D, free, target, tol if i == len(stages) - 2 else max(tol, 1e-4), max_iter,
+                ok, v, it, res = self._newton(u, D, free, target, tol if len(todo) == 1 else max(tol, 1e-4), max_iter,
                                               predictor=False)
                 iters += it
-                if not ok:
-                    raise FEFailed(f"FE Newton failed in penalty continuation at k = {k:.3g} Pa (relative residual {res:.2e})")
-                u = v
+                if not ok:  # a stage too far from the last: one half-way (geometrically) first
+                    halvings += 1
+                    if halvings > 4:
+                        raise FEFailed(f"FE Newton failed in penalty continuation at k = {k:.3g} Pa (relative residual {res:.2e})")
+                    todo.insert(0, (float(np.sqrt(prev[0] * k)), float(np.sqrt(prev[1] * e))))
+                    continue
+                u, prev = v, todo.pop(0)
         finally:
             self.k_pen, self.eps = final
         g = self.gap(u)[0]

@@ -27,10 +27,9 @@ UPSAMPLE = 4  # the masks are smoothed and contoured on a grid this many times f
 # mm: the shortest wavelength kept along the true curves (a truncated Fourier series of each curve by arc length).
 # The contour of a smoothed voxel mask still carries that grid's staircase ripple, attenuated, in phase with the
 # image the mesh-free model is given, and a true anatomy must not share the image's grid: the MNI mask's flattest
-# stretches step once in up to ~15 voxels (1 mm), so wavelengths under 16 mm go; the ventricles, a few voxels
-# wide and away from the skull, keep theirs down to 4 mm
+# stretches step once in up to ~15 voxels (1 mm), so wavelengths under 16 mm go. The ventricles' walls, a few voxels
+# wide, away from the skull and narrow at their horns (a truncated series would ring there), keep their contour
 BRAIN_FOURIER_MM = 16.0
-VENTRICLE_FOURIER_MM = 4.0
 PARTIAL_VOLUME_SAMPLES = 4  # per voxel and axis: the rendered image's partial volumes (cases.make_truth)
 
 
@@ -68,10 +67,10 @@ def fourier_smooth(p: np.ndarray, cutoff_mm: float) -> np.ndarray:
     return np.fft.irfft(z, n=len(q), axis=0)
 
 
-def smooth_outlines(mask: np.ndarray, spacing, origin, sigma_mm: float, cutoff_mm: float, min_area: float = 0.0) -> list:
+def smooth_outlines(mask: np.ndarray, spacing, origin, sigma_mm: float, cutoff_mm: float | None = None, min_area: float = 0.0) -> list:
     """The closed 0.5 iso-contours (n_i, 2) mm of ``mask`` (voxel centres at origin + index * spacing) smoothed by
-    a Gaussian of ``sigma_mm``, computed on a grid UPSAMPLE times finer, with the wavelengths under ``cutoff_mm``
-    removed (:func:`fourier_smooth`), resampled at SEGMENT_MM, largest first; contours enclosing less than
+    a Gaussian of ``sigma_mm``, computed on a grid UPSAMPLE times finer, with the wavelengths under ``cutoff_mm`` (if
+    given) removed (:func:`fourier_smooth`), resampled at SEGMENT_MM, largest first; contours enclosing less than
     ``min_area`` mm^2 are left out."""
     spacing, origin = np.asarray(spacing, float), np.asarray(origin, float)
     fine = np.kron(np.asarray(mask, float), np.ones((UPSAMPLE, UPSAMPLE)))
@@ -80,7 +79,8 @@ def smooth_outlines(mask: np.ndarray, spacing, origin, sigma_mm: float, cutoff_m
     for c in measure.find_contours(f, 0.5):
         x = origin + ((c - 1 + 0.5) / UPSAMPLE - 0.5) * spacing  # fine pixel k's centre: voxel (k + 1/2) / UPSAMPLE - 1/2
         if np.linalg.norm(x[0] - x[-1]) < 1e-9 and abs(polygon_area(x[:-1])) >= min_area:
-            out.append(resample_closed(fourier_smooth(x[:-1], cutoff_mm), SEGMENT_MM))
+            c = x[:-1] if cutoff_mm is None else fourier_smooth(x[:-1], cutoff_mm)
+            out.append(resample_closed(c, SEGMENT_MM))
     return sorted(out, key=lambda p: -abs(polygon_area(p)))
 
 
