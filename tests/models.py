@@ -15,9 +15,10 @@ def uniform_classification(mask):
 
 
 def block_model(shape=(15, 10, 0), spacing=2.0, node_spacing=2.0, cell_size=2.0, E=3000.0, nu=0.49, loading=None,
-                contact=True, dilatation=2.0, gauss_per_cell=1, check_quadrature=False):
+                contact=True, dilatation=2.0, gauss_per_cell=1, check_quadrature=False, surface_fairing=False):
     """A box of shape voxels (3D if shape[2] > 0) with uniform material. The kernel tests compare kernels with the
-    NumPy reference on any model, so the quadrature check is off unless ``check_quadrature``."""
+    NumPy reference on any model, so the quadrature check is off unless ``check_quadrature``. The surface is
+    unfaired unless ``surface_fairing``: the closed-form answers on a box need its flat faces (docs/solver.md)."""
     dims = [s for s in shape if s > 0]
     mask = np.ones(dims, bool)
     mask = np.pad(mask, 2)
@@ -25,7 +26,7 @@ def block_model(shape=(15, 10, 0), spacing=2.0, node_spacing=2.0, cell_size=2.0,
     im = Image(mask.astype(float), np.full(d, spacing), np.zeros(d), np.eye(d + 1), "block")
     cl = uniform_classification(mask)
     return build_model(im, mask, cl, [E], [nu], 1000.0, node_spacing, cell_size, gauss_per_cell, dilatation, True, loading=loading, contact=contact,
-                       check_quadrature=check_quadrature)
+                       check_quadrature=check_quadrature, surface_fairing=surface_fairing)
 
 
 def face_loading(model_kw, faces):

@@ -150,6 +150,12 @@ def test_the_case_files_surface_keys_reach_the_model(tmp_path):
         vol[sigma, fair] = m.domain.volume
         ref = make_domain(m.domain.mask, m.domain.spacing, m.domain.origin, smoothing=sigma, fairing=fair)
         np.testing.assert_allclose(m.domain.sdf, ref.sdf, atol=1e-12)
+    # the defaults, in a case file that names neither key
+    with open(path) as f:
+        text = f.read()
+    assert "surface_fairing = false\n" in text
+    with open(path, "w") as f:
+        f.write(text.replace("surface_fairing = false\n", ""))
     d = load_case(path)[0]["discretisation"]
     assert d["surface_smoothing"] == 1.5 and d["surface_fairing"] is True
     np.testing.assert_allclose(432.0 - np.array([vol[1.0, False], vol[1.5, False]]), [3.786, 8.144], rtol=1e-3)

@@ -239,7 +239,7 @@ def test_a_3d_sweep_writes_each_run_and_the_summary_as_nifti(tmp_path):
 
     n, affine = ellipsoid_case(tmp_path)
     out = tmp_path / "out"
-    p = mtled("sweep", str(tmp_path / "case.toml"), "--vary", "materials.tumour.E=3000,9000", "--vary", "loading.depth=1.5,2.0",
+    p = mtled("sweep", str(tmp_path / "case.toml"), "--vary", "materials.ventricles.E=10,30", "--vary", "loading.depth=1.5,2.0",
               "--out", str(out), "--quiet")
     assert p.returncode == 0, p.stderr
     rows = _rows(out)
