@@ -136,9 +136,11 @@ def cmd_sweep(args):
 def cmd_verify(args):
     from importlib.util import find_spec
 
-    for module in ("skfem", "matplotlib"):
+    for module in ("skfem", "matplotlib") + (("meshpy", "pyamg") if args.three_d else ()):
         if find_spec(module) is None:
             raise InputError(f"mtled verify needs the 'verify' extra ({module} is missing): pip install 'fuzzy-mtled[verify]'")
+    if args.three_d:
+        return _verify_3d(args)
     from .verification import run_verify
     from .verification.cases import CASES
 
@@ -169,6 +171,28 @@ def cmd_verify(args):
         run_verify(out, specs, h_max=args.h_max, max_levels=args.fe_levels, studies=not args.no_studies, overrides=overrides)
     studies = "" if args.no_studies else " studies.csv,"
     print(f"wrote {os.path.join(out, 'verify.md')}, table1.csv, table2.csv, budget.csv,{studies} figure9.png, figure10.png and recording.rrd")
+    return 0
+
+
+def _verify_3d(args):
+    """``mtled verify --3d``: the 3D phantom against quadratic tetrahedra (app/verification/volume.py)."""
+    if args.case:
+        raise InputError("--case chooses a 2D case; --3d has one phantom")
+    overrides = args.set or []
+    if overrides:
+        import tempfile
+
+        from .case import load_case
+        from .verification.volume import prepare
+
+        with tempfile.TemporaryDirectory() as tmp:  # bad keys or values fail here, before anything is written
+            load_case(prepare(tmp)[1], overrides)
+    out = args.out or os.path.join("out", "verify3d")
+    with outputs.OutputFolder(out, ()).claim():
+        from .verification.volume import run_verify_3d
+
+        run_verify_3d(out, overrides=overrides, breakdown=not args.no_studies)
+    print(f"wrote {os.path.join(out, 'verify3d.md')} and table2_3d.csv")
     return 0
 
 
@@ -269,7 +293,9 @@ def build_parser():
     s.add_argument("--out", metavar="DIR", help="output folder (default out/<case name>-sweep)")
     s.add_argument("--quiet", **QUIET)
     v = sub.add_parser("verify", help="fuzzy mesh-free model against a finite-element model")
-    v.add_argument("--out", help="output directory (default out/verify)")
+    v.add_argument("--out", help="output directory (default out/verify; out/verify3d with --3d)")
+    v.add_argument("--3d", dest="three_d", action="store_true",
+                   help="a 3D phantom against quadratic tetrahedra of its true surfaces (--no-studies: no breakdown)")
     v.add_argument("--case", action="append", help="run only this case (case1, case2, case3); repeatable")
     v.add_argument("--h-max", type=float, default=16.0, help="largest interior FE edge of the coarsest mesh [mm] (default 16)")
     v.add_argument("--fe-levels", type=int, default=3, help="most FE meshes, halving h each time (default 3)")

@@ -227,10 +227,24 @@ class FEModel:
         self.eps = eps  # mm, width of the penalty's smoothing band
         self.trace = None  # a callable(str) to follow the Newton iterations
 
+    dim = 2
+
     def _F(self, u):
         from skfem.helpers import grad
 
         return grad(self.basis.interpolate(u)) + np.eye(2)[:, :, None, None]
+
+    def stress_tangent(self, F):
+        """(P, A) at the quadrature points (neo_hookean_stress_tangent, plane strain)."""
+        return neo_hookean_stress_tangent(F, self.mu, self.kappa)
+
+    def linear_solve(self, K, rhs, free):
+        """K^-1 rhs for the tangent K restricted to the ``free`` dofs (a sparse direct solve)."""
+        return spsolve(K, rhs)
+
+    def min_jacobian(self, u) -> float:
+        F = self._F(u)
+        return float(np.min(F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]))
 
     def strain_energy(self, u) -> float:
         """Integral of W [Pa mm^2] (inf when some J <= 0)."""
@@ -278,15 +292,16 @@ class FEModel:
 
         ``stick_all`` adds the full contact stiffness at every contact node: the predictor of a load step
         then keeps the boundary on the skull instead of pushing it through."""
-        P, A = neo_hookean_stress_tangent(self._F(u), self.mu, self.kappa)
+        d = self.dim
+        P, A = self.stress_tangent(self._F(u))
         # element vectors and matrices from the scalar shape-function gradients dphi (a, J, e, q):
         # r_e[a, i] = sum_q P_iJ dphi_aJ dx,  K_e[a, i, b, k] = sum_q dphi_aJ A_iJkL dphi_bL dx
         dphi, dx = self._dphi, self.basis.dx
         re = np.einsum("ijeq,ajeq,eq->eai", P, dphi, dx)
         ke = np.einsum("ajeq,ijkleq,bleq,eq->eaibk", dphi, A, dphi, dx, optimize=True)
-        dofs = 2 * self.scalar_basis.element_dofs.T[:, :, None] + np.arange(2)  # (e, a, i) vector dof
+        dofs = d * self.scalar_basis.element_dofs.T[:, :, None] + np.arange(d)  # (e, a, i) vector dof
         r = np.bincount(dofs.ravel(), weights=re.ravel(), minlength=self.ndof)
-        nl = dofs.shape[1] * 2
+        nl = dofs.shape[1] * d
         flat = dofs.reshape(len(dofs), nl)
         rows = np.repeat(flat, nl, axis=1).ravel()
         cols = np.tile(flat, (1, nl)).ravel()
@@ -300,8 +315,8 @@ class FEModel:
             np.add.at(r, dofs, f[:, None] * n)
             # d2/du2 of k h(g(u)) = k h'' grad g grad g^T + k h' Hess g
             vals = kk[:, None, None] * np.einsum("ni,nj->nij", n, n) + f[:, None, None] * H
-            rows = np.repeat(dofs, 2, axis=1).ravel()
-            cols = np.tile(dofs, (1, 2)).ravel()
+            rows = np.repeat(dofs, d, axis=1).ravel()
+            cols = np.tile(dofs, (1, d)).ravel()
             K = K + sparse.coo_matrix((vals.ravel(), (rows, cols)), shape=K.shape)
         return r, K.tocsr()
 
@@ -366,7 +381,7 @@ class FEModel:
             du = np.zeros_like(u)
             du[D] = uD - u[D]
             r, K = self.assemble(u, stick_all=True)
-            du[free] = spsolve(K[free][:, free], -(r[free] + K[free][:, D] @ du[D]))
+            du[free] = self.linear_solve(K[free][:, free], -(r[free] + K[free][:, D] @ du[D]), free)
             u = u + du
             if not np.isfinite(self.energy(u)):
                 return False, u0, 1, np.inf
@@ -377,7 +392,7 @@ class FEModel:
             if rel < tol:
                 return True, u, it, rel
             d = np.zeros_like(u)
-            d[free] = spsolve(K[free][:, free], -r[free])
+            d[free] = self.linear_solve(K[free][:, free], -r[free], free)
             if np.max(np.abs(d)) < 1e-12:
                 return True, u, it, rel
             e0 = self.energy(u)
@@ -400,8 +415,7 @@ class FEModel:
                     return False, u0, it, rel
             u = u + t * d
             if self.trace is not None:
-                F = self._F(u)
-                self.trace(f"    Newton {it}: residual {rel:.2e}, step {t:.3g}, min J {np.min(F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]):.3f}")
+                self.trace(f"    Newton {it}: residual {rel:.2e}, step {t:.3g}, min J {self.min_jacobian(u):.3f}")
         return False, u0, max_iter, rel
 
     def inside(self, x: np.ndarray, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
