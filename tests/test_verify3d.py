@@ -67,3 +67,17 @@ def test_quadratic_tetrahedra_pass_the_patch_test(coarse_mesh):
     fem.linear_solve = lambda K, rhs, free: spsolve(K.tocsc(), rhs)
     sol = fem.solve(load_steps=1)
     np.testing.assert_allclose(sol.displacement, sol.nodes @ (F - np.eye(3)).T, atol=1e-8)
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--case", "case1"), "--case chooses a 2D case"),
+    (("--set", "discretisation.node_spacing=-1"), "node_spacing"),
+])
+def test_verify_3d_refuses_bad_arguments_before_writing(tmp_path, args, message):
+    from tests.runner import mtled
+
+    out = tmp_path / "out"
+    p = mtled("verify", "--3d", "--out", str(out), *args)
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and err[0].startswith("error:") and message in err[0], p.stderr
+    assert not out.exists()
