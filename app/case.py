@@ -5,8 +5,10 @@ Every error is an :class:`preprocessing.InputError` naming the file and key at f
 from __future__ import annotations
 
 import copy
+import json
 import math
 import os
+import re
 import tomllib
 
 from fuzzy_mtled.preprocessing import InputError
@@ -146,13 +148,18 @@ def load_case(path: str, overrides=()) -> tuple[dict, str]:
     return case, dumps(case)
 
 
+def _name(key: str) -> str:
+    """A key as TOML writes it: bare if it can be, else quoted with escapes (an error message stays one line)."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
+
+
 def _finite(where: str, value) -> None:
     """Refuse inf and nan anywhere (TOML has literals for both): no key of a case means either."""
     if isinstance(value, float) and not math.isfinite(value):
         raise InputError(f"{where} = {value}: must be a finite number")
     if isinstance(value, dict):
         for k, v in value.items():
-            _finite(f"{where}{' ' if where.endswith(']') else '.'}{k}", v)
+            _finite(f"{where}{' ' if where.endswith(']') else '.'}{_name(k)}", v)
     elif isinstance(value, list):
         for v in value:
             _finite(where, v)
@@ -163,10 +170,10 @@ def resolve(raw: dict, path: str) -> dict:
     raw = copy.deepcopy(raw)
     base = os.path.dirname(os.path.abspath(path))
     for section, body in raw.items():
-        _finite(f"{path}: [{section}]", body)
+        _finite(f"{path}: [{_name(section)}]", body)
     for section in raw:
         if section not in SCHEMA:
-            raise InputError(f"{path}: unknown section [{section}]")
+            raise InputError(f"{path}: unknown section [{_name(section)}]")
         if not isinstance(raw[section], dict):
             raise InputError(f"{path}: {section} must be a table")
     case = {}
@@ -182,7 +189,7 @@ def resolve(raw: dict, path: str) -> dict:
             raise InputError(f"{path}: missing required section [loading]")
         for key, value in given.items():
             if key not in keys and not (section == "materials" and key in names):
-                raise InputError(f"{path}: unknown key [{section}] {key}")
+                raise InputError(f"{path}: unknown key [{section}] {_name(key)}")
         for key, (t, default) in keys.items():
             if key in given:
                 _check_type(f"{path}: [{section}] {key}", given[key], t)
