@@ -296,7 +296,7 @@ def build_parser():
     v.add_argument("--out", help="output directory (default out/verify; out/verify3d with --3d)")
     v.add_argument("--3d", dest="three_d", action="store_true",
                    help="a 3D phantom against quadratic tetrahedra of its true surfaces (--no-studies: no breakdown)")
-    v.add_argument("--case", action="append", help="run only this case (case1, case2, case3); repeatable")
+    v.add_argument("--case", action="append", help="run only this case (case1 ... case4); repeatable")
     v.add_argument("--h-max", type=float, default=16.0, help="largest interior FE edge of the coarsest mesh [mm] (default 16)")
     v.add_argument("--fe-levels", type=int, default=3, help="most FE meshes, halving h each time (default 3)")
     v.add_argument("--no-studies", action="store_true", help="skip the mesh-free convergence and materials studies")

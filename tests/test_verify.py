@@ -270,7 +270,7 @@ def test_ci_verify_case_meets_the_papers_bar(ci_verify):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["verify", "--case", "case9"], "--case 'case9': choose from case1, case2, case3"),
+    (["verify", "--case", "case9"], "--case 'case9': choose from case1, case2, case3, case4"),
     (["verify", "--h-max", "0"], "--h-max 0.0: must be > 0 mm"),
     (["verify", "--fe-levels", "0"], "--fe-levels 0: must be >= 1"),
     (["verify", "--set", "discretisation.node_spacing=1.2"], "--set needs --no-studies (the studies vary the default discretisation)"),

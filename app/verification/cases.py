@@ -44,14 +44,17 @@ class CaseSpec:
     tumour_radius: float  # mm
     depth: float  # mm, peak enforced craniotomy displacement (the paper's Table II loading)
     radius: float = 25.0  # mm, craniotomy radius
+    ventricle_scale: float = 1.0  # the ventricles' walls scaled about their centroids (0.5: a quarter of their area)
 
 
 # Tumours in three places (left frontal, right parietal, left frontal pole), loaded with the
-# paper's three depths (Table II: 5.75, 7.38 and 4.87 mm).
+# paper's three depths (Table II: 5.75, 7.38 and 4.87 mm); case 4: ventricles of a quarter of the area (the
+# nearly incompressible parenchyma then takes the load) and a tumour of 5 mm radius (0.5 % of the brain).
 CASES = (
     CaseSpec("case1", (-38.0, 20.0), 12.0, 5.75),
     CaseSpec("case2", (40.0, -45.0), 11.0, 7.38),
     CaseSpec("case3", (-22.0, 48.0), 13.0, 4.87),
+    CaseSpec("case4", (-45.0, 20.0), 5.0, 5.75, ventricle_scale=0.5),
 )
 
 
@@ -107,6 +110,9 @@ def true_anatomy(spec: CaseSpec):
     origin = affine[:2, 3].astype(np.float64)
     brain = geometry.smooth_outlines(mask, spacing, origin, geometry.BRAIN_SMOOTHING_MM, geometry.BRAIN_FOURIER_MM)[0]
     walls = tuple(geometry.smooth_outlines(ventricles, spacing, origin, geometry.VENTRICLE_SMOOTHING_MM, min_area=10.0))
+    if spec.ventricle_scale != 1.0:  # about each wall's centroid, resampled to the true curves' chord length
+        walls = tuple(geometry.resample_closed(w.mean(axis=0) + spec.ventricle_scale * (w - w.mean(axis=0)), geometry.SEGMENT_MM)
+                      for w in walls)
     a = geometry.Anatomy(brain=brain, ventricles=walls, tumour_centre=np.asarray(spec.tumour_centre, float),
                          tumour_radius=float(spec.tumour_radius))
     geometry.check_separated(a, spec.name)  # also: the tumour stays inside the brain
