@@ -1,4 +1,4 @@
-"""``mtled``: demo, run, sweep, verify, bench, view (DESIGN §3).
+"""``mtled``: demo, run, sweep, verify, bench, warp, view (docs/formats.md, Command line).
 
 Exit status: 0 done; 1 the simulation failed; 2 bad input or usage (one ``error:`` line on stderr).
 """

@@ -1,4 +1,4 @@
-"""The rerun recording (DESIGN §6): convergence curves, images, node cloud and displacement arrows.
+"""The rerun recording (docs/formats.md, Recording): convergence curves, images, node cloud and displacement arrows.
 
 Timeline ``step``. Scalar curves go in bulk (``send_columns``) as the solve reports them; the node
 cloud and arrows every ``log_every`` steps; images at the start (preoperative, memberships) and the end
@@ -110,7 +110,7 @@ def classification_markdown(classification) -> str:
 class Recorder:
     """One recording stream, saved to ``path``; entity paths under ``prefix`` ("" or "sweep/<id>/").
 
-    The convergence series are logged as DESIGN names them (mm) and, for the default view, as log10 of mm under
+    The convergence series are logged as docs/formats.md names them (mm) and, for the default view, as log10 of mm under
     ``convergence/log10/`` beside the tolerance (the viewer's plots have no log axis; on a linear one the first
     steps' millimetres hide the tail that decides convergence). 2D model views draw +y upwards like the image
     views (:func:`display_slice`), by a mirror transform on the model's entities: their data stay world mm. The end-of-run images are static, so a viewer shows them at any time.

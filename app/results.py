@@ -1,4 +1,4 @@
-"""Results file (DESIGN §5, HDF5) and NIfTI outputs, written atomically (temporary name, then rename)."""
+"""Results file (docs/formats.md, HDF5) and NIfTI outputs, written atomically (temporary name, then rename)."""
 from __future__ import annotations
 
 import io

@@ -30,8 +30,8 @@ GROWTH_LIMIT = 10.0
 # stiffening under deformation (measured: the tangent's lambda_max at the converged verify case 1 is 1.0005 x
 # the undeformed one); the scheme is stable for lambda_max dt^2 < 2 (1 + alpha) >= 3.33 (fixed_beta_coefficients).
 # Measured: the Lanczos value is 0.31-0.33 of the bound (verify case 1 at 3 and 1.2 mm nodes) and 0.27 (3D MNI),
-# so the step is ~1.65-1.75x longer. It needs the contact's projected Gauss-Seidel (taichi_kernels/system.py): with Kaczmarz alone
-# the contact nodes rattled at this step.
+# so the step is ~1.65-1.75x longer. The contact's projected Gauss-Seidel (taichi_kernels/system.py) keeps the contact
+# nodes from rattling at this step.
 LAMBDA_MARGIN = 1.2
 PROBE_MM = 1e-3  # mm, largest nodal displacement of a Lanczos probe: K v by a difference of internal forces
 # A converged state whose strain sampled at the nodes exceeds the strain at the integration points by this factor

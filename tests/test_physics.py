@@ -232,9 +232,8 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
 @pytest.mark.slow
 def test_converged_contact_state_does_not_depend_on_the_time_step(taichi_f64):
     """The phantom relaxed to 1e-7 mm at the solver's step and at half of it: the contact projection lands near
-    the nearest feasible state (projected Gauss-Seidel), so the equilibrium is the same up to the projection's
-    last Kaczmarz pass. Measured 0.0103 mm (max); with Kaczmarz alone 0.018 mm (0.0145 at dt / sqrt(2)), which
-    at a 1.65x longer step became a rattle that stopped 0.044 mm from equilibrium (verify case 1)."""
+    the nearest feasible state (projected Gauss-Seidel), so the equilibrium is the same up to where the projection
+    lands within the feasible set. Measured 0.0103 mm (max)."""
     import dataclasses
 
     from fuzzy_mtled.taichi_kernels.solver import TLEDSolver

@@ -286,7 +286,7 @@ def run_studies(res: CaseResult, out: str, log=print) -> list:
     def spacing(h, cell):
         return [f"discretisation.node_spacing={h}", f"discretisation.cell_size={cell}"]
 
-    coarse = spacing(3.0, 2.0)  # DESIGN's 3 mm nodes (cells of 2 mm: ~2 points per node)
+    coarse = spacing(3.0, 2.0)  # the default 3 mm nodes (cells of 2 mm: ~2 points per node)
     grid = [  # (study, overrides per value)
         ("resolution", {f"{h} (cell {c})": spacing(h, c) for h, c in ((4.0, 2.6667), (3.0, 2.0), (2.0, 1.3333), (1.5, 1.0), (1.2, 1.0))}),
         # one point per node: rank-poor (docs/solver.md, Quadrature); capped, it ran all of 20 000 steps

@@ -26,7 +26,7 @@ INTENSITY = {PARENCHYMA: 550.0, VENTRICLES: 120.0, TUMOUR: 1000.0}
 PSF_SIGMA_MM = 1.0  # mm, the rendered image's Gaussian point-spread function
 # The mesh-free cases' discretisation and classification (README, Verification: the convergence table).
 # The nodes must be fine enough for their MLS supports (2 x the spacing) to resolve the lateral ventricles,
-# 3-8 mm wide, which the craniotomy collapses: at DESIGN's 3 mm nodes the 10 Pa ventricles take 0.78 of the FE
+# 3-8 mm wide, which the craniotomy collapses: at the default 3 mm nodes the 10 Pa ventricles take 0.78 of the FE
 # model's area change and the difference is 0.095-0.123 mm. 1.3 mm is the coarsest spacing measured at which all
 # three cases met the paper's bars against the FE model of the voxel union (1.35 mm: case 2 0.051 mm).
 # Cells of one voxel (1.7 points per node). FCM fuzziness 1.5 instead of the usual 2: the paper's eq. 10 gives no
