@@ -157,25 +157,34 @@ def make_truth(spec: CaseSpec, psf_sigma_mm: float = PSF_SIGMA_MM, noise: float 
                  craniotomy_centre=centre.copy(), anatomy=true)
 
 
-def case_toml(spec: CaseSpec, truth: Truth, init) -> str:
-    """The mesh-free case file for ``spec`` (image.nii.gz and mask.nii.gz beside it); ``init`` the initial
+MATERIALS_TOML = """[materials]
+parenchyma = { E = 3000.0, nu = 0.49 }
+ventricles = { E = 10.0, nu = 0.1 }
+tumour     = { E = 6000.0, nu = 0.49 }
+density = 1000.0"""
+
+
+def inputs_toml(init) -> str:
+    """The case file's [image] (image.nii.gz and mask.nii.gz beside it) and [classes] tables; ``init`` the initial
     centroids (image intensity) of ventricles, parenchyma, tumour."""
-    c = truth.craniotomy_centre
-    return f"""# mtled verify: {spec.name}. Rendered from known labels (see app/verification/cases.py).
-[image]
+    return f"""[image]
 path = "image.nii.gz"
 mask = "mask.nii.gz"
 
 [classes]
 names = ["ventricles", "parenchyma", "tumour"]
-init = [{init[0]:.1f}, {init[1]:.1f}, {init[2]:.1f}]   # image intensities
+init = [{init[0]:.1f}, {init[1]:.1f}, {init[2]:.1f}]   # image intensities"""
+
+
+def case_toml(spec: CaseSpec, truth: Truth, init) -> str:
+    """The mesh-free case file for ``spec`` (image.nii.gz and mask.nii.gz beside it); ``init`` the initial
+    centroids (image intensity) of ventricles, parenchyma, tumour."""
+    c = truth.craniotomy_centre
+    return f"""# mtled verify: {spec.name}. Rendered from known labels (see app/verification/cases.py).
+{inputs_toml(init)}
 fuzziness = {FUZZINESS}   # crisper than the usual 2 (app/verification/cases.py)
 
-[materials]
-parenchyma = {{ E = 3000.0, nu = 0.49 }}
-ventricles = {{ E = 10.0, nu = 0.1 }}
-tumour     = {{ E = 6000.0, nu = 0.49 }}
-density = 1000.0
+{MATERIALS_TOML}
 
 [discretisation]
 node_spacing = {NODE_SPACING_MM}   # fine enough for the narrow ventricles (app/verification/cases.py)

@@ -151,11 +151,16 @@ def neo_hookean_stress_tangent(F, mu, kappa):
     """
     J = F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]
     G = np.stack([np.stack([F[1, 1], -F[1, 0]]), np.stack([-F[0, 1], F[0, 0]])]) / J  # F^-T
-    I1 = np.einsum("ij...,ij...->...", F, F) + 1.0
+    return stress_tangent_from(F, G, J, np.einsum("ij...,ij...->...", F, F) + 1.0, mu, kappa)
+
+
+def stress_tangent_from(F, G, J, I1, mu, kappa):
+    """(P, A) of neo_hookean_stress_tangent from F (d, d, ...), G = F^-T, J = det F and I1 = tr C (plane strain:
+    + 1 for the out-of-plane stretch), in any dimension d."""
     a = mu * J ** (-2.0 / 3.0)
     b = kappa * J * (J - 1.0)
     P = a * F - (a * I1 / 3.0) * G + b * G
-    eye = np.eye(2)
+    eye = np.eye(F.shape[0])
     GG = np.einsum("ij...,kl...->ijkl...", G, G)
     A = (
         a * np.einsum("ik,jl->ijkl", eye, eye)[(...,) + (None,) * (F.ndim - 2)]
@@ -216,6 +221,11 @@ class FEModel:
         if order == 2:
             bnodes = np.concatenate([bnodes, nd.shape[1] + bfac])
         self.boundary = np.sort(bnodes).astype(np.int64)
+        self._boundary_conditions(E, skull, loaded, prescribe, penalty_factor, eps)
+        self.trace = None  # a callable(str) to follow the Newton iterations
+
+    def _boundary_conditions(self, E, skull, loaded, prescribe, penalty_factor, eps):
+        """Split self.boundary into loaded and contact nodes; the contact's penalty parameters."""
         lo = loaded(self.X[self.boundary])
         self.loaded = self.boundary[lo]
         self.u_bar = prescribe(self.X[self.loaded])
@@ -225,7 +235,6 @@ class FEModel:
         self.penalty_factor = penalty_factor
         self.k_pen = penalty_factor * float(np.max(E))  # Pa: a contact force p [Pa mm] penetrates ~p/k_pen mm
         self.eps = eps  # mm, width of the penalty's smoothing band
-        self.trace = None  # a callable(str) to follow the Newton iterations
 
     dim = 2
 

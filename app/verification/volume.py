@@ -191,19 +191,9 @@ def case_toml(truth: Truth3D) -> str:
     init = [float(np.median(x[lab == k])) for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)]
     c = truth.phantom.craniotomy_centre
     return f"""# mtled verify --3d: rendered from known surfaces (see app/verification/volume.py).
-[image]
-path = "image.nii.gz"
-mask = "mask.nii.gz"
+{vc.inputs_toml(init)}
 
-[classes]
-names = ["ventricles", "parenchyma", "tumour"]
-init = [{init[0]:.1f}, {init[1]:.1f}, {init[2]:.1f}]   # image intensities
-
-[materials]
-parenchyma = {{ E = 3000.0, nu = 0.49 }}
-ventricles = {{ E = 10.0, nu = 0.1 }}
-tumour     = {{ E = 6000.0, nu = 0.49 }}
-density = 1000.0
+{vc.MATERIALS_TOML}
 
 [loading]
 type = "craniotomy"
@@ -311,15 +301,7 @@ class TetModel(FEModel):
         assert np.array_equal(self.node_dofs, np.arange(3 * len(self.X)).reshape(-1, 3))
         bfac = self.mesh.boundary_facets()
         self.boundary = np.sort(np.concatenate([np.unique(self.mesh.facets[:, bfac]), nd.shape[1] + self.mesh.boundary_edges()])).astype(np.int64)
-        lo = loaded(self.X[self.boundary])
-        self.loaded = self.boundary[lo]
-        self.u_bar = prescribe(self.X[self.loaded])
-        self.contact = self.boundary[~lo]
-        self.skull = skull
-        self.g0 = np.maximum(skull(self.X[self.contact]), 0.0) if len(self.contact) else np.zeros(0)
-        self.penalty_factor = penalty_factor
-        self.k_pen = penalty_factor * float(np.max(E))
-        self.eps = eps
+        self._boundary_conditions(E, skull, loaded, prescribe, penalty_factor, eps)
         self.trace = None
 
     def _F(self, u):
@@ -395,21 +377,10 @@ def neo_hookean_energy_3d(F, mu, kappa):
 def neo_hookean_stress_tangent_3d(F, mu, kappa):
     """P = dW/dF [Pa] (3, 3, ...) and A = dP/dF (3, 3, 3, 3, ...): fe.neo_hookean_stress_tangent's formulas with
     G = F^-T and I1 = tr C in 3D."""
+    from .fe import stress_tangent_from
+
     J = det3(F)
-    G = cofactor3(F) / J
-    I1 = np.einsum("ij...,ij...->...", F, F)
-    a = mu * J ** (-2.0 / 3.0)
-    b = kappa * J * (J - 1.0)
-    P = a * F - (a * I1 / 3.0) * G + b * G
-    eye = np.eye(3)
-    GG = np.einsum("ij...,kl...->ijkl...", G, G)
-    A = (
-        a * np.einsum("ik,jl->ijkl", eye, eye)[(...,) + (None,) * (F.ndim - 2)]
-        - (2.0 * a / 3.0) * (np.einsum("ij...,kl...->ijkl...", F, G) + np.einsum("ij...,kl...->ijkl...", G, F))
-        + (2.0 * a * I1 / 9.0 + kappa * J * (2.0 * J - 1.0)) * GG
-        + (a * I1 / 3.0 - b) * np.einsum("il...,kj...->ijkl...", G, G)
-    )
-    return P, A
+    return stress_tangent_from(F, cofactor3(F) / J, J, np.einsum("ij...,ij...->...", F, F), mu, kappa)
 
 
 # ---------------------------------------------------------------------------------------------------
