@@ -43,10 +43,11 @@ def test_j_minus_two_thirds_is_pow_to_rounding(taichi_f64):
     np.testing.assert_allclose(out, (1.0 + x) ** (-2.0 / 3.0), rtol=8 * np.finfo(float).eps, atol=0)
 
 
-@pytest.mark.parametrize("shape, partial, chunks", [((9, 7, 0), False, None), ((6, 5, 4), False, None), ((9, 7, 0), True, None),
-                                                    ((6, 5, 4), True, None), ((9, 7, 0), False, 3), ((6, 5, 4), False, 3),
+@pytest.mark.parametrize("shape, partial, chunks", [((9, 7, 0), False, None), pytest.param((6, 5, 4), False, None, marks=pytest.mark.slow),
+                                                    ((9, 7, 0), True, None), pytest.param((6, 5, 4), True, None, marks=pytest.mark.slow),
+                                                    ((9, 7, 0), False, 3), pytest.param((6, 5, 4), False, 3, marks=pytest.mark.slow),
                                                     ((9, 7, 0), False, 0), ((6, 5, 4), False, 0), ((9, 7, 0), False, "parallel"),
-                                                    ((6, 5, 4), False, "parallel")])
+                                                    pytest.param((6, 5, 4), False, "parallel", marks=pytest.mark.slow)])
 def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks):
     """One step, kernel against NumPy; ``partial``: loaded nodes prescribe only some components (rollers);
     ``chunks``: the force pass's assembly (None: this model's default, one serial chunk, its steps run by the
@@ -73,7 +74,7 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks)
     np.testing.assert_allclose(sol.forces(), f_ref, rtol=0, atol=1e-12 * np.abs(f_ref).max())
 
 
-@pytest.mark.parametrize("shape, parallel, steps", [((20, 14, 0), False, 60), ((7, 6, 5), True, 40)])
+@pytest.mark.parametrize("shape, parallel, steps", [((20, 14, 0), False, 60), pytest.param((7, 6, 5), True, 40, marks=pytest.mark.slow)])
 def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel, steps):
     """Forty or sixty steps through the load ramp into contact, kernel against NumPy: the contact points whose gap the
     kernel bounds from an earlier lookup instead of looking it up (_contact_point; the points away from the walls,

@@ -59,7 +59,7 @@ def _run(path, out):
     return summary, X, u, converged
 
 
-@pytest.mark.parametrize("name", list(BLOCKS))
+@pytest.mark.parametrize("name", [n if n.startswith("2d") else pytest.param(n, marks=pytest.mark.slow) for n in BLOCKS])
 def test_linear_displacement_on_the_surface_is_reproduced_inside(tmp_path, taichi_f64, name):
     dim = BLOCKS[name][0]
     A = AFFINE[dim]
@@ -74,7 +74,7 @@ def test_linear_displacement_on_the_surface_is_reproduced_inside(tmp_path, taich
     assert err.max() <= 1e-8, (err.mean(), err.max())
 
 
-@pytest.mark.parametrize("name", ["2d-30deg", "3d-oblique"])
+@pytest.mark.parametrize("name", ["2d-30deg", pytest.param("3d-oblique", marks=pytest.mark.slow)])
 def test_a_translation_of_the_whole_surface_is_reproduced(tmp_path, taichi_f64, name):
     dim = BLOCKS[name][0]
     t = np.array([0.7, -1.2, 0.4])[:dim]
@@ -98,7 +98,7 @@ def _confined(tmp_path, dim, angles, delta, size=None, voxel=1.0, discretisation
     return converged, np.linalg.norm(u - block.exact(X), axis=1)[far]
 
 
-@pytest.mark.parametrize("dim, angles", [(2, [0.0]), (2, [30.0]), (2, [52.0]), (3, [20.0, 15.0, 10.0])])
+@pytest.mark.parametrize("dim, angles", [(2, [0.0]), (2, [30.0]), (2, [52.0]), pytest.param(3, [20.0, 15.0, 10.0], marks=pytest.mark.slow)])
 def test_confined_compression_at_small_strain_meets_the_patch_test_bar(tmp_path, taichi_f64, dim, angles):
     """0.5 % strain: 80 x 60 mm, 1 mm voxels, top pushed in 0.3 mm, measured 0.0009 / 0.011, 0.0014 / 0.017 and
     0.0031 / 0.029 mm (mean / max) at 0, 30 and 52 degrees; 40 x 30 x 30 mm, 2 mm voxels, rotated 20 / 15 / 10
@@ -123,6 +123,7 @@ def test_confined_compression_meets_the_patch_test_bar(tmp_path, taichi_f64):
     assert converged and err.mean() <= 0.01 and err.max() <= 0.05, (err.mean(), err.max())
 
 
+@pytest.mark.slow
 def test_oblique_3d_block_in_frictionless_walls_converges(tmp_path, taichi_f64):
     """The 3D block pushed in 1.5 mm (5 % strain), default settings: converged, 0.058 mm mean and
     0.35 mm at most off uniaxial strain (1525 steps)."""

@@ -53,6 +53,7 @@ def test_the_tetrahedra_follow_the_true_surfaces(coarse_mesh):
     assert straight[vc.PARENCHYMA] < (1 - 3e-3) * v.PHANTOM.volumes()[vc.PARENCHYMA]
 
 
+@pytest.mark.slow
 def test_quadratic_tetrahedra_pass_the_patch_test(coarse_mesh):
     """The whole boundary of one uniform material given a homogeneous deformation u = (F - I) X (3 % stretch, 2 %
     shear): on straight-sided tetrahedra the Newton solution is that field at every node to 1e-8 mm (direct linear
