@@ -55,8 +55,8 @@ class Ellipsoid:
         p, t = icosphere(int(np.ceil(np.log2(max(1.1 * max(self.axes) / edge_mm, 1.0)))))
         return np.asarray(self.centre) + p * np.asarray(self.axes), t
 
-    def level(self, x: np.ndarray):
-        """The rigid skull of this surface as a smooth level set: (phi (n,) mm, grad (n, 3), Hessian (n, 3, 3))
+    def evaluate(self, x: np.ndarray):
+        """The rigid skull of this surface as a smooth level set (fe.SplineField's interface): (phi (n,) mm, grad (n, 3), Hessian (n, 3, 3))
         with phi = rbar (rho - 1), rho = |D^-1 (x - c)| and rbar the harmonic-mean semi-axis: zero exactly on the
         ellipsoid, negative inside, its gradient the outward normal direction (|grad phi| = 1 on a sphere)."""
         a = np.asarray(self.axes, float)
@@ -70,10 +70,7 @@ class Ellipsoid:
         return rbar * (rho - 1.0), grad, hess
 
     def __call__(self, x):
-        return self.level(x)[0]
-
-    def evaluate(self, x):
-        return self.level(x)
+        return self.evaluate(x)[0]
 
 
 def icosphere(levels: int) -> tuple[np.ndarray, np.ndarray]:
@@ -260,7 +257,7 @@ def curved_mesh(mesh: TetMesh, surfaces=()):
     on_surface = ~inner | (lab[f2t[0]] != lab[np.where(inner, f2t[1], 0)])
     facets = np.nonzero(on_surface)[0]
     edges = np.unique(m2.t2e[:, np.unique(f2t[0, facets])].ravel())
-    # an edge of such a tetrahedron is on the surface when both its ends are and it is an edge of a surface facet
+    # of those tetrahedra's edges, the ones that are an edge of a surface facet
     fe = np.sort(np.concatenate([m2.facets[[0, 1]][:, facets], m2.facets[[1, 2]][:, facets], m2.facets[[0, 2]][:, facets]], axis=1), axis=0)
     ev = np.sort(m2.edges[:, edges], axis=0)
     key = lambda a: a[0].astype(np.int64) * (m2.nvertices + 1) + a[1]
@@ -450,7 +447,7 @@ def compare(name: str, run, fem: TetModel, sol, phantom: Phantom) -> Row:
     d = np.linalg.norm(u_mf - u_fe, axis=1)
     solid = phantom.labels_at(x) != vc.VENTRICLES
     xc = fem.X[fem.contact]
-    n = phantom.brain.level(xc)[1]
+    n = phantom.brain.evaluate(xc)[1]
     n /= np.linalg.norm(n, axis=1, keepdims=True)
 
     def tangential(u):
