@@ -23,6 +23,7 @@ import numpy as np
 
 from .case import load_case
 from .pipeline import prepare
+from fuzzy_mtled.preprocessing.model import default_node_spacing
 from .runtime import init_taichi, on_gpu
 from .solve import relax
 
@@ -188,7 +189,7 @@ def scaling(case: dict, spacings=SCALING_SPACINGS, timed_steps: int = 20) -> lis
     from fuzzy_mtled.taichi_kernels.system import build_system
 
     dis = case["discretisation"]
-    ratio = dis["cell_size"] / dis["node_spacing"] if "cell_size" in dis else None
+    ratio = dis["cell_size"] / dis.get("node_spacing", default_node_spacing(3)) if "cell_size" in dis else None
     rows = []
     for h in spacings:
         c = dict(case, discretisation=dict(dis, node_spacing=h, **({"cell_size": ratio * h} if ratio else {})))

@@ -13,7 +13,6 @@ import tomllib
 
 from fuzzy_mtled.preprocessing import InputError
 from fuzzy_mtled.preprocessing.materials import MIXING_RULES
-from fuzzy_mtled.preprocessing.model import default_refine_band
 from fuzzy_mtled.preprocessing.surface import MAX_SIGMA, SURFACE_SIGMA
 
 PAPER_MATERIALS = {
@@ -46,7 +45,7 @@ SCHEMA = {
     },
     "materials": {"density": ((int, float), 1000.0), "mixing": (str, "linear")},  # plus one table per class name
     "discretisation": {
-        "node_spacing": ((int, float), 3.0),
+        "node_spacing": ((int, float), None),  # absent: preprocessing.model.default_node_spacing (by dimension)
         "cell_size": ((int, float), None),  # absent: preprocessing.model.default_cell_size (follows node_spacing)
         "gauss_per_cell": (int, 1),
         "dilatation": ((int, float), 2.0),
@@ -299,9 +298,7 @@ def _validate(case, path, names):
     for c in dis["refine_classes"]:
         if c not in names:
             raise InputError(f"{path}: [discretisation] refine_classes: {c!r} is not a class in {names}")
-    if "refine_band" not in dis:
-        dis["refine_band"] = default_refine_band(dis["node_spacing"], dis["dilatation"])
-    if not (math.isfinite(dis["refine_band"]) and dis["refine_band"] > 0):
+    if "refine_band" in dis and not (math.isfinite(dis["refine_band"]) and dis["refine_band"] > 0):
         raise InputError(f"{path}: [discretisation] refine_band = {dis['refine_band']}: must be > 0 mm")
     if not (math.isfinite(dis["surface_smoothing"]) and 0.0 <= dis["surface_smoothing"] <= MAX_SIGMA):
         raise InputError(f"{path}: [discretisation] surface_smoothing = {dis['surface_smoothing']}: must be between 0 "

@@ -10,6 +10,7 @@ from scipy.spatial import cKDTree
 
 from fuzzy_mtled.preprocessing import Image, InputError, Model, build_model, classify, load_image
 from fuzzy_mtled.preprocessing.image import load_channel_like
+from fuzzy_mtled.preprocessing.model import default_node_spacing
 from fuzzy_mtled.preprocessing.mask import check_mask, compute_mask
 
 
@@ -116,13 +117,14 @@ def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
     dis = case["discretisation"]
     ld = dict(case["loading"])
     d = image.dim
+    spacing = float(dis.get("node_spacing") or default_node_spacing(d))
     if ld["type"] == "surface-displacements":
         pts, vec = read_surface_displacements(ld["path"], d)
         ld = {
             "type": ld["type"],
             "points": pts,
             "vectors": vec,
-            "match_distance": float(ld.get("match_distance") or dis["node_spacing"]),
+            "match_distance": float(ld.get("match_distance") or spacing),
             "path": ld["path"],
         }
     elif len(ld["centre"]) != d:
@@ -134,7 +136,7 @@ def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
         class_E=[mats[n]["E"] for n in names],
         class_nu=[mats[n]["nu"] for n in names],
         density=float(mats["density"]),
-        node_spacing=float(dis["node_spacing"]),
+        node_spacing=spacing,
         cell_size=float(dis["cell_size"]) if "cell_size" in dis else None,
         gauss_per_cell=int(dis["gauss_per_cell"]),
         dilatation=float(dis["dilatation"]),
@@ -142,7 +144,7 @@ def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
         material_sampling=dis["material_sampling"],
         mixing=mats["mixing"],
         refine=[names.index(c) for c in dis["refine_classes"]],
-        refine_band=float(dis["refine_band"]),
+        refine_band=float(dis["refine_band"]) if "refine_band" in dis else None,
         surface_smoothing=float(dis["surface_smoothing"]),
         surface_fairing=bool(dis["surface_fairing"]),
         loading=ld,

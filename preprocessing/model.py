@@ -21,6 +21,16 @@ MIN_POINTS_PER_NODE = {2: 1.5, 3: 3.0}
 # The default cell size as a fraction of the node spacing: about 2.25 integration points per interior node in 2D and
 # 4.1 in 3D, above MIN_POINTS_PER_NODE with margin (the shipped cases' choice before it became the default).
 CELL_FRACTION = {2: 2.0 / 3.0, 3: 5.0 / 8.0}
+# The default node spacing [mm] by dimension. 2D: the coarsest at which every `mtled verify` case meets the paper's
+# bar (average <= 0.05 mm, maximum <= 0.6 mm against FE of the true anatomy) with the default cells; at 2 and 1.75 mm
+# the 6-7 mm supports span the lateral ventricles and cases 1, 2 and 4 miss the average (docs/verification.md, At the
+# default discretisation). 3D: `mtled verify --3d` at 3 mm meets the maximum and the brain's mean motion.
+NODE_SPACING = {2: 1.5, 3: 3.0}
+
+
+def default_node_spacing(dim: int) -> float:
+    """mm: the node spacing of a ``dim``-dimensional model whose case file gives none (NODE_SPACING)."""
+    return NODE_SPACING[dim]
 
 
 def default_cell_size(dim: int, node_spacing: float) -> float:

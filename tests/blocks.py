@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+from fuzzy_mtled.preprocessing.model import default_node_spacing
 
 
 def rotation(dim: int, angles) -> np.ndarray:
@@ -94,7 +95,7 @@ def write_block_case(folder, block: Block, spacing: float, discretisation: dict 
     os.makedirs(folder, exist_ok=True)
     np.save(os.path.join(folder, "block.npy"), image)
     np.save(os.path.join(folder, "mask.npy"), inside.astype(np.uint8))
-    depth = match_distance if match_distance is not None else discretisation.get("node_spacing", 3.0)
+    depth = match_distance if match_distance is not None else discretisation.get("node_spacing", default_node_spacing(d))
     pts = block.loaded_points(0.5 * spacing, depth + spacing)
     vec = block.exact(pts)
     names = ["x", "y", "z"][:d] + ["ux", "uy", "uz"][:d]

@@ -234,13 +234,19 @@ def test_the_embedded_cases_resolve_from_the_package():
     assert load_case(demo_case_path(True))[0]["discretisation"]["node_spacing"] == 4.0
 
 
-def test_the_refinement_band_follows_the_coarse_supports_unless_given():
-    """refine_band absent: dilatation x node_spacing, the coarse nodes' support radius; given: kept."""
+def test_the_discretisation_defaults_follow_the_dimension_unless_given():
+    """node_spacing, cell_size and refine_band absent from a case stay absent from the resolved case: the model
+    builder gives them by dimension (1.5 mm nodes in 2D, 3 mm in 3D; cells 2/3 and 5/8 of that; the band the coarse
+    supports' radius). Given, they are kept."""
     from fuzzy_mtled.app.case import load_case
     from fuzzy_mtled.app.cli import demo_case_path
+    from fuzzy_mtled.preprocessing.model import default_cell_size, default_node_spacing, default_refine_band
 
-    dis = load_case(demo_case_path(False), ["discretisation.node_spacing=2.5", "discretisation.dilatation=1.8"])[0]["discretisation"]
-    assert dis["refine_band"] == pytest.approx(4.5, rel=1e-12)
+    dis = load_case(demo_case_path(False), ["discretisation.dilatation=1.8"])[0]["discretisation"]
+    assert not {"cell_size", "refine_band"} & set(dis)
+    assert (default_node_spacing(2), default_node_spacing(3)) == (1.5, 3.0)
+    assert default_cell_size(2, 1.5) == pytest.approx(1.0) and default_cell_size(3, 4.0) == pytest.approx(2.5)
+    assert default_refine_band(2.5, 1.8) == pytest.approx(4.5, rel=1e-12)
     assert load_case(demo_case_path(False), ["discretisation.refine_band=7.0"])[0]["discretisation"]["refine_band"] == 7.0
 
 

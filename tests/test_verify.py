@@ -261,6 +261,25 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
 
 
 @pytest.mark.slow
+def test_at_the_2d_default_discretisation_the_case_meets_the_papers_bar(ci_verify):
+    """Case 1 with its node spacing and cell size taken out of the case file (the 2D defaults: 1.5 mm nodes, 1 mm
+    cells) against the coarsest FE mesh: within the paper's bar and 2000 steps (measured 0.041 / 0.37 mm, 1275
+    steps; at 2 mm nodes 0.054 / 0.41, docs/verification.md)."""
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.run import run_case
+    from fuzzy_mtled.app.verification import meshfree_at
+
+    out, r = ci_verify
+    case, text = load_case(os.path.join(out, r.spec.name, "case.toml"))
+    for key in ("node_spacing", "cell_size"):
+        del case["discretisation"][key]
+    run = run_case(case, text, "", progress=False, write=False)
+    d = np.linalg.norm(meshfree_at(run, r.fe_solution.nodes) - r.fe_solution.displacement, axis=1)
+    assert run.converged and run.steps <= 2000, run.steps
+    assert d.mean() <= 0.05 and d.max() <= 0.6, (d.mean(), d.max())
+
+
+@pytest.mark.slow
 def test_ci_verify_case_meets_the_papers_bar(ci_verify):
     """The paper's Table II bar (average <= 0.05 mm, maximum <= 0.6 mm over every FE node of the true-geometry
     FE model) and its 2000 steps."""
