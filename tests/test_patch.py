@@ -17,6 +17,7 @@ import pytest
 from fuzzy_mtled.app.case import load_case
 from fuzzy_mtled.app.pipeline import prepare
 from fuzzy_mtled.app.run import run_case
+from fuzzy_mtled.app.solve import SolveFailed
 from tests.blocks import Block, rotation, write_block_case
 
 # (dimension, rotation angles [deg], box size [mm], voxel [mm]): axis-aligned, rotated in-plane, about oblique axes
@@ -130,6 +131,25 @@ def test_oblique_3d_block_in_frictionless_walls_converges(tmp_path, taichi_f64):
     converged, err = _confined(tmp_path, 3, [20.0, 15.0, 10.0], 1.5, voxel=2.0)
     assert converged
     assert err.mean() <= 0.075 and err.max() <= 0.45, (err.mean(), err.max())
+
+
+@pytest.mark.slow
+def test_a_cube_at_ten_percent_strain_between_flat_walls_is_close_to_uniaxial_strain(tmp_path, taichi_f64):
+    """A 40 mm cube (1 mm voxels, unfaired: flat walls) pushed in 4 mm (10 % strain) at 2.5 mm nodes: converged,
+    measured 0.088 mm mean and 0.39 mm at most off uniaxial strain (a tetrahedral MTLED code on the box's exact
+    faces: 0.0074 / 0.085 mm at the same spacing)."""
+    converged, err = _confined(tmp_path, 3, [0.0, 0.0, 0.0], 4.0, size=(40.0, 40.0, 40.0), voxel=1.0,
+                               discretisation={"node_spacing": 2.5})
+    assert converged and err.mean() <= 0.1 and err.max() <= 0.45, (err.mean(), err.max())
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, raises=SolveFailed, reason="the faired surface of a box bends its walls within their "
+                   "voxels, and at 10 % strain an integration point next to a top corner inverts (docs/solver.md)")
+def test_a_cube_at_ten_percent_strain_in_its_faired_skull_converges(tmp_path, taichi_f64):
+    converged, err = _confined(tmp_path, 3, [0.0, 0.0, 0.0], 4.0, size=(40.0, 40.0, 40.0), voxel=1.0,
+                               discretisation={"node_spacing": 2.5, "surface_fairing": True})
+    assert converged and err.mean() <= 0.1 and err.max() <= 0.45, (err.mean(), err.max())
 
 
 def _outline(surface) -> np.ndarray:
