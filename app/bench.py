@@ -58,8 +58,8 @@ def memory_bandwidth(n_bytes: int = 1 << 28, repeats: int = 5) -> float:
 
 def sample_bandwidth() -> float:
     """:func:`memory_bandwidth` [bytes/s] in a fresh Python process: its two 256 MB buffers would otherwise
-    set this process's peak RSS (the 2D demo's peak_rss_mb was mostly them). Why per case: on a shared VM the
-    copy bandwidth drifts by 20-30 % within an hour, and the 3D case ran a minute after a single measurement."""
+    set this process's peak RSS. Why per case: on a shared VM the copy bandwidth drifts by 20-30 % within an
+    hour."""
     code = "import fuzzy_mtled.app.bench as b; print(repr(b.memory_bandwidth()))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -96,7 +96,7 @@ def solver_for(system, max_steps: int, precision: str):
     """A TLEDSolver for ``system``: the last run's, with the new model loaded, where the layout is the same (a
     sweep over materials or loads, verify's studies), else a new one, the last one closed so that a sweep's
     fields do not pile up. A new solver compiles its kernels (Taichi's offline cache serves only a process's
-    first instance): five demo runs took 30.1 s of wall time with a solver each, 8.3 s with this."""
+    first instance; docs/performance.md)."""
     from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     old = _POOL.pop("solver", None)

@@ -9,8 +9,8 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
 
 _state = {"key": None, "arch": None, "generation": 0}  # generation: how many times ti.init ran
 # Taichi's offline cache keeps at most 100 MB by default and then drops the least recently used quarter. The test
-# suite's kernel variants fill ~90 MB, so after `make test` the demo's and the bench's kernels were dropped and
-# compiled again (measured: the bench's 2D total 9.6 s against 2.5 s warm). Our directory may hold this much instead.
+# suite's kernel variants fill ~90 MB, so after `make test` the demo's and the bench's kernels would be dropped
+# and compiled again (docs/performance.md). Our directory may hold this much instead.
 OFFLINE_CACHE_BYTES = 1 << 30
 
 

@@ -278,7 +278,7 @@ def relax(
     solver.reset()
     # the windowed check on the approximated displacement at the nodes: with the light damping of the slowest
     # mode the MLS parameters can keep drifting along directions that hardly change it (3D MNI: a windowed
-    # estimate of 0.14 mm on the parameters where the approximated displacement was 0.007 mm from converged)
+    # estimate of 0.14 mm on the parameters where the approximated displacement is 0.007 mm from converged)
     snaps = Snapshots(check_every, sys.approximate)
 
     def snapshot(steps):

@@ -5,7 +5,7 @@ integration for Galerkin meshfree methods", IJNME 96; its Petrov-Galerkin form).
 Why: a Gauss rule on cells that do not follow the MLS supports breaks the divergence theorem for the shape
 functions, sum_q w_q grad phi_j(x_q) != the surface integral of phi_j n. A uniform stress then leaves a net force
 on nodes that should carry none, and a linear field is not an equilibrium: with the whole surface of a block
-moved linearly, the inside was 0.005-0.009 mm off on average and 0.04-0.06 mm at most. The test functions'
+moved linearly, the cell rule alone leaves the inside 0.005-0.009 mm off on average and 0.04-0.06 mm at most. The test functions'
 gradients get one constant vector per node over its support,
 
     grad~phi_j(x_q) = grad phi_j(x_q) + xi_j,   xi_j = (b_j - sum_q w_q grad phi_j(x_q)) / sum_q w_q,

@@ -186,8 +186,7 @@ def dissection_order(X: np.ndarray, A: sparse.csr_matrix, leaf: int = 64) -> np.
     """(V,) int: a nested-dissection ordering of the unknowns at vertices X (V, d) with the symmetric sparsity pattern
     ``A`` (V, V): the vertices are split at the median of their widest coordinate, the left vertices that touch the
     right ones form the separator, numbered after both halves, recursively. A surface's factor then fills like a
-    planar graph's (measured on the 3D demo's surface: 20 M entries and 1.7 s, against 36 M and 8.5 s with SuperLU's
-    own column ordering)."""
+    planar graph's (docs/performance.md: the factor's fill against SuperLU's own column ordering)."""
     A = sparse.csr_matrix(A, copy=True)
     A.data[:] = 1.0
     parts = []

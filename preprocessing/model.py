@@ -19,7 +19,7 @@ from .surface import MAX_SIGMA, SURFACE_SIGMA
 # (2D) models have 1.2-1.4 (Table II).
 MIN_POINTS_PER_NODE = {2: 1.5, 3: 3.0}
 # The default cell size as a fraction of the node spacing: about 2.25 integration points per interior node in 2D and
-# 4.1 in 3D, above MIN_POINTS_PER_NODE with margin (the shipped cases' choice before it became the default).
+# 4.1 in 3D, above MIN_POINTS_PER_NODE with margin.
 CELL_FRACTION = {2: 2.0 / 3.0, 3: 5.0 / 8.0}
 # The default node spacing [mm] by dimension. 2D: the coarsest at which every `mtled verify` case meets the paper's
 # bar (average <= 0.05 mm, maximum <= 0.6 mm against FE of the true anatomy) with the default cells; at 2 and 1.75 mm

@@ -13,8 +13,8 @@ def j_minus_two_thirds(J, Jm1):
     Near J = 1 (nearly incompressible tissue: almost every point) by two Newton steps for y = J^(-1/3),
     y <- y (4 - J y^3) / 3, from the cubic Taylor polynomial of (1 + x)^(-1/3): that start is within
     35/243 x^4 < 1e-6 of y for |x| <= JM23_NEWTON, and each step squares the relative error (e <- -2 e^2,
-    so < 1e-23 after two), leaving a few ulps of rounding. Elsewhere pow. Why: pow was 16 ns of the 30 ns
-    neo-Hookean stress per point here (2D demo: the force pass 0.30 -> 0.24 ms; 3D MNI -1.1 ms)."""
+    so < 1e-23 after two), leaving a few ulps of rounding. Elsewhere pow. Why: pow costs about half of the
+    neo-Hookean stress per point (docs/performance.md)."""
     r = ti.cast(0.0, float)
     if ti.abs(Jm1) <= JM23_NEWTON:
         y = 1.0 + Jm1 * (-1.0 / 3.0 + Jm1 * (2.0 / 9.0 - 14.0 / 81.0 * Jm1))

@@ -7,7 +7,7 @@ critically (c = 2 sqrt(lambda_min)) is optimal. lambda_min is estimated during t
 quotient of the last displacement increment (the paper's adaptive DR), and, once the load ramp is over, by
 the Rayleigh-Ritz values on the states of the last half of the run (:func:`ritz_lowest`); the damping
 follows the lower of the two. Near equilibrium with contact the last increment is dominated by fast modes,
-so its quotient alone over-damped the slowest mode (the brain sliding along the skull) by ~20x.
+so its quotient alone would over-damp the slowest mode (the brain sliding along the skull), about 20-fold.
 """
 from __future__ import annotations
 
@@ -78,8 +78,8 @@ def window_error(u_now: np.ndarray, u_mid: np.ndarray, u_old: np.ndarray, rho_ca
 
     Why next to eq. 9: eq. 9 takes rho from the Rayleigh quotient of the last increment, which the fastest
     moving modes dominate. A slow global mode (the brain sliding along the frictionless skull) that the
-    damping over-damps then creeps on at a rate eq. 9 does not see: at 1 mm nodes eq. 9 stopped a run
-    with 0.37 mm error at tolerance 0.01 mm. Over a window of a quarter of the run the creep dominates the
+    damping over-damps then creeps on at a rate eq. 9 does not see: at 1 mm nodes eq. 9 alone stops a run
+    0.37 mm from equilibrium at tolerance 0.01 mm (docs/solver.md). Over a window of a quarter of the run the creep dominates the
     change, so its rate is observed directly."""
     a = np.asarray(u_now) - np.asarray(u_mid)
     b = np.asarray(u_mid) - np.asarray(u_old)

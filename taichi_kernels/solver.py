@@ -8,8 +8,8 @@ that cheap for a model seen before.
 
 Precision: the model, strains, stresses and forces follow ``ti.init(default_fp=...)``; the displacement
 state (three N x d slots), the essential-BC residuals and the contact positions are always float64. Near
-convergence one step changes u by ~1e-6 of its size, below float32's resolution: a float32 state stalled
-and the termination test (eq. 9) fired early, 1 % of the peak away from the float64 result.
+convergence one step changes u by ~1e-6 of its size, which a float32 state would round away: the increments
+would stall and the termination test (eq. 9) fire early (docs/performance.md, Why the code is as it is).
 
 Step = two launches:
   1. ``_forces_update``: per integration point, F = I + sum_j u_j (x) grad phi_j, S (ABAQUS
@@ -171,8 +171,8 @@ class TLEDSolver:
         # model (static)
         self.ptr, self.idx, self.grad = field(i32, Q + 1), field(i32, nnz), vfield(r, nnz)
         self.tgrad = vfield(r, nnz)  # the test functions' gradients (consistent integration): the forces
-        # w_q mu_q and w_q kappa_q: the stress comes out already weighted. Holding w apart cost 0.8-1.1 ms of the 3D
-        # force pass (same process): fast-math LLVM moved its multiply into the per-pair scatter loop
+        # w_q mu_q and w_q kappa_q: the stress comes out already weighted, so no multiply by w_q sits in the per-pair
+        # scatter loop, where fast-math LLVM would move it (docs/performance.md)
         self.wmu, self.wkappa = field(r, Q), field(r, Q)
         # the force chunks' layout: see _layout
         T = max(self.chunks, 1)
@@ -236,7 +236,7 @@ class TLEDSolver:
         """Put ``system`` on this solver's fields (it must :meth:`fits`), and reset the state: the kernels,
         compiled for the first model, run the new one unchanged. A sweep over materials or loads changes the
         model's values, not its layout; a new TLEDSolver would compile its kernels again (Taichi's offline cache
-        serves only the first instance of a process: a five-run demo sweep took 30.1 s that way, 8.3 s with this)."""
+        serves only the first instance of a process; docs/performance.md)."""
         plan = _layout(system, self.max_steps, *self._options)
         if self._tree is None or plan.key != self.key:
             raise ValueError("the system's layout differs from the solver's: build a new TLEDSolver")
@@ -389,9 +389,9 @@ class TLEDSolver:
 
         CPU: each chunk of integration points computes its stresses and scatters them at once into its own
         buffer (serially, so no atomics: on the CPU a float atomic add is a compare-and-swap loop, 4-5x slower),
-        and each node sums the chunks that touch it. One pass over the pairs, read in storage order; the
-        two-pass gather below wrote and re-read Q d^2 stresses and a node-major copy of the pairs, and cost
-        25.5 ms of the 3D step against 15.8 ms for this (same process). GPU: that gather (massively parallel, no atomics).
+        and each node sums the chunks that touch it. One pass over the pairs, read in storage order, where the
+        two-pass gather below writes and re-reads Q d^2 stresses and a node-major copy of the pairs
+        (docs/performance.md). GPU: that gather (massively parallel, no atomics).
         Both sum in a fixed order: bitwise reproducible."""
         d = ti.static(self.d)
         tgrad, wP = ti.static(self.tgrad, self.wP)
@@ -462,8 +462,7 @@ class TLEDSolver:
         last step (its correction was positive); later passes skip the others. (A patch left out does not move in
         that pass either: its correction starts at 0 and its gap is negative.) Why the held ones: the step's later
         passes and its second essential-BC projection can move a patch by more than the margin, and a held patch
-        left out then (an oblique 3D block at the margin alone) met the skull every other step, chattering
-        0.1 mm a step.
+        left out would meet the skull only every other step and chatter (0.1 mm a step on an oblique 3D block).
 
         A patch whose correction is 0 and whose mean gap lies below the pass's threshold (0; -CONTACT_MARGIN in the
         scan) stays where it is, and is not near in the scan. Its points' gaps are bounded without a lookup from
@@ -620,10 +619,8 @@ class TLEDSolver:
         """Load the distance grid's cells the contact points were in at the last scan (each corner's cache line)
         back into the cache, in a loop of independent loads, before the step's scan needs them. Why: the force
         pass streams ~115 MB through the caches (3D MNI) and evicts the grid, and in the scan each point's lookup
-        waits for its own misses, after its position (measured, same process: the lookups' memory stalls were
-        ~0.9 ms of the scan's 2.9 ms; with this loop the constraints took 6.58 ms against 7.06, medians of 200
-        steps). The values are unused (a sink per block of points keeps the loads); the result is unchanged to
-        the bit."""
+        would wait for its own misses, after its position (docs/performance.md). The values are unused (a sink per
+        block of points keeps the loads); the result does not depend on them."""
         d = ti.static(self.d)
         sz = self.sdf_shape[d - 1]
         sy = self.sdf_shape[d - 2] * sz if ti.static(d == 3) else 0

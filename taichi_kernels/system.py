@@ -162,8 +162,8 @@ def contact_groups(model, mass, node_phi, contact):
     Why patches (a mortar-type constraint, one multiplier per contact node): the skull holds each patch's
     *mean* signed distance, g_j = sum_(b in j) w_b d(x_b) <= 0, so the contact pressure is one value per contact
     node spread over its patch. One constraint per surface element (every voxel, against one node per node
-    spacing) over-determines the surface: the Gauss-Seidel projection then has no exact fixed point, and its
-    few passes left the walls of a confined block 0.05-0.17 mm off the skull, chattering in 3D. A linear field
+    spacing) would over-determine the surface: the Gauss-Seidel projection would have no exact fixed point, and
+    its few passes would leave the walls of a confined block off the skull and chattering. A linear field
     on a flat wall satisfies every patch exactly, and a uniform pressure is one multiplier per patch."""
     csf = getattr(model, "contact_sf", None)
     if csf is not None:
@@ -219,8 +219,8 @@ def contact_schedule(kx: np.ndarray, Phi, levels: int = CONTACT_LEVELS) -> tuple
     of ``Phi``, CSR (K, N)). Pair l is perm[ends[2l-1]:ends[2l]] and perm[ends[2l]:ends[2l+1]] (ends[-1] = 0);
     the rest, perm[ends[-1]:], is swept alone.
 
-    Why: the contact projection is Gauss-Seidel, each point seeing the corrections before it, so it ran on one
-    thread (8.7 of the 3D step's 30 ms). Two blocks that share no parameter commute: sweeping them at once on
+    Why: the contact projection is Gauss-Seidel, each point seeing the corrections before it, which in point order
+    is one thread's work (docs/performance.md). Two blocks that share no parameter commute: sweeping them at once on
     two threads, then what is left, is exactly Gauss-Seidel in that order. The first pair splits the points by
     a plane (:func:`_bisect`); the band along it that touches both sides (3D MNI: 2262 of 32 205 points) is
     split again, by a plane across it (nested dissection), leaving 120 (0.4 %) to the serial rest."""

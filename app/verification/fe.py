@@ -460,9 +460,9 @@ class FEModel:
         """(n, 2) mm: the FE displacement at points x (n, 2) mm in the mesh; a point outside it (within a chord's
         sagitta of a curved boundary) takes the value at the nearest boundary point (``inside``).
 
-        In chunks of ``chunk`` points: scikit-fem's probes (its element finder) took ~3 GB for the 15.7 k FE
-        nodes of verify case 1 at once and ~5 GB for its voxel centres, the peak of ``mtled verify`` (measured
-        here); each point's value is its own, so the chunks change nothing."""
+        In chunks of ``chunk`` points: scikit-fem's probes (its element finder) take ~3 GB for the 15.7 k FE
+        nodes of verify case 1 at once and ~5 GB for its voxel centres; each point's value is its own, so the
+        chunks change nothing."""
         x = self.inside(x)[0]
         out = np.zeros((len(x), 2))
         for s in range(0, len(x), chunk):
