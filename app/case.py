@@ -171,6 +171,8 @@ def resolve(raw: dict, path: str) -> dict:
     for section, body in raw.items():
         _finite(f"{path}: [{_name(section)}]", body)
     for section in raw:
+        if section == "stage":
+            continue  # [[stage]]: an array of tables (_stages)
         if section not in SCHEMA:
             raise InputError(f"{path}: unknown section [{_name(section)}]")
         if not isinstance(raw[section], dict):
@@ -185,7 +187,9 @@ def resolve(raw: dict, path: str) -> dict:
         given = raw.get(section, {})
         out = {}
         if section == "loading" and "loading" not in raw:
-            raise InputError(f"{path}: missing required section [loading]")
+            if "stage" not in raw:
+                raise InputError(f"{path}: missing required section [loading]")
+            continue  # the first [[stage]]'s loading (_stages)
         for key, value in given.items():
             if key not in keys and not (section == "materials" and key in names):
                 raise InputError(f"{path}: unknown key [{section}] {_name(key)}")
@@ -219,7 +223,12 @@ def resolve(raw: dict, path: str) -> dict:
         raise InputError(f"{path}: [materials] mixing = {case['materials']['mixing']!r}: use one of {', '.join(MIXING_RULES)}")
     if not case["materials"]["density"] > 0:
         raise InputError(f"{path}: [materials] density = {case['materials']['density']}: must be > 0")
+    if "stage" in raw:
+        _stages(raw["stage"], case, path, names, base)
     _validate(case, path, names)
+    for st in case.get("stage", ()):
+        if "loading" in st:
+            _check_loading(st["loading"], f"{path}: [[stage]] {st['name']!r} loading")
     # paths relative to the case file
     img = case["image"]
     img["path"] = os.path.normpath(os.path.join(base, img["path"]))
@@ -303,26 +312,8 @@ def _validate(case, path, names):
     if not (math.isfinite(dis["surface_smoothing"]) and 0.0 <= dis["surface_smoothing"] <= MAX_SIGMA):
         raise InputError(f"{path}: [discretisation] surface_smoothing = {dis['surface_smoothing']}: must be between 0 "
                          f"and {MAX_SIGMA:g} voxels")
-    ld = case["loading"]
-    if ld["type"] == "craniotomy":
-        if ld.get("centre") is None:
-            raise InputError(f"{path}: [loading] centre is required for type = \"craniotomy\"")
-        _numbers(f"{path}: [loading] centre", ld["centre"], (2, 3))
-        if not ld["radius"] > 0:
-            raise InputError(f"{path}: [loading] radius = {ld['radius']}: must be > 0")
-        if not (math.isfinite(ld["depth"]) and ld["depth"] > 0):
-            raise InputError(f"{path}: [loading] depth = {ld['depth']}: must be > 0 mm (the craniotomy pushes the surface inward)")
-        for k in ("path", "match_distance"):
-            ld.pop(k, None)
-    elif ld["type"] == "surface-displacements":
-        if not ld.get("path"):
-            raise InputError(f"{path}: [loading] path is required for type = \"surface-displacements\"")
-        if ld.get("match_distance") is not None and not ld["match_distance"] > 0:
-            raise InputError(f"{path}: [loading] match_distance = {ld['match_distance']}: must be > 0")
-        for k in ("centre", "radius", "depth"):
-            ld.pop(k, None)
-    else:
-        raise InputError(f"{path}: [loading] type = {ld['type']!r}: use \"craniotomy\" or \"surface-displacements\"")
+    if "stage" not in case:
+        _check_loading(case["loading"], f"{path}: [loading]")
     if case["contact"]["skull"] not in ("rigid", "none"):
         raise InputError(f"{path}: [contact] skull = {case['contact']['skull']!r}: use \"rigid\" or \"none\"")
     sol = case["solver"]
@@ -344,10 +335,128 @@ def _validate(case, path, names):
                          "(the load is in full only after the ramp)")
 
 
+def _check_loading(ld: dict, where: str) -> None:
+    """Validate a resolved loading table (``[loading]`` or a stage's) in place; ``where`` names it in errors."""
+    if ld["type"] == "craniotomy":
+        if ld.get("centre") is None:
+            raise InputError(f"{where}: centre is required for type = \"craniotomy\"")
+        _numbers(f"{where}: centre", ld["centre"], (2, 3))
+        if not ld["radius"] > 0:
+            raise InputError(f"{where}: radius = {ld['radius']}: must be > 0")
+        if not (math.isfinite(ld["depth"]) and ld["depth"] > 0):
+            raise InputError(f"{where}: depth = {ld['depth']}: must be > 0 mm (the craniotomy pushes the surface inward)")
+        for k in ("path", "match_distance"):
+            ld.pop(k, None)
+    elif ld["type"] == "surface-displacements":
+        if not ld.get("path"):
+            raise InputError(f"{where}: path is required for type = \"surface-displacements\"")
+        if ld.get("match_distance") is not None and not ld["match_distance"] > 0:
+            raise InputError(f"{where}: match_distance = {ld['match_distance']}: must be > 0")
+        for k in ("centre", "radius", "depth"):
+            ld.pop(k, None)
+    else:
+        raise InputError(f"{where}: type = {ld['type']!r}: use \"craniotomy\" or \"surface-displacements\"")
+
+
+STAGE_ACTIONS = ("loading", "resection")
+RESECTION_REGIONS = ("class", "sphere", "ellipsoid", "mask")
+
+
+def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
+    """Resolve ``[[stage]]`` into ``case["stage"]``: a list of {name, and one action: loading | resection}. The first
+    stage is a loading (it opens the skull); it is also ``case["loading"]``."""
+    if "loading" in case:
+        raise InputError(f"{path}: [loading] and [[stage]] both given: put the loading in the first [[stage]]")
+    if not (isinstance(raw_stages, list) and raw_stages and all(isinstance(s, dict) for s in raw_stages)):
+        raise InputError(f"{path}: stage: expected an array of tables, [[stage]]")
+    out, seen = [], set()
+    for k, st in enumerate(raw_stages, 1):
+        name = st.get("name")
+        if not (isinstance(name, str) and name.strip()):
+            raise InputError(f"{path}: [[stage]] {k}: name: expected a non-empty string")
+        if name in seen:
+            raise InputError(f"{path}: [[stage]] {name!r}: a stage of that name is already given")
+        seen.add(name)
+        where = f"{path}: [[stage]] {name!r}"
+        for key in st:
+            if key not in ("name",) + STAGE_ACTIONS + ("retraction", "gravity"):
+                raise InputError(f"{where}: unknown key {_name(key)}")
+        acts = [a for a in st if a != "name"]
+        if len(acts) != 1:
+            raise InputError(f"{where}: give exactly one action ({', '.join(STAGE_ACTIONS)}), got {acts or 'none'}")
+        act = acts[0]
+        if act in ("retraction", "gravity"):
+            raise InputError(f"{where}: {act} stages are not available in this version (use {' or '.join(STAGE_ACTIONS)})")
+        body = st[act]
+        if not isinstance(body, dict):
+            raise InputError(f"{where}: {act}: expected a table")
+        if act == "loading":
+            ld = {}
+            for key, value in body.items():
+                if key not in SCHEMA["loading"]:
+                    raise InputError(f"{where}: unknown key loading.{_name(key)}")
+            for key, (t, default) in SCHEMA["loading"].items():
+                if key in body:
+                    _check_type(f"{where} loading.{key}", body[key], t)
+                    ld[key] = body[key]
+                elif default is REQUIRED:
+                    raise InputError(f"{where}: missing required key loading.{key}")
+                elif default is not None:
+                    ld[key] = copy.deepcopy(default)
+            if ld.get("path"):
+                ld["path"] = os.path.normpath(os.path.join(base, ld["path"]))
+            out.append({"name": name, "loading": ld})
+        else:
+            out.append({"name": name, "resection": _resection(body, where, names, base)})
+        if k == 1 and act != "loading":
+            raise InputError(f"{where}: the first stage must be a loading (the craniotomy opens the skull first)")
+    case["stage"] = out
+    case["loading"] = out[0]["loading"]
+
+
+def _resection(body: dict, where: str, names, base: str) -> dict:
+    """A resection's region, validated: {class, above} | {sphere = {centre, radius}} | {ellipsoid = {centre, radii}} |
+    {mask} (a path, made absolute)."""
+    given = [k for k in body if k in RESECTION_REGIONS]
+    if len(given) != 1:
+        raise InputError(f"{where}: resection: give exactly one region of {', '.join(RESECTION_REGIONS)}, got {given or 'none'}")
+    kind = given[0]
+    extra = set(body) - {kind} - ({"above"} if kind == "class" else set())
+    if extra:
+        raise InputError(f"{where}: resection: unknown key {_name(sorted(extra)[0])}")
+    if kind == "class":
+        if body["class"] not in names:
+            raise InputError(f"{where}: resection: class {body['class']!r} is not a class in {list(names)}")
+        above = body.get("above", 0.5)
+        if not (isinstance(above, (int, float)) and not isinstance(above, bool) and 0.0 < above < 1.0):
+            raise InputError(f"{where}: resection: above = {above!r}: a membership between 0 and 1")
+        return {"class": body["class"], "above": float(above)}
+    if kind == "mask":
+        if not (isinstance(body["mask"], str) and body["mask"]):
+            raise InputError(f"{where}: resection: mask: expected a path")
+        return {"mask": os.path.normpath(os.path.join(base, body["mask"]))}
+    shape = body[kind]
+    size_key = "radius" if kind == "sphere" else "radii"
+    if not (isinstance(shape, dict) and set(shape) == {"centre", size_key}):
+        raise InputError(f"{where}: resection: {kind}: expected {{ centre = [...], {size_key} = {'...' if kind == 'sphere' else '[...]'} }}")
+    _numbers(f"{where}: resection: {kind} centre", shape["centre"], (2, 3))
+    size = [shape[size_key]] if kind == "sphere" else shape[size_key]
+    _numbers(f"{where}: resection: {kind} {size_key}", size, (1,) if kind == "sphere" else (len(shape["centre"]),))
+    if not all(v > 0 for v in size):
+        raise InputError(f"{where}: resection: {kind} {size_key} = {shape[size_key]}: must be > 0 mm")
+    return {kind: {"centre": [float(v) for v in shape["centre"]], size_key: shape[size_key] if kind == "sphere" else [float(v) for v in size]}}
+
+
 def dumps(case: dict) -> str:
     """The resolved case as TOML text (for the results file's ``case`` attribute)."""
     lines = []
     for section, body in case.items():
+        if section == "loading" and "stage" in case:
+            continue  # the first stage's, written there
+        if section == "stage":
+            for st in body:
+                lines += ["[[stage]]"] + [f"{_key(k)} = {_toml(v)}" for k, v in st.items()] + [""]
+            continue
         lines.append(f"[{section}]")
         for k, v in body.items():
             lines.append(f"{_key(k)} = {_toml(v)}")

@@ -102,34 +102,30 @@ def seed_region(case: dict, image: Image, seed: dict) -> np.ndarray:
     return (np.linalg.norm(x - centre, axis=1) <= float(seed["radius"])).reshape(image.data.shape)
 
 
-def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
-    """Everything up to the solver-ready model. ``memberships`` (C, *image shape), when given, replaces
-    the FCM memberships (e.g. a hard segmentation as one-hot memberships, for comparison studies)."""
-    image, channels, mask = load_inputs(case)
-    cls = case["classes"]
-    seeds = {name: seed_region(case, image, seed) for name, seed in cls["seeds"].items()}
-    classification = classify(image, channels, mask, cls["names"], cls["init"] or None, m=float(cls["fuzziness"]),
-                              fixed=cls["fixed"], seeds=seeds, check=memberships is None)
-    if memberships is not None:
-        classification = replace(classification, memberships=np.where(mask, np.asarray(memberships, np.float64), 0.0))
-    mats = case["materials"]
-    names = cls["names"]
-    dis = case["discretisation"]
-    ld = dict(case["loading"])
-    d = image.dim
-    spacing = float(dis.get("node_spacing") or default_node_spacing(d))
+def loading_spec(ld: dict, node_spacing: float, d: int) -> dict:
+    """A resolved loading table as build_model takes it (a surface-displacement CSV read)."""
     if ld["type"] == "surface-displacements":
         pts, vec = read_surface_displacements(ld["path"], d)
-        ld = {
+        return {
             "type": ld["type"],
             "points": pts,
             "vectors": vec,
-            "match_distance": float(ld.get("match_distance") or spacing),
+            "match_distance": float(ld.get("match_distance") or node_spacing),
             "path": ld["path"],
         }
-    elif len(ld["centre"]) != d:
+    if len(ld["centre"]) != d:
         raise InputError(f"[loading] centre = {ld['centre']}: needs {d} coordinates for this {d}D image")
-    model = build_model(
+    return dict(ld)
+
+
+def _build(case: dict, image: Image, mask: np.ndarray, classification, ld: dict, removed=None, skull=None) -> Model:
+    """build_model with the case's materials and discretisation, the loading table ``ld``, and for a resected brain
+    ``removed`` voxels and the intact brain's ``skull`` (a Domain)."""
+    mats = case["materials"]
+    names = case["classes"]["names"]
+    dis = case["discretisation"]
+    spacing = float(dis.get("node_spacing") or default_node_spacing(image.dim))
+    return build_model(
         image,
         mask,
         classification,
@@ -147,7 +143,74 @@ def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
         refine_band=float(dis["refine_band"]) if "refine_band" in dis else None,
         surface_smoothing=float(dis["surface_smoothing"]),
         surface_fairing=bool(dis["surface_fairing"]),
-        loading=ld,
+        loading=loading_spec(ld, spacing, image.dim),
         contact=case["contact"]["skull"] == "rigid",
+        removed=removed,
+        skull=skull,
     )
+
+
+def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
+    """Everything up to the solver-ready model (of the first stage, with ``[[stage]]``). ``memberships``
+    (C, *image shape), when given, replaces the FCM memberships (e.g. a hard segmentation as one-hot memberships,
+    for comparison studies)."""
+    image, channels, mask = load_inputs(case)
+    cls = case["classes"]
+    seeds = {name: seed_region(case, image, seed) for name, seed in cls["seeds"].items()}
+    classification = classify(image, channels, mask, cls["names"], cls["init"] or None, m=float(cls["fuzziness"]),
+                              fixed=cls["fixed"], seeds=seeds, check=memberships is None)
+    if memberships is not None:
+        classification = replace(classification, memberships=np.where(mask, np.asarray(memberships, np.float64), 0.0))
+    model = _build(case, image, mask, classification, case["loading"])
     return Prepared(image=image, mask=mask, model=model)
+
+
+def resection_region(case: dict, prepared: Prepared, spec: dict, where: str) -> np.ndarray:
+    """(*image shape,) bool: the voxels a resection ``spec`` (a resolved ``resection`` table) names, on the image's grid."""
+    from fuzzy_mtled.preprocessing.stages import region_in_ellipsoid, region_of_class
+
+    image = prepared.image
+    if "class" in spec:
+        return region_of_class(prepared.model.classification.memberships, prepared.model.classification.names,
+                               spec["class"], spec["above"])
+    if "mask" in spec:
+        img = case["image"]
+        sl = img.get("slice")
+        m = load_image(spec["mask"], spacing=img["spacing"] or None, origin=img["origin"] or None,
+                       slice_axis=sl["axis"] if sl else None, slice_index=sl["index"] if sl else None)
+        return check_mask(m.data, image.data.shape, spec["mask"])
+    kind = "sphere" if "sphere" in spec else "ellipsoid"
+    shape = spec[kind]
+    if len(shape["centre"]) != image.dim:
+        raise InputError(f"{where}: resection: {kind} centre = {shape['centre']}: needs {image.dim} coordinates for this {image.dim}D image")
+    radii = [shape["radius"]] * image.dim if kind == "sphere" else shape["radii"]
+    return region_in_ellipsoid(image.data.shape, image.spacing, image.origin, shape["centre"], radii)
+
+
+def prepare_stages(case: dict, prepared: Prepared) -> list:
+    """The models of ``case``'s stages after the first, each with its cumulative removed voxels: a list of
+    (name, Model, removed (*image shape,) bool). A resection builds the brain without its voxels, held by the intact
+    brain's skull, under the loading in force; a loading the new loading on the brain as it is. Every region is
+    checked (InputError) before any model is built."""
+    from fuzzy_mtled.preprocessing.stages import check_removal
+
+    stages = case.get("stage", [])[1:]
+    removed = np.zeros(prepared.mask.shape, bool)
+    plans, ld = [], case["loading"]
+    for st in stages:  # regions first: bad input is refused before the work
+        where = f"[[stage]] {st['name']!r}"
+        if "resection" in st:
+            cut = check_removal(resection_region(case, prepared, st["resection"], where), prepared.mask & ~removed, where)
+            removed = removed | cut
+        else:
+            ld = st["loading"]
+        plans.append((st["name"], removed.copy(), ld))
+    out = []
+    base = prepared.model
+    for name, rem, ld in plans:
+        model = _build(case, prepared.image, prepared.mask, base.classification, ld,
+                       removed=rem if rem.any() else None, skull=base.domain if rem.any() else None)
+        out.append((name, model, rem))
+    return out
+
+

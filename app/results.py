@@ -41,10 +41,12 @@ def write_text(path: str, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_results(path: str, case_text: str, model, run, node_displacement, field, warped, image=None) -> None:
+def write_results(path: str, case_text: str, model, run, node_displacement, field, warped, image=None, stages=None) -> None:
     """Write result.h5; ``run`` is an app.solve.Relaxation; ``field``, ``warped`` and the memberships on the
     canonical grid, written in the voxel order of ``image`` (a preprocessing Image: its ``to_input``), whose
-    affine and axes ``/field`` carries. The file is built in memory and written in one
+    affine and axes ``/field`` carries. ``stages``: per stage a dict of ``name``, ``model``, ``run``, ``removed``
+    (*image shape,) bool (the voxels resected up to it), ``node_displacement`` and ``field``, written to
+    ``/stages/<k>/`` (docs/formats.md); the top-level datasets are the last stage's. The file is built in memory and written in one
     piece: HDF5 meeting a full disk mid-file raised from its flush and crashed the process on close."""
     tmp = _tmp(path)
     buf = io.BytesIO()
@@ -81,6 +83,19 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
                 f["field"].attrs["axes"] = image.axes  # the input's voxel axes, kept
             ds("convergence/max_displacement_change", run.max_change, "mm")
             ds("convergence/estimated_error", run.estimated_error, "mm")
+            for k, st in enumerate(stages or ()):
+                g = f"stages/{k}"
+                ds(f"{g}/nodes/position", st["model"].nodes, "mm")
+                ds(f"{g}/nodes/displacement", st["node_displacement"], "mm")
+                ds(f"{g}/nodes/loaded", st["model"].loading.loaded, "1")
+                ds(f"{g}/nodes/contact", st["model"].loading.contact, "1")
+                ds(f"{g}/field/displacement", own(st["field"]), "mm")
+                ds(f"{g}/removed", own(st["removed"]), "1")
+                ds(f"{g}/convergence/max_displacement_change", st["run"].max_change, "mm")
+                ds(f"{g}/convergence/estimated_error", st["run"].estimated_error, "mm")
+                f[g].attrs["name"] = st["name"]
+                f[g].attrs["converged"] = bool(st["run"].converged)
+                f[g].attrs["steps"] = int(st["run"].steps)
         with open(tmp, "wb") as out:
             out.write(buf.getbuffer())
         os.replace(tmp, path)

@@ -4,14 +4,14 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, displacement_field, pullback_field, warp_image
 
 from . import results
-from .pipeline import prepare
+from .pipeline import prepare, prepare_stages
 from .outputs import OutputFolder
 from .recording import Recorder
 from .runtime import generation, init_taichi, on_gpu
@@ -86,7 +86,8 @@ def as_volume(a: np.ndarray, dim: int) -> np.ndarray:
 def case_inputs(case: dict) -> list:
     """The files a resolved case reads (image, channels, mask, loading CSV): an output must never replace one."""
     img = case["image"]
-    return [img["path"], *img["channels"], img.get("mask") or "", case["loading"].get("path") or ""]
+    stages = [st.get("loading", {}).get("path") or st.get("resection", {}).get("mask") or "" for st in case.get("stage", ())]
+    return [img["path"], *img["channels"], img.get("mask") or "", case["loading"].get("path") or "", *stages]
 
 
 _POOL: dict = {}  # the last run's solver and the Taichi generation it lives in (solver_for)
@@ -111,9 +112,28 @@ def solver_for(system, max_steps: int, precision: str):
     return solver
 
 
-def _solve(case, case_text, folder, prepared, rec, bar, t0):
-    """The part of :func:`run_case` that runs with the recording open."""
+def _relax_stage(model, sol_cfg, report, u0=None, name=None):
+    """One stage's relaxation of ``model`` (from nodal parameters ``u0``, or rest), with the strain check. A failure
+    of a named stage says which."""
     from fuzzy_mtled.taichi_kernels.system import build_system
+
+    system = build_system(model, colour_contact=on_gpu())
+    solver = solver_for(system, sol_cfg["max_steps"], sol_cfg["precision"])
+    try:
+        run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"],
+                    progress=lambda *a: report(solver, *a), points=model.points, u0=u0)
+        check_strain_sampling(run, model)
+    except SolveFailed as exc:
+        if name is not None:
+            raise SolveFailed(f"stage {name!r}: {exc}", exc.result) from None
+        raise
+    return run
+
+
+def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
+    """The part of :func:`run_case` that runs with the recording open. ``stages``: the later stages'
+    (name, Model, removed) from pipeline.prepare_stages, each relaxed from the last one's equilibrium."""
+    from fuzzy_mtled.preprocessing.stages import transfer_state
 
     model = prepared.model
     sol_cfg = case["solver"]
@@ -123,42 +143,57 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
         focus = int(np.clip(round((c[2] - model.domain.origin[2]) / model.domain.spacing[2]), 0, model.domain.mask.shape[2] - 1))
     if rec is not None:
         rec.start(prepared.image.data, model.classification, focus)
-    system = build_system(model, colour_contact=on_gpu())
-    solver = solver_for(system, sol_cfg["max_steps"], sol_cfg["precision"])
-    peak = float(np.linalg.norm(model.loading.prescribed, axis=1).max()) if model.loading.loaded.any() else None
     log_every = sol_cfg["log_every"]
-    state = {"next_log": 0}
+    state = {"next_log": 0, "offset": 0, "model": model}  # offset: the steps of the stages before (one timeline)
 
-    def report(first, mc, est, window=math.nan):
-        step = first + len(mc)
+    def peak_of(m):
+        return float(np.linalg.norm(m.loading.prescribed, axis=1).max()) if m.loading.loaded.any() else None
+
+    def report(solver, first, mc, est, window=math.nan):
+        step = state["offset"] + first + len(mc)
         bar.update(step, float(est[-1]) if len(est) else float("nan"), window)
         if rec is None:
             return
-        rec.convergence(first, mc, est)
+        rec.convergence(state["offset"] + first, mc, est)
+        m = state["model"]
         if step >= state["next_log"]:
-            u = approximated_at_nodes(model, solver.displacement())
-            rec.model(step, model.nodes, u, peak)
+            rec.model(step, m.nodes, approximated_at_nodes(m, solver.displacement()), peak_of(m))
             state["next_log"] = step + log_every
         rec.flush()
 
     t1 = time.perf_counter()
-    try:
-        run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"], progress=report,
-                    points=model.points)
-        check_strain_sampling(run, model)
-    except SolveFailed as exc:
-        if rec is not None:  # keep the last state beside the convergence curve
-            r = exc.result
-            rec.model(r.steps, model.nodes, approximated_at_nodes(model, r.nodal), peak)
-        raise
+    names = [st["name"] for st in case.get("stage", [])] or [None]
+    done = []  # per stage: (name, model, run, removed)
+    plan = [(names[0], model, np.zeros(prepared.mask.shape, bool))] + list(stages)
+    for k, (name, m, removed) in enumerate(plan):
+        u0 = None
+        if k:  # from the last stage's equilibrium; the load ramp starts from the displacement there
+            prev_model, prev_run = done[-1][1], done[-1][2]
+            u0 = transfer_state(prev_model, prev_run.nodal, m)
+            m = replace(m, loading=replace(m.loading, initial=m.node_sf.interpolate(u0)))
+        state["model"] = m
+        try:
+            run = _relax_stage(m, sol_cfg, report, u0, name if len(plan) > 1 else None)
+        except SolveFailed as exc:
+            if rec is not None:  # keep the last state beside the convergence curve
+                r = exc.result
+                rec.model(state["offset"] + r.steps, m.nodes, approximated_at_nodes(m, r.nodal), peak_of(m))
+            raise
+        done.append((name, m, run, removed))
+        state["offset"] += run.steps
     t_solve = time.perf_counter() - t1
+    model, run = done[-1][1], done[-1][2]
     u_nodes = approximated_at_nodes(model, run.nodal)
     field = displacement_field(model, run.nodal)
     back = pullback_field(prepared.image.spacing, field)  # mm, deformed voxel centre -> its reference point
     warped = warp_image(prepared.image.data, prepared.image.spacing, field, pullback=back)
     if rec is not None:
-        rec.model(run.steps, model.nodes, u_nodes, peak)
-        rec.finish(run.steps, field, warped)
+        rec.model(state["offset"], model.nodes, u_nodes, peak_of(model))
+        rec.finish(state["offset"], field, warped)
+    staged = None
+    if len(done) > 1:
+        staged = [dict(name=nm, model=m, run=r, removed=rm, node_displacement=approximated_at_nodes(m, r.nodal),
+                       field=displacement_field(m, r.nodal)) for nm, m, r, rm in done]
     if folder is not None:  # all result files appear together, or none does (outputs.OutputFolder.publish)
         writers = {}
         image = prepared.image  # the outputs keep the input's voxel order and affine (Image.to_input)
@@ -169,10 +204,12 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0):
             writers["warped.nii.gz"] = lambda p: results.write_nifti(p, wrp, affine)
             writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, bck, affine)
         run.seconds = time.perf_counter() - t0
-        writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image)
+        writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image,
+                                                               stages=staged)
         writers["model.vtu"] = lambda p: results.write_vtu(p, model, u_nodes, run.nodal)
         folder.publish(writers)
-    return run, t_solve, u_nodes, field, warped
+    total = sum(r.steps for _, _, r, _ in done)
+    return run, t_solve, u_nodes, field, warped, total, model
 
 
 def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, recorder: Recorder | None = None,
@@ -197,6 +234,7 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
 def _run(case, case_text, folder, progress, recorder, memberships, t0, record=True, threads=None, connect=None) -> RunSummary:
     sol_cfg = case["solver"]
     prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
+    stages = prepare_stages(case, prepared)
     init_taichi(sol_cfg["arch"], sol_cfg["precision"], threads=threads)
     model = prepared.model
     t_pre = time.perf_counter() - t0
@@ -211,18 +249,18 @@ def _run(case, case_text, folder, progress, recorder, memberships, t0, record=Tr
                    tolerance=sol_cfg["tolerance"], connect=connect) if own else recorder
     bar = _Progress(sol_cfg["max_steps"], progress)
     try:  # whatever ends the run (failure, Ctrl-C, SIGTERM), the recording is flushed and closed
-        run, t_solve, u_nodes, field, warped = _solve(case, case_text, folder, prepared, rec, bar, t0)
+        run, t_solve, u_nodes, field, warped, steps, model = _solve(case, case_text, folder, prepared, rec, bar, t0, stages)
     finally:
         bar.close()
         if rec is not None:
             rec.flush()
             if own:
                 rec.close()
-    mag = np.linalg.norm(field[prepared.mask], axis=-1)
+    mag = np.linalg.norm(field[model.domain.mask], axis=-1)  # the last stage's brain (a resection's voxels are gone)
     return RunSummary(
         nodes=model.n_nodes,
         integration_points=model.n_points,
-        steps=run.steps,
+        steps=steps,
         converged=run.converged,
         peak_displacement_mm=float(mag.max()),
         mean_displacement_mm=float(mag.mean()),

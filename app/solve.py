@@ -251,6 +251,7 @@ def relax(
     progress=None,
     points=None,
     estimate_lambda_max: bool = True,
+    u0: np.ndarray | None = None,
 ) -> Relaxation:
     """Run dynamic relaxation until the estimated error stays below ``tolerance`` [mm] for
     ``consecutive`` steps after the load ramp (eq. 9) and the windowed estimate over the last half of the
@@ -261,6 +262,7 @@ def relax(
     bars and live recordings. ``points`` (Q, d) mm, the integration points, lets a J <= 0 failure name its
     position. ``estimate_lambda_max``: the time step from the estimated largest eigenvalue
     (:func:`largest_eigenvalue` x LAMBDA_MARGIN, capped by the system's bound), else from the bound alone.
+    ``u0`` (N, d) mm: the nodal parameters to start from (a stage: the last stage's equilibrium), else rest.
     Raises :class:`SolveFailed`.
     """
     sys = solver.sys
@@ -275,7 +277,7 @@ def relax(
     rhos = np.zeros(max_steps)  # eq. 9's rho used per step
     done = 0  # steps already reported
     n = 0
-    solver.reset()
+    solver.reset(u0)
     # the windowed check on the approximated displacement at the nodes: with the light damping of the slowest
     # mode the MLS parameters can keep drifting along directions that hardly change it (3D MNI: a windowed
     # estimate of 0.14 mm on the parameters where the approximated displacement is 0.007 mm from converged)

@@ -31,6 +31,9 @@ class Loading:
     prescribed: np.ndarray  # (N, d) float64 mm, final enforced displacement (zero where not loaded)
     contact: np.ndarray  # (N,) bool, surface nodes in frictionless contact with the rigid skull
     centre: np.ndarray | None = None  # (d,) mm, the craniotomy's centre on the surface (parametric craniotomy only)
+    # (N, d) float64 mm: the enforced displacement the load ramp starts from (a later stage: the last stage's at
+    # these nodes); None: from rest
+    initial: np.ndarray | None = None
 
 
 def craniotomy_profile(s: np.ndarray, radius: float, depth: float) -> np.ndarray:

@@ -1,7 +1,7 @@
 """From an image to a mesh-free model: the preprocessing stage's one entry point, :func:`build_model`."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -21,6 +21,9 @@ MIN_POINTS_PER_NODE = {2: 1.5, 3: 3.0}
 # The default cell size as a fraction of the node spacing: about 2.25 integration points per interior node in 2D and
 # 4.1 in 3D, above MIN_POINTS_PER_NODE with margin.
 CELL_FRACTION = {2: 2.0 / 3.0, 3: 5.0 / 8.0}
+# Surface nodes of a resected brain within this many voxels of the intact brain's skull lie on it (contact nodes);
+# the fairing moves the surface by under half a voxel, and a cavity's wall lies voxels away.
+SKULL_TOLERANCE = 0.25
 # The default node spacing [mm] by dimension. 2D: the coarsest at which every `mtled verify` case meets the paper's
 # bar (average <= 0.05 mm, maximum <= 0.6 mm against FE of the true anatomy) with the default cells; at 2 and 1.75 mm
 # the 6-7 mm supports span the lateral ventricles and cases 1, 2 and 4 miss the average (docs/verification.md, At the
@@ -279,6 +282,8 @@ def build_model(
     contact: bool = True,
     time_step_safety: float = 1.1,
     check_quadrature: bool = True,
+    removed: np.ndarray | None = None,
+    skull: Domain | None = None,
 ) -> Model:
     """Node cloud, integration grid, materials, MLS shape functions, mass, time step and loading.
 
@@ -291,7 +296,10 @@ def build_model(
     of classes near which the nodes are at half the spacing (:func:`refinement_region`), within ``refine_band``
     [mm] (default :func:`default_refine_band`). ``surface_smoothing`` [voxels]: the Gaussian the mask is smoothed by
     before its surface is taken (:mod:`preprocessing.surface`), 0 to MAX_SIGMA; ``surface_fairing``: that surface faired to
-    the smoothest one that keeps every voxel on its side (:mod:`preprocessing.fairing`).
+    the smoothest one that keeps every voxel on its side (:mod:`preprocessing.fairing`). ``removed`` (*mask shape,)
+    bool: voxels a resection took out (:mod:`preprocessing.stages`); the model fills the rest, the cavity wall a
+    traction-free part of its surface. ``skull``: the domain whose skull holds the model (a resected brain: the
+    intact brain's), and only the surface nodes on it are contact nodes.
     """
     d = image.dim
     follow = cell_size is None  # the default cell size follows the node spacing, and the cloud (below)
@@ -304,7 +312,11 @@ def build_model(
         raise InputError(f"[discretisation] gauss_per_cell = {gauss_per_cell}: must be an integer >= 1")
     if not 0.0 <= surface_smoothing <= MAX_SIGMA:
         raise InputError(f"[discretisation] surface_smoothing = {surface_smoothing}: must be between 0 and {MAX_SIGMA:g} voxels")
+    if removed is not None:
+        mask = np.asarray(mask, bool) & ~np.asarray(removed, bool)
     domain = make_domain(mask, image.spacing, image.origin, smoothing=surface_smoothing, fairing=surface_fairing)
+    if skull is not None:  # the same grid (the mask's shape and PAD)
+        domain = replace(domain, skull=skull.skull)
     extent = np.ptp(domain.inside_voxels(), axis=0).min() + float(np.min(image.spacing))
     if node_spacing > extent / 2:
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm is too coarse for a domain {extent:.1f} mm across")
@@ -332,17 +344,21 @@ def build_model(
     node_sf = mls.shape_functions(cloud.positions, cloud.positions, radii, domain=vis, gradients=True)
     loading = loading or {"type": "none"}
     kind = "given" if isinstance(loading, boundary.Loading) else loading.get("type")
+    # the surface the loading and the skull act on: a cavity's wall (a resected brain) is traction free
+    outer = cloud.surface
+    if skull is not None:
+        outer = cloud.surface & (domain.skull_distance(cloud.positions) >= -SKULL_TOLERANCE * float(np.min(image.spacing)))
     if kind == "given":  # node sets built by the caller (tests: rollers, symmetry planes)
         ld = loading
     elif kind == "craniotomy":
-        ld = boundary.craniotomy(cloud.positions, cloud.surface, boundary.loading_normals(domain, cloud.positions),
+        ld = boundary.craniotomy(cloud.positions, outer, boundary.loading_normals(domain, cloud.positions),
                                  loading["centre"], loading["radius"], loading["depth"], anchors=boundary_points(domain)[0])
     elif kind == "surface-displacements":
         ld = boundary.surface_displacements(
-            cloud.positions, cloud.surface, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements")
+            cloud.positions, outer, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements")
         )
     elif kind == "none":
-        ld = boundary.Loading(np.zeros(len(cloud.positions), bool), np.zeros_like(cloud.positions), cloud.surface.copy())
+        ld = boundary.Loading(np.zeros(len(cloud.positions), bool), np.zeros_like(cloud.positions), outer.copy())
     else:
         raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
     if not contact:

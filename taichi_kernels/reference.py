@@ -33,14 +33,14 @@ def internal_forces(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
-    """Project u onto sum_j Phi_bj u_j = ramp * ubar_b in the mass metric (see system.py)."""
+    """Project u onto sum_j Phi_bj u_j = ubar0_b + ramp (ubar_b - ubar0_b) in the mass metric (see system.py)."""
     if len(sys.bnode) == 0:
         return u
     B = len(sys.bnode)
     rows = np.repeat(np.arange(B), np.diff(sys.bptr))
     approx = np.zeros((B, sys.dim))
     np.add.at(approx, rows, sys.bphi[:, None] * u[sys.bidx])
-    res = ramp * sys.ubar - approx
+    res = sys.ubar0 + ramp * (sys.ubar - sys.ubar0) - approx
     lam = np.stack([sys.ainv[a] @ res[:, a] for a in range(sys.dim)], axis=1)
     corr = np.zeros_like(u)
     np.add.at(corr, sys.bidx, sys.bphi[:, None] * lam[rows])

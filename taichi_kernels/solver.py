@@ -185,6 +185,7 @@ class TLEDSolver:
         self.mass, self.free = field(r, N), field(i32, N)
         self.bptr, self.bidx, self.bphi = field(i32, self.n_b + 1), field(i32, len(s.bidx)), field(r, len(s.bphi))
         self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
+        self.ubar0 = field(r, (self.n_b, d))
         self.res, self.lam = field(ti.f64, (self.n_b, d)), field(ti.f64, (self.n_b, d))
         self.cnode, self.cptr, self.cb, self.cphi = field(i32, self.n_c), field(i32, self.n_c + 1), field(i32, len(s.cb)), field(r, len(s.cphi))
         self.koff, self.kw, self.gptr = field(r, self.n_k), field(r, self.n_k), field(i32, self.n_g + 1)
@@ -261,7 +262,7 @@ class TLEDSolver:
         self._load(self.sdf_slope, sdf_slopes(grid.astype(self.np_real), s.sdf_spacing))  # of the values as stored
         self._load(self.wmu, s.w * s.mu)
         self._load(self.wkappa, s.w * s.kappa)
-        for name in ("ptr", "idx", "grad", "tgrad", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar",
+        for name in ("ptr", "idx", "grad", "tgrad", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar", "ubar0",
                      "cnode", "cptr", "cb", "cphi", "kx", "koff", "kw", "gptr", "kptr", "kidx", "kphi", "kcoef",
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
@@ -549,16 +550,19 @@ class TLEDSolver:
     @ti.func
     def _ebc_body(self, o, ramp):
         """The exact essential BCs on the state in slot o: the residual of the approximated displacement at the
-        loaded nodes, ramp ubar - Phi_B u, and the mass-metric projection onto Phi_B u = ramp ubar (system.py)."""
+        loaded nodes, ubar(ramp) - Phi_B u with ubar(ramp) = ubar0 + ramp (ubar - ubar0) (the load ramp from the
+        last stage's enforced displacement ubar0, zero from rest), and the mass-metric projection onto
+        Phi_B u = ubar(ramp) (system.py)."""
         d = ti.static(self.d)
         u, mass = ti.static(self.u, self.mass)
-        bptr, bidx, bphi, ubar, ainv, res, lam = ti.static(self.bptr, self.bidx, self.bphi, self.ubar, self.ainv, self.res, self.lam)
+        bptr, bidx, bphi, ubar, ubar0 = ti.static(self.bptr, self.bidx, self.bphi, self.ubar, self.ubar0)
+        ainv, res, lam = ti.static(self.ainv, self.res, self.lam)
         cnode, cptr, cb, cphi = ti.static(self.cnode, self.cptr, self.cb, self.cphi)
         n_b, n_c = ti.static(self.n_b, self.n_c)
         ti.loop_config(serialize=self.serial_surface)
         for b in range(n_b):
             for a in ti.static(range(d)):
-                acc = ti.cast(ramp * ubar[b, a], ti.f64)
+                acc = ti.cast(ubar0[b, a] + ramp * (ubar[b, a] - ubar0[b, a]), ti.f64)
                 for k in range(bptr[b], bptr[b + 1]):
                     acc -= bphi[k] * u[o, bidx[k]][a]
                 res[b, a] = acc

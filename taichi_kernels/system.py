@@ -79,6 +79,7 @@ class System:
     bidx: np.ndarray  # (nnzB,) int32
     bphi: np.ndarray  # (nnzB,) shape function values
     ubar: np.ndarray  # (B, d) mm, final enforced displacement
+    ubar0: np.ndarray  # (B, d) mm, enforced displacement at the ramp's start (0 from rest; a stage's: the last one's)
     ainv: np.ndarray  # (d, B, B), per component: (Phi_B M^-1 Phi_B^T)^-1 on the rows that prescribe it, 0 elsewhere
     cnode: np.ndarray  # (K,) int32, nodes touched by the EBC correction
     cptr: np.ndarray  # (K+1,) int32
@@ -349,6 +350,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         bidx=Phi.indices.astype(np.int32),
         bphi=Phi.data.astype(np.float64),
         ubar=model.loading.prescribed[bnode],
+        ubar0=np.zeros((len(bnode), d)) if model.loading.initial is None else model.loading.initial[bnode],
         ainv=ainv,
         cnode=touched,
         cptr=sub.indptr.astype(np.int32),

@@ -1,0 +1,156 @@
+"""Surgery in stages: the case file's [[stage]] array, a resected brain's model (the patch test after removal), and
+a staged run from the craniotomy's equilibrium."""
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from fuzzy_mtled.app.case import load_case
+from fuzzy_mtled.preprocessing import InputError
+from fuzzy_mtled.preprocessing.image import Image
+from fuzzy_mtled.preprocessing.stages import check_removal, region_in_ellipsoid
+from tests.models import uniform_classification
+
+DEMO = os.path.join(os.path.dirname(__file__), "..", "app", "data")
+STAGES = """
+[[stage]]
+name = "craniotomy"
+loading = { type = "craniotomy", centre = [-60.0, 30.0], radius = 25.0, depth = 5.75 }
+
+[[stage]]
+name = "resection"
+resection = { class = "tumour", above = 0.5 }
+"""
+
+
+def _demo_case(folder, stages=STAGES, keep_loading=False):
+    """The 2D demo case with ``stages`` instead of its [loading] (kept too with ``keep_loading``)."""
+    with open(os.path.join(DEMO, "demo.toml")) as f:
+        text = f.read()
+    text = text.replace('path = "mni_axial_tumour.nii.gz"', f'path = "{os.path.abspath(os.path.join(DEMO, "mni_axial_tumour.nii.gz"))}"')
+    if not keep_loading:
+        i, j = text.index("[loading]"), text.index("[solver]")
+        text = text[:i] + text[j:]
+    path = os.path.join(folder, "case.toml")
+    with open(path, "w") as f:
+        f.write(text + stages)
+    return path
+
+
+def test_stages_resolve_and_survive_the_trip_through_their_own_toml(tmp_path):
+    """The first stage's loading is the case's loading; the resolved text reads back to the same case."""
+    case, text = load_case(_demo_case(str(tmp_path)))
+    assert [s["name"] for s in case["stage"]] == ["craniotomy", "resection"]
+    assert case["loading"] == case["stage"][0]["loading"]
+    assert case["stage"][1]["resection"] == {"class": "tumour", "above": 0.5}
+    again = tmp_path / "again.toml"
+    again.write_text(text)
+    assert load_case(str(again)) == (case, text)
+
+
+@pytest.mark.parametrize("stages, message", [
+    ('[[stage]]\nname = "r"\nresection = { class = "tumour" }\n', "the first stage must be a loading"),
+    (STAGES + '[[stage]]\nname = "resection"\nresection = { class = "tumour" }\n', "a stage of that name is already given"),
+    (STAGES + '[[stage]]\nname = "x"\nresection = { class = "csf" }\n', "class 'csf' is not a class"),
+    (STAGES + '[[stage]]\nname = "x"\nresection = { class = "tumour", above = 1.5 }\n', "above = 1.5: a membership between 0 and 1"),
+    (STAGES + '[[stage]]\nname = "x"\nresection = { sphere = { centre = [0.0, 0.0] } }\n', "expected { centre = [...], radius = ... }"),
+    (STAGES + '[[stage]]\nname = "x"\nresection = { sphere = { centre = [0.0, 0.0], radius = 2.0 }, class = "tumour" }\n',
+     "give exactly one region"),
+    (STAGES + '[[stage]]\nname = "x"\nretraction = { depth = 6.0 }\n', "retraction stages are not available"),
+    (STAGES + '[[stage]]\nname = "x"\n', "give exactly one action"),
+])
+def test_bad_stages_are_refused_with_one_line_naming_them(tmp_path, stages, message):
+    with pytest.raises(InputError, match=None) as err:
+        load_case(_demo_case(str(tmp_path), stages))
+    assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+def test_a_loading_section_beside_stages_is_refused(tmp_path):
+    with pytest.raises(InputError, match=r"\[loading\] and \[\[stage\]\] both given"):
+        load_case(_demo_case(str(tmp_path), keep_loading=True))
+
+
+@pytest.mark.parametrize("sphere, message", [
+    ("centre = [500.0, 500.0], radius = 5.0", "the region holds no voxel of the brain"),
+    ("centre = [0.0, 0.0], radius = 500.0", "leaving less than 5 % of it"),
+])
+def test_a_resection_region_that_misses_or_takes_the_brain_exits_2_before_any_work(tmp_path, capsys, sphere, message):
+    from fuzzy_mtled.app.cli import main
+
+    stages = STAGES.replace('resection = { class = "tumour", above = 0.5 }', f"resection = {{ sphere = {{ {sphere} }} }}")
+    out = tmp_path / "out"
+    assert main(["run", _demo_case(str(tmp_path), stages), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+    assert not out.exists() or not os.listdir(out)
+
+
+def test_check_removal_counts_only_the_brain():
+    mask = np.zeros((10, 10), bool)
+    mask[2:8, 2:8] = True
+    cut = check_removal(region_in_ellipsoid(mask.shape, (1.0, 1.0), (0.0, 0.0), (5.0, 5.0), (1.5, 1.5)), mask, "here")
+    assert cut.sum() == 9 and not (cut & ~mask).any()
+
+
+def _holed_block(taichi=True):
+    """A 40 x 30 mm block (1 mm voxels) with a disc of radius 6 mm resected from its middle, no skull; every remaining
+    surface node (the cavity wall's too) loaded with an affine field. Returns (model, field)."""
+    from fuzzy_mtled.preprocessing import build_model
+
+    mask = np.pad(np.ones((40, 30), bool), 3)
+    im = Image(mask.astype(float), np.ones(2), np.zeros(2), np.eye(3), "block")
+    hole = region_in_ellipsoid(mask.shape, (1.0, 1.0), (0.0, 0.0), (21.7, 18.3), (6.0, 6.0))
+    A = np.array([[0.02, -0.01], [0.015, -0.03]])
+
+    def field(x):
+        return x @ A.T
+
+    kw = dict(loading=None, contact=False, removed=hole, surface_fairing=False)
+    base = build_model(im, mask, uniform_classification(mask), [3000.0], [0.49], 1000.0, 1.5, **kw)
+    X = base.nodes[base.surface]
+    kw["loading"] = {"type": "surface-displacements", "points": X, "vectors": field(X), "match_distance": 1e-6}
+    return build_model(im, mask, uniform_classification(mask), [3000.0], [0.49], 1000.0, 1.5, **kw), field, hole
+
+
+def test_a_resected_block_reproduces_a_linear_field_imposed_on_all_its_surface(taichi_f64):
+    """The patch test after removal: the cavity's wall is part of the surface (its boundary quadrature keeps the
+    divergence theorem exact) and supports do not reach across the cavity, so the inside reproduces the field to
+    1e-6 mm: the cavity leaves no spurious mode."""
+    from fuzzy_mtled.app.solve import relax
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+    from fuzzy_mtled.taichi_kernels.system import build_system
+
+    model, field, hole = _holed_block()
+    # no node or integration point in the cavity (its surface lies within a voxel of the disc's outline)
+    for x in (model.nodes, model.points):
+        assert np.linalg.norm(x - [21.7, 18.3], axis=1).min() > 5.0
+    assert model.loading.loaded.sum() == model.surface.sum()
+    run = relax(TLEDSolver(build_system(model), 20000), 1e-8, 50, 20000, 200)
+    u = model.node_sf.interpolate(run.nodal)
+    assert run.converged
+    np.testing.assert_allclose(u, field(model.nodes), atol=1e-6, rtol=0)
+
+
+def test_a_staged_run_resects_the_tumour_from_the_craniotomys_equilibrium(tmp_path, taichi_f64):
+    """The 2D demo: craniotomy, then the tumour class (membership > 0.5) removed. Each stage converges within the
+    paper's 2000 steps; result.h5 holds both under /stages, the removed voxels, and the last stage in today's paths.
+    The resection starts from the craniotomy's equilibrium: the loaded nodes keep their displacement."""
+    from fuzzy_mtled.app.cli import main
+
+    out = tmp_path / "out"
+    assert main(["run", _demo_case(str(tmp_path)), "--out", str(out)]) == 0
+    with h5py.File(out / "result.h5") as f:
+        s0, s1 = f["stages/0"], f["stages/1"]
+        assert (s0.attrs["name"], s1.attrs["name"]) == ("craniotomy", "resection")
+        assert s0.attrs["converged"] and s1.attrs["converged"] and s0.attrs["steps"] <= 2000 and s1.attrs["steps"] <= 2000
+        assert not s0["removed"][...].any() and s1["removed"][...].sum() > 100
+        np.testing.assert_array_equal(f["nodes/displacement"][...], s1["nodes/displacement"][...])
+        # where tissue was removed the field is NaN, elsewhere finite
+        fld = s1["field/displacement"][...]
+        assert np.isnan(fld[s1["removed"][...]]).all()
+        loaded0, loaded1 = s0["nodes/loaded"][...], s1["nodes/loaded"][...]
+        assert loaded0.sum() == loaded1.sum()
+        u0 = s0["nodes/displacement"][...][loaded0]
+        u1 = s1["nodes/displacement"][...][loaded1]
+        np.testing.assert_allclose(np.sort(np.linalg.norm(u1, axis=1)), np.sort(np.linalg.norm(u0, axis=1)), atol=1e-3)
