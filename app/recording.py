@@ -189,6 +189,11 @@ class Recorder:
             self.rec.log(f"{self.prefix}model/nodes", rr.Points3D(nodes, colors=colors, radii=0.8))
             self.rec.log(f"{self.prefix}model/displacement", rr.Arrows3D(origins=nodes, vectors=displacement, colors=colors))
 
+    def stage(self, index: int, name: str):
+        """A staged run's stage ``index`` (from 0) begins: the timeline ``stage`` and its name under ``stage``."""
+        self.rec.set_time("stage", sequence=index)
+        self.rec.log(f"{self.prefix}stage", rr.TextLog(f"stage {index}: {name}"))
+
     def finish(self, step: int, field: np.ndarray | None, warped: np.ndarray | None):
         self.rec.set_time("step", sequence=step)
         if field is not None:

@@ -172,6 +172,8 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
             u0 = transfer_state(prev_model, prev_run.nodal, m)
             m = replace(m, loading=replace(m.loading, initial=m.node_sf.interpolate(u0)))
         state["model"] = m
+        if rec is not None and len(plan) > 1:
+            rec.stage(k, name)
         try:
             run = _relax_stage(m, sol_cfg, report, u0, name if len(plan) > 1 else None)
         except SolveFailed as exc:
