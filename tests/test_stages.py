@@ -154,3 +154,32 @@ def test_a_staged_run_resects_the_tumour_from_the_craniotomys_equilibrium(tmp_pa
         u0 = s0["nodes/displacement"][...][loaded0]
         u1 = s1["nodes/displacement"][...][loaded1]
         np.testing.assert_allclose(np.sort(np.linalg.norm(u1, axis=1)), np.sort(np.linalg.norm(u0, axis=1)), atol=1e-3)
+
+
+@pytest.mark.slow
+def test_a_resection_agrees_with_fe_of_the_cavity_geometry(tmp_path, taichi_f64):
+    """Verify case 1 (1.3 mm nodes): the craniotomy, then its tumour (a 12 mm disc under it) resected, against FE of
+    the true anatomy without the tumour (quadratic triangles, 1 mm chords; the cavity's wall free, the outline's
+    nodes within the radius loaded). Within the paper's bar, measured 0.035 mm average and 0.15 mm at most (the
+    FE's peak 5.850 mm, the mesh-free 5.854); each stage within 2000 steps."""
+    from fuzzy_mtled.app.case import load_case as load
+    from fuzzy_mtled.app.run import run_case
+    from fuzzy_mtled.app.verification import meshfree_at, prepare_case, true_fe_model, without_label
+    from fuzzy_mtled.app.verification.cases import CASES, TUMOUR, resection_case_toml
+    from fuzzy_mtled.app.verification.geometry import curve_mesh
+
+    spec = CASES[0]
+    truth, path = prepare_case(spec, str(tmp_path))
+    x = truth.image[truth.mask]
+    init = [float(np.median(x[truth.labels[truth.mask] == k])) for k in (2, 1, 3)]  # ventricles, parenchyma, tumour
+    staged = tmp_path / "staged.toml"
+    staged.write_text(resection_case_toml(spec, truth, init))
+    case, text = load(str(staged))
+    out = tmp_path / "out"
+    run = run_case(case, text, str(out), progress=False)
+    with h5py.File(out / "result.h5") as f:
+        assert all(f[f"stages/{k}"].attrs["converged"] and f[f"stages/{k}"].attrs["steps"] <= 2000 for k in (0, 1))
+    fem = true_fe_model(without_label(curve_mesh(truth.anatomy, 16.0, 1.0), TUMOUR), truth, run, spec, outer_only=True)
+    sol = fem.solve()
+    d = np.linalg.norm(meshfree_at(run, sol.nodes) - sol.displacement, axis=1)
+    assert d.mean() <= 0.05 and d.max() <= 0.6, (d.mean(), d.max())

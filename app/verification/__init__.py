@@ -27,6 +27,7 @@ from .fe import FEModel, SplineField, TriMesh, conforming_mesh
 from .geometry import SEGMENT_MM, curve_mesh
 
 J_PER_M = 1e-6  # Pa mm^2 per mm of thickness -> J per metre of thickness (the unit of the paper's Table I)
+OUTER_MM = 0.05  # mm: an FE boundary node this close to the true skull lies on the outline (a cavity's wall lies mm inside)
 E_LABEL = np.array([0.0, 3000.0, 10.0, 6000.0])  # Pa, by label (outside, parenchyma, ventricles, tumour)
 NU_LABEL = np.array([0.3, 0.49, 0.1, 0.49])
 SHARP_PSF_MM = 0.5  # mm, the image-blur study's point-spread function (the cases use vc.PSF_SIGMA_MM)
@@ -87,24 +88,27 @@ def area_budget(res: CaseResult) -> dict:
     return {"fe": res.fe.area_change(res.fe_solution, 4), "meshfree": meshfree_area_change(res.run, res.truth)}
 
 
-def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL, skull: SplineField | None = None) -> FEModel:
+def fe_model(mesh: TriMesh, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL, skull: SplineField | None = None,
+             outer_only: bool = False) -> FEModel:
     """The FE model of a case on ``mesh``. The enforced craniotomy displacement is the mesh-free model's field,
     the same function of position (its centre, profile and normal directions), evaluated at the FE model's
     boundary nodes within the radius: the two models get the same loading data, as both would from a measured
-    craniotomy. ``skull``: the rigid skull (default: the mesh-free model's, for a mesh of the voxel union)."""
+    craniotomy. ``skull``: the rigid skull (default: the mesh-free model's, for a mesh of the voxel union).
+    ``outer_only``: only the boundary nodes on the skull (within OUTER_MM) are loaded, not a cavity's wall."""
     model = run.model
     dom = model.domain
     c0 = model.loading.centre  # the craniotomy's centre on the surface (its quadrature points: the same for every node spacing)
+    if skull is None:
+        skull = SplineField(dom.skull, dom.sdf_origin, dom.spacing)
 
     def loaded(x):
-        return np.linalg.norm(x - c0, axis=1) < spec.radius
+        near = np.linalg.norm(x - c0, axis=1) < spec.radius
+        return near & (skull(x) > -OUTER_MM) if outer_only else near
 
     def prescribe(x):
         s = np.linalg.norm(x - c0, axis=1)
         return -loading_normals(dom, x) * craniotomy_profile(s, spec.radius, spec.depth)[:, None]
 
-    if skull is None:
-        skull = SplineField(dom.skull, dom.sdf_origin, dom.spacing)
     return FEModel(mesh, E, nu, skull, loaded, prescribe, order=order)
 
 
@@ -113,10 +117,22 @@ def true_skull(truth: vc.Truth) -> SplineField:
     return SplineField(*truth.anatomy.skull_grid())
 
 
-def true_fe_model(mesh: TriMesh, truth: vc.Truth, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL) -> FEModel:
+def true_fe_model(mesh: TriMesh, truth: vc.Truth, run, spec: vc.CaseSpec, order: int = 2, E=E_LABEL, nu=NU_LABEL,
+                  outer_only: bool = False) -> FEModel:
     """The FE model of a case on a ``mesh`` of the true anatomy (geometry.curve_mesh), on the true skull (the
     outline), loaded as ``fe_model``."""
-    return fe_model(mesh, run, spec, order=order, E=E, nu=nu, skull=true_skull(truth))
+    return fe_model(mesh, run, spec, order=order, E=E, nu=nu, skull=true_skull(truth), outer_only=outer_only)
+
+
+def without_label(mesh: TriMesh, label: int) -> TriMesh:
+    """``mesh`` without its triangles of ``label`` (a resected tissue: the cavity's wall becomes boundary), its
+    vertices renumbered."""
+    keep = mesh.label != label
+    tri = mesh.triangles[keep]
+    used = np.unique(tri)
+    inv = np.full(len(mesh.points), -1, np.int64)
+    inv[used] = np.arange(len(used))
+    return TriMesh(points=mesh.points[used], triangles=inv[tri], label=mesh.label[keep])
 
 
 def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float = 0.01, min_levels: int = 2, log=print):

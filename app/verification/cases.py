@@ -176,6 +176,22 @@ names = ["ventricles", "parenchyma", "tumour"]
 init = [{init[0]:.1f}, {init[1]:.1f}, {init[2]:.1f}]   # image intensities"""
 
 
+def resection_case_toml(spec: CaseSpec, truth: Truth, init) -> str:
+    """:func:`case_toml` in two stages: the craniotomy, then the true tumour disc resected (a sphere stage)."""
+    text = case_toml(spec, truth, init)
+    i = text.index("[loading]")
+    c, r = truth.anatomy.tumour_centre, truth.anatomy.tumour_radius
+    craniotomy = ", ".join(line.replace(" = ", " = ", 1) for line in text[i:].strip().splitlines()[1:])
+    return text[:i] + f"""[[stage]]
+name = "craniotomy"
+loading = {{ {craniotomy} }}
+
+[[stage]]
+name = "resection"
+resection = {{ sphere = {{ centre = [{c[0]:.4f}, {c[1]:.4f}], radius = {r} }} }}
+"""
+
+
 def case_toml(spec: CaseSpec, truth: Truth, init) -> str:
     """The mesh-free case file for ``spec`` (image.nii.gz and mask.nii.gz beside it); ``init`` the initial
     centroids (image intensity) of ventricles, parenchyma, tumour."""
