@@ -21,6 +21,7 @@ from .solve import SolveFailed
 
 DEMO_CASE = "demo.toml"
 DEMO_3D_CASE = "demo3d.toml"
+DEMO_STAGES = {False: "demo_stages.toml", True: "demo3d_stages.toml"}  # the demos in stages (--stages)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -29,8 +30,9 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def demo_case_path(three_d: bool = False) -> str:
-    return str(resources.files("fuzzy_mtled.app") / "data" / (DEMO_3D_CASE if three_d else DEMO_CASE))
+def demo_case_path(three_d: bool = False, stages: bool = False) -> str:
+    name = DEMO_STAGES[three_d] if stages else DEMO_3D_CASE if three_d else DEMO_CASE
+    return str(resources.files("fuzzy_mtled.app") / "data" / name)
 
 
 def _summary(s, out):
@@ -260,7 +262,9 @@ def build_parser():
                        description="Run the embedded case (app/data/demo.toml): an axial MNI slice with a synthetic tumour.")
     d.add_argument("--3d", dest="three_d", action="store_true",
                    help="the 3D case instead: the MNI152 volume at 2 mm (app/data/demo3d.toml; about 90 s on 2 cores)")
-    d.add_argument("--out", metavar="DIR", help="output folder (default out/demo, with --3d out/demo3d)")
+    d.add_argument("--stages", action="store_true",
+                   help="in stages: the craniotomy, then the tumour resected (app/data/demo_stages.toml, demo3d_stages.toml)")
+    d.add_argument("--out", metavar="DIR", help="output folder (default out/demo, with --3d out/demo3d; --stages adds -stages)")
     run_options(d)
     r = sub.add_parser("run", help="one simulation",
                        description="One simulation: DIR/result.h5, recording.rrd and model.vtu (NIfTI-like inputs: also "
@@ -337,7 +341,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _on_term)
     try:
         if args.command == "demo":
-            return cmd_run(args, demo_case_path(args.three_d), os.path.join("out", "demo3d" if args.three_d else "demo"))
+            out = ("demo3d" if args.three_d else "demo") + ("-stages" if args.stages else "")
+            return cmd_run(args, demo_case_path(args.three_d, args.stages), os.path.join("out", out))
         if args.command == "run":
             return cmd_run(args, args.case, os.path.join("out", os.path.splitext(os.path.basename(args.case))[0]))
         if args.command == "sweep":
