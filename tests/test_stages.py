@@ -183,3 +183,22 @@ def test_a_resection_agrees_with_fe_of_the_cavity_geometry(tmp_path, taichi_f64)
     sol = fem.solve()
     d = np.linalg.norm(meshfree_at(run, sol.nodes) - sol.displacement, axis=1)
     assert d.mean() <= 0.05 and d.max() <= 0.6, (d.mean(), d.max())
+
+
+def test_a_second_loading_stage_ends_where_a_fresh_run_of_that_loading_does(tmp_path, taichi_f64):
+    """The demo's craniotomy pushed to 3 mm, then to 5.75 mm in a second stage (the ramp runs from the displacement in
+    force): hyperelastic tissue on a frictionless skull ends where one run to 5.75 mm does, within the tolerance
+    (measured 0.0005 mm at most; 550 steps for the second stage)."""
+    from fuzzy_mtled.app.run import run_case
+
+    two = STAGES.replace("depth = 5.75", "depth = 3.0").replace(
+        'resection = { class = "tumour", above = 0.5 }',
+        'loading = { type = "craniotomy", centre = [-60.0, 30.0], radius = 25.0, depth = 5.75 }')
+    case, text = load_case(_demo_case(str(tmp_path), two))
+    staged = run_case(case, text, "", progress=False, write=False)
+    (tmp_path / "one").mkdir()
+    one, text1 = load_case(_demo_case(str(tmp_path / "one"), STAGES.split("[[stage]]\nname = \"resection\"")[0]))
+    fresh = run_case(one, text1, "", progress=False, write=False)
+    tol = case["solver"]["tolerance"]
+    assert staged.model.n_nodes == fresh.model.n_nodes
+    np.testing.assert_allclose(staged.node_displacement, fresh.node_displacement, atol=tol, rtol=0)  # measured 0.0005 mm
