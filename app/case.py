@@ -374,6 +374,9 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
         name = st.get("name")
         if not (isinstance(name, str) and name.strip()):
             raise InputError(f"{path}: [[stage]] {k}: name: expected a non-empty string")
+        if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name):
+            raise InputError(f"{path}: [[stage]] {k}: name = {json.dumps(name)}: use letters, digits, '_', '-' and '.' "
+                             "(it names the stage's output folder)")
         if name in seen:
             raise InputError(f"{path}: [[stage]] {name!r}: a stage of that name is already given")
         seen.add(name)

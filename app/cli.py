@@ -35,7 +35,7 @@ def demo_case_path(three_d: bool = False, stages: bool = False) -> str:
     return str(resources.files("fuzzy_mtled.app") / "data" / name)
 
 
-def _summary(s, out):
+def _summary(s, out, case=None):
     cls = s.model.classification
     if cls is not None and hasattr(cls, "report_text"):
         print("classes:\n" + cls.report_text(f"mm^{s.model.dim}"))
@@ -45,9 +45,10 @@ def _summary(s, out):
         f"wall time {s.wall_s:.2f} s (preprocessing {s.preprocess_s:.2f} s, solve {s.solve_s:.2f} s)"
     )
     if out:
-        from .run import OUTPUTS
+        from .run import OUTPUTS, outputs_of
 
-        print(f"wrote {out}: " + ", ".join(n for n in OUTPUTS if os.path.exists(os.path.join(out, n))))
+        names = outputs_of(case) if case is not None else OUTPUTS
+        print(f"wrote {out}: " + ", ".join(n for n in names if os.path.exists(os.path.join(out, n))))
 
 
 def cmd_run(args, case_path, default_out):
@@ -61,7 +62,7 @@ def cmd_run(args, case_path, default_out):
     elif connect:
         _check_listening(connect)
     s = run_case(case, text, out, progress=not args.quiet, connect=connect)
-    _summary(s, out)
+    _summary(s, out, case)
     return 0
 
 

@@ -152,6 +152,7 @@ class OutputFolder:
         try:
             for name, write in writers.items():
                 tmp = _partial(self.file(name))
+                os.makedirs(os.path.dirname(tmp), exist_ok=True)  # a stage's own folder (STAGE_OUTPUTS)
                 written.append(tmp)
                 write(tmp)
         except BaseException as exc:

@@ -18,6 +18,12 @@ from .runtime import generation, init_taichi, on_gpu
 from .solve import SolveFailed, check_strain_sampling, relax
 
 OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz", "transform_itk.nii.gz", "model.vtu")
+STAGE_OUTPUTS = ("displacement.nii.gz", "warped.nii.gz")  # a staged case's, per stage in <stage name>/ (NIfTI-like inputs)
+
+
+def outputs_of(case: dict) -> tuple:
+    """The output names of a run of ``case``: OUTPUTS, and a staged case's STAGE_OUTPUTS in a folder per stage."""
+    return OUTPUTS + tuple(f"{st['name']}/{n}" for st in case.get("stage", []) for n in STAGE_OUTPUTS)
 
 
 @dataclass
@@ -81,6 +87,16 @@ def as_volume(a: np.ndarray, dim: int) -> np.ndarray:
     if dim == 3:
         return a
     return a[:, :, None] if a.ndim == 2 else a[:, :, None, :]
+
+
+def nifti_displacement(field_in: np.ndarray, removed: np.ndarray, image) -> np.ndarray:
+    """The displacement volume a NIfTI output holds: 0 outside the brain (an identity transform for viewers), NaN
+    where a resection removed tissue (``removed`` on the canonical grid; ``field_in`` in the input's order)."""
+    out = np.nan_to_num(field_in)
+    if removed.any():
+        gone = as_volume(image.to_input(removed), image.dim)
+        out[gone] = np.nan
+    return out
 
 
 def case_inputs(case: dict) -> list:
@@ -196,15 +212,23 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
     if len(done) > 1:
         staged = [dict(name=nm, model=m, run=r, removed=rm, node_displacement=approximated_at_nodes(m, r.nodal),
                        field=displacement_field(m, r.nodal)) for nm, m, r, rm in done]
+        for st in staged:
+            st["warped"] = warp_image(prepared.image.data, prepared.image.spacing, st["field"],
+                                      pullback=pullback_field(prepared.image.spacing, st["field"]))
     if folder is not None:  # all result files appear together, or none does (outputs.OutputFolder.publish)
         writers = {}
         image = prepared.image  # the outputs keep the input's voxel order and affine (Image.to_input)
         if model.dim == 3 or image.input_affine is not None:  # a volume, or a single-slice NIfTI/NRRD file
             affine = image.output_affine
             fld, wrp, bck = (as_volume(image.to_input(a), model.dim) for a in (field, warped, back))
-            writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, np.nan_to_num(fld), affine)
+            writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, nifti_displacement(fld, done[-1][3], image), affine)
             writers["warped.nii.gz"] = lambda p: results.write_nifti(p, wrp, affine)
             writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, bck, affine)
+            for st in staged or ():  # each stage's in its own folder
+                sf, sw = as_volume(image.to_input(st["field"]), model.dim), as_volume(image.to_input(st["warped"]), model.dim)
+                writers[f"{st['name']}/displacement.nii.gz"] = (
+                    lambda p, sf=sf, rm=st["removed"]: results.write_nifti(p, nifti_displacement(sf, rm, image), affine))
+                writers[f"{st['name']}/warped.nii.gz"] = lambda p, sw=sw: results.write_nifti(p, sw, affine)
         run.seconds = time.perf_counter() - t0
         writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image,
                                                                stages=staged)
@@ -228,7 +252,7 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
     t0 = time.perf_counter()
     if not write:
         return _run(case, case_text, None, progress, recorder, memberships, t0, record, threads, connect)
-    folder = OutputFolder(out_dir, OUTPUTS, case_inputs(case))
+    folder = OutputFolder(out_dir, outputs_of(case), case_inputs(case))
     with folder.claim():  # checked and locked before any work; released however the run ends
         return _run(case, case_text, folder, progress, recorder, memberships, t0, record, threads, connect)
 

@@ -59,6 +59,7 @@ def test_stages_resolve_and_survive_the_trip_through_their_own_toml(tmp_path):
      "give exactly one region"),
     (STAGES + '[[stage]]\nname = "x"\nretraction = { depth = 6.0 }\n', "retraction stages are not available"),
     (STAGES + '[[stage]]\nname = "x"\n', "give exactly one action"),
+    (STAGES + '[[stage]]\nname = "../x"\nresection = { class = "tumour" }\n', "it names the stage's output folder"),
 ])
 def test_bad_stages_are_refused_with_one_line_naming_them(tmp_path, stages, message):
     with pytest.raises(InputError, match=None) as err:
@@ -154,6 +155,15 @@ def test_a_staged_run_resects_the_tumour_from_the_craniotomys_equilibrium(tmp_pa
         u0 = s0["nodes/displacement"][...][loaded0]
         u1 = s1["nodes/displacement"][...][loaded1]
         np.testing.assert_allclose(np.sort(np.linalg.norm(u1, axis=1)), np.sort(np.linalg.norm(u0, axis=1)), atol=1e-3)
+        removed = s1["removed"][...]
+    # each stage's NIfTI in its own folder: NaN where tissue was removed, the last stage's also at the top
+    import nibabel as nib
+
+    last = np.asarray(nib.load(out / "resection" / "displacement.nii.gz").dataobj)[:, :, 0]
+    assert np.isnan(last[removed]).all() and np.isfinite(last[~removed]).all()
+    np.testing.assert_array_equal(np.asarray(nib.load(out / "displacement.nii.gz").dataobj)[:, :, 0], last)
+    assert np.isfinite(np.asarray(nib.load(out / "craniotomy" / "displacement.nii.gz").dataobj)).all()
+    assert (out / "craniotomy" / "warped.nii.gz").exists() and (out / "resection" / "warped.nii.gz").exists()
 
 
 @pytest.mark.slow
