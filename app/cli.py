@@ -205,10 +205,10 @@ def cmd_warp(args):
     if (args.image is None) == (args.points is None):
         raise InputError("warp: give an IMAGE or --points POINTS.csv (one of them)")
     if args.points is not None:
-        n = warp_points_file(args.run_dir, args.points, args.out)
+        n = warp_points_file(args.run_dir, args.points, args.out, stage=args.stage)
         print(f"moved {n} points: wrote {args.out}")
     else:
-        warp_image_file(args.run_dir, args.image, args.out, labels=args.labels)
+        warp_image_file(args.run_dir, args.image, args.out, labels=args.labels, stage=args.stage)
         print(f"wrote {args.out}")
     return 0
 
@@ -320,6 +320,7 @@ def build_parser():
     wp.add_argument("--points", metavar="POINTS.csv", help="landmarks or tract points instead of an image (header x,y[,z], mm)")
     wp.add_argument("--out", required=True, metavar="OUT", help="the warped image (.nii.gz) or the moved points (.csv)")
     wp.add_argument("--labels", action="store_true", help="a label map: nearest-neighbour, the label values kept")
+    wp.add_argument("--stage", metavar="NAME", help="a staged run's stage (default: the last)")
     w = sub.add_parser("view", help="open the rerun viewer on a recording (--web: in a browser)")
     w.add_argument("file", metavar="FILE.rrd", help="a recording (recording.rrd of a run, a sweep or verify)")
     w.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its address")

@@ -22,14 +22,15 @@ from fuzzy_mtled.preprocessing.fields import pullback_field
 from .results import save_nifti, write_csv
 
 
-def _run_field(run_dir: str):
-    """(field (*shape, d) mm in the run's input voxel order, NaN outside the brain; affine (d+1, d+1))."""
+def _run_field(run_dir: str, stage: str | None = None):
+    """(field (*shape, d) mm in the run's input voxel order, NaN outside the brain; affine (d+1, d+1)), of the stage
+    named ``stage`` of a staged run (default: the last, the top-level field)."""
     path = os.path.join(run_dir, "result.h5")
     if not os.path.isfile(path):
         raise InputError(f"{run_dir}: no result.h5 (a run's output folder is needed)")
     try:
         with h5py.File(path, "r") as f:
-            field = f["field/displacement"][()]
+            field = f["field/displacement"][()] if stage is None else _stage_field(f, path, stage)
             affine = np.asarray(f["field"].attrs["affine"], dtype=np.float64)
     except KeyError as exc:
         raise InputError(f"{path}: no {exc.args[0] if exc.args else 'field'} (written by an older mtled?)") from None
@@ -42,6 +43,15 @@ def _run_field(run_dir: str):
     if np.abs(R - np.diag(np.diag(R))).max() > 1e-9 * np.abs(np.diag(R)).max():
         raise InputError(f"{path}: /field affine is not axis-aligned")
     return field, affine
+
+
+def _stage_field(f, path: str, stage: str) -> np.ndarray:
+    """The displacement field of the stage named ``stage`` in an open result.h5 (InputError naming the stages)."""
+    names = {f[f"stages/{k}"].attrs["name"]: k for k in f["stages"]} if "stages" in f else {}
+    if stage not in names:
+        have = ", ".join(names) if names else "none: not a staged run"
+        raise InputError(f"{path}: --stage {stage}: no such stage (stages: {have})")
+    return f[f"stages/{names[stage]}/field/displacement"][()]
 
 
 def _extended(field: np.ndarray) -> np.ndarray:
@@ -61,11 +71,12 @@ def _sample(grid_values: np.ndarray, affine: np.ndarray, x: np.ndarray, order: i
                      for k in range(grid_values.shape[-1])], axis=1)
 
 
-def warp_image_file(run_dir: str, image_path: str, out_path: str, labels: bool = False) -> None:
-    """Write ``image_path`` (NIfTI in the preoperative space) deformed by the run in ``run_dir`` to ``out_path``."""
+def warp_image_file(run_dir: str, image_path: str, out_path: str, labels: bool = False, stage: str | None = None) -> None:
+    """Write ``image_path`` (NIfTI in the preoperative space) deformed by the run in ``run_dir`` (its stage ``stage``)
+    to ``out_path``."""
     import nibabel as nib
 
-    field, affine = _run_field(run_dir)
+    field, affine = _run_field(run_dir, stage)
     d = field.shape[-1]
     if not image_path.lower().endswith((".nii", ".nii.gz")) or not os.path.isfile(image_path):
         raise InputError(f"{image_path}: no such NIfTI image")
@@ -95,10 +106,10 @@ def warp_image_file(run_dir: str, image_path: str, out_path: str, labels: bool =
     save_nifti(nib.Nifti1Image(out, img.affine, hdr), out_path)
 
 
-def warp_points_file(run_dir: str, points_path: str, out_path: str) -> int:
+def warp_points_file(run_dir: str, points_path: str, out_path: str, stage: str | None = None) -> int:
     """Move the points of ``points_path`` (CSV, header x,y[,z], mm; other columns carried along) by the run's
-    displacement; writes ``out_path`` with the same columns. Returns the number of points."""
-    field, affine = _run_field(run_dir)
+    displacement (of its stage ``stage``); writes ``out_path`` with the same columns. Returns the number of points."""
+    field, affine = _run_field(run_dir, stage)
     d = field.shape[-1]
     axes = ["x", "y", "z"][:d]
     try:

@@ -164,6 +164,15 @@ def test_a_staged_run_resects_the_tumour_from_the_craniotomys_equilibrium(tmp_pa
     np.testing.assert_array_equal(np.asarray(nib.load(out / "displacement.nii.gz").dataobj)[:, :, 0], last)
     assert np.isfinite(np.asarray(nib.load(out / "craniotomy" / "displacement.nii.gz").dataobj)).all()
     assert (out / "craniotomy" / "warped.nii.gz").exists() and (out / "resection" / "warped.nii.gz").exists()
+    # mtled warp --stage: points carried by a stage's field; a stage that does not exist is refused
+    pts = tmp_path / "p.csv"
+    pts.write_text("x,y\n-40.0,20.0\n")
+    moved = {}
+    for stage in ("craniotomy", "resection"):
+        assert main(["warp", str(out), "--points", str(pts), "--out", str(tmp_path / f"{stage}.csv"), "--stage", stage]) == 0
+        moved[stage] = np.loadtxt(tmp_path / f"{stage}.csv", delimiter=",", skiprows=1)
+    assert np.linalg.norm(moved["resection"] - moved["craniotomy"]) > 0.01
+    assert main(["warp", str(out), "--points", str(pts), "--out", str(tmp_path / "x.csv"), "--stage", "retraction"]) == 2
 
 
 @pytest.mark.slow
