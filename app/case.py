@@ -193,15 +193,7 @@ def resolve(raw: dict, path: str) -> dict:
         for key, value in given.items():
             if key not in keys and not (section == "materials" and key in names):
                 raise InputError(f"{path}: unknown key [{section}] {_name(key)}")
-        for key, (t, default) in keys.items():
-            if key in given:
-                _check_type(f"{path}: [{section}] {key}", given[key], t)
-                out[key] = given[key]
-            elif default is REQUIRED:
-                raise InputError(f"{path}: missing required key [{section}] {key}")
-            elif default is not None:
-                out[key] = copy.deepcopy(default)
-        case[section] = out
+        case[section] = _filled(given, keys, path, lambda key, section=section: f"[{section}] {key}")
     # materials per class
     mats = raw.get("materials", {})
     for n in names:
@@ -335,6 +327,21 @@ def _validate(case, path, names):
                          "(the load is in full only after the ramp)")
 
 
+def _filled(given: dict, keys: dict, prefix: str, label) -> dict:
+    """``given`` (a table) type-checked against ``keys`` ({key: (type, default)}) with its defaults filled in; errors
+    read "``prefix``: ``label(key)``" (a wrong type) or "``prefix``: missing required key ``label(key)``"."""
+    out = {}
+    for key, (t, default) in keys.items():
+        if key in given:
+            _check_type(f"{prefix}: {label(key)}", given[key], t)
+            out[key] = given[key]
+        elif default is REQUIRED:
+            raise InputError(f"{prefix}: missing required key {label(key)}")
+        elif default is not None:
+            out[key] = copy.deepcopy(default)
+    return out
+
+
 def _check_loading(ld: dict, where: str) -> None:
     """Validate a resolved loading table (``[loading]`` or a stage's) in place; ``where`` names it in errors."""
     if ld["type"] == "craniotomy":
@@ -394,18 +401,10 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
         if not isinstance(body, dict):
             raise InputError(f"{where}: {act}: expected a table")
         if act == "loading":
-            ld = {}
-            for key, value in body.items():
+            for key in body:
                 if key not in SCHEMA["loading"]:
                     raise InputError(f"{where}: unknown key loading.{_name(key)}")
-            for key, (t, default) in SCHEMA["loading"].items():
-                if key in body:
-                    _check_type(f"{where} loading.{key}", body[key], t)
-                    ld[key] = body[key]
-                elif default is REQUIRED:
-                    raise InputError(f"{where}: missing required key loading.{key}")
-                elif default is not None:
-                    ld[key] = copy.deepcopy(default)
+            ld = _filled(body, SCHEMA["loading"], where, lambda key: f"loading.{key}")
             if ld.get("path"):
                 ld["path"] = os.path.normpath(os.path.join(base, ld["path"]))
             out.append({"name": name, "loading": ld})

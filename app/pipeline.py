@@ -87,14 +87,19 @@ def load_inputs(case: dict) -> tuple[Image, list, np.ndarray]:
     return image, channels, mask
 
 
+def region_mask(case: dict, image: Image, path: str) -> np.ndarray:
+    """(*image shape,) bool: a mask image at ``path`` on the case image's grid (a seed or a resection region)."""
+    img = case["image"]
+    sl = img.get("slice")
+    m = load_image(path, spacing=img["spacing"] or None, origin=img["origin"] or None,
+                   slice_axis=sl["axis"] if sl else None, slice_index=sl["index"] if sl else None)
+    return check_mask(m.data, image.data.shape, path)
+
+
 def seed_region(case: dict, image: Image, seed: dict) -> np.ndarray:
     """(*image shape,) bool: a ``[classes] seeds`` entry's voxels, a sphere (world mm) or a mask on the image's grid."""
     if "mask" in seed:
-        img = case["image"]
-        sl = img.get("slice")
-        m = load_image(seed["mask"], spacing=img["spacing"] or None, origin=img["origin"] or None,
-                       slice_axis=sl["axis"] if sl else None, slice_index=sl["index"] if sl else None)
-        return check_mask(m.data, image.data.shape, seed["mask"])
+        return region_mask(case, image, seed["mask"])
     centre = np.asarray(seed["centre"], np.float64)
     if len(centre) != image.dim:
         raise InputError(f"[classes] seeds: centre = {seed['centre']}: needs {image.dim} coordinates for this {image.dim}D image")
@@ -174,11 +179,7 @@ def resection_region(case: dict, prepared: Prepared, spec: dict, where: str) -> 
         return region_of_class(prepared.model.classification.memberships, prepared.model.classification.names,
                                spec["class"], spec["above"])
     if "mask" in spec:
-        img = case["image"]
-        sl = img.get("slice")
-        m = load_image(spec["mask"], spacing=img["spacing"] or None, origin=img["origin"] or None,
-                       slice_axis=sl["axis"] if sl else None, slice_index=sl["index"] if sl else None)
-        return check_mask(m.data, image.data.shape, spec["mask"])
+        return region_mask(case, image, spec["mask"])
     kind = "sphere" if "sphere" in spec else "ellipsoid"
     shape = spec[kind]
     if len(shape["centre"]) != image.dim:
