@@ -204,7 +204,7 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
     u_nodes = approximated_at_nodes(model, run.nodal)
     field = displacement_field(model, run.nodal)
     back = pullback_field(prepared.image.spacing, field)  # mm, deformed voxel centre -> its reference point
-    warped = warp_image(prepared.image.data, prepared.image.spacing, field, pullback=back)
+    warped = warp_image(prepared.image.data, prepared.image.spacing, field, pullback=back, removed=done[-1][3])
     if rec is not None:
         rec.model(state["offset"], model.nodes, u_nodes, peak_of(model))
         rec.finish(state["offset"], field, warped)
@@ -214,7 +214,7 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
                        field=displacement_field(m, r.nodal)) for nm, m, r, rm in done]
         for st in staged:
             st["warped"] = warp_image(prepared.image.data, prepared.image.spacing, st["field"],
-                                      pullback=pullback_field(prepared.image.spacing, st["field"]))
+                                      pullback=pullback_field(prepared.image.spacing, st["field"]), removed=st["removed"])
     if folder is not None:  # all result files appear together, or none does (outputs.OutputFolder.publish)
         writers = {}
         image = prepared.image  # the outputs keep the input's voxel order and affine (Image.to_input)

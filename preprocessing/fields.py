@@ -59,10 +59,15 @@ def pullback_field(spacing: np.ndarray, field: np.ndarray, iterations: int = 20)
 
 
 def warp_image(image: np.ndarray, spacing: np.ndarray, field: np.ndarray, iterations: int = 20,
-               pullback: np.ndarray | None = None) -> np.ndarray:
+               pullback: np.ndarray | None = None, removed: np.ndarray | None = None) -> np.ndarray:
     """The preoperative image resampled into the deformed configuration: at each voxel centre x, the image at
-    x + :func:`pullback_field` (linear interpolation); ``pullback``: that field, if already computed."""
+    x + :func:`pullback_field` (linear interpolation); ``pullback``: that field, if already computed. ``removed``
+    (*shape,) bool: resected voxels; a voxel whose reference point falls in one is 0 (the cavity holds no tissue)."""
     d = image.ndim
     back = pullback_field(spacing, field, iterations) if pullback is None else pullback
     X = np.indices(image.shape).astype(np.float64) + np.stack([back[..., a] / spacing[a] for a in range(d)])
-    return ndimage.map_coordinates(image.astype(np.float64), X.reshape(d, -1), order=1, mode="nearest").reshape(image.shape)
+    out = ndimage.map_coordinates(image.astype(np.float64), X.reshape(d, -1), order=1, mode="nearest").reshape(image.shape)
+    if removed is not None and removed.any():
+        idx = np.clip(np.rint(X).astype(np.int64), 0, np.array(image.shape).reshape((d,) + (1,) * d) - 1)
+        out[removed[tuple(idx)]] = 0.0
+    return out

@@ -156,6 +156,9 @@ def test_a_staged_run_resects_the_tumour_from_the_craniotomys_equilibrium(tmp_pa
         u1 = s1["nodes/displacement"][...][loaded1]
         np.testing.assert_allclose(np.sort(np.linalg.norm(u1, axis=1)), np.sort(np.linalg.norm(u0, axis=1)), atol=1e-3)
         removed = s1["removed"][...]
+        # the warped image holds no tissue where the cavity is now (its centre, moved less than its radius)
+        c = np.round(np.argwhere(removed).mean(axis=0)).astype(int)
+        assert f["field/warped_image"][tuple(c)] == 0.0
     # each stage's NIfTI in its own folder: NaN where tissue was removed, the last stage's also at the top
     import nibabel as nib
 
