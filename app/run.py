@@ -215,27 +215,32 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
         for st in staged:
             st["warped"] = warp_image(prepared.image.data, prepared.image.spacing, st["field"],
                                       pullback=pullback_field(prepared.image.spacing, st["field"]), removed=st["removed"])
-    if folder is not None:  # all result files appear together, or none does (outputs.OutputFolder.publish)
-        writers = {}
-        image = prepared.image  # the outputs keep the input's voxel order and affine (Image.to_input)
-        if model.dim == 3 or image.input_affine is not None:  # a volume, or a single-slice NIfTI/NRRD file
-            affine = image.output_affine
-            fld, wrp, bck = (as_volume(image.to_input(a), model.dim) for a in (field, warped, back))
-            writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, nifti_displacement(fld, done[-1][3], image), affine)
-            writers["warped.nii.gz"] = lambda p: results.write_nifti(p, wrp, affine)
-            writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, bck, affine)
-            for st in staged or ():  # each stage's in its own folder
-                sf, sw = as_volume(image.to_input(st["field"]), model.dim), as_volume(image.to_input(st["warped"]), model.dim)
-                writers[f"{st['name']}/displacement.nii.gz"] = (
-                    lambda p, sf=sf, rm=st["removed"]: results.write_nifti(p, nifti_displacement(sf, rm, image), affine))
-                writers[f"{st['name']}/warped.nii.gz"] = lambda p, sw=sw: results.write_nifti(p, sw, affine)
+    if folder is not None:
         run.seconds = time.perf_counter() - t0
-        writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image,
-                                                               stages=staged)
-        writers["model.vtu"] = lambda p: results.write_vtu(p, model, u_nodes, run.nodal)
-        folder.publish(writers)
+        _publish(folder, case_text, prepared.image, model, run, u_nodes, field, warped, back, done[-1][3], staged)
     total = sum(r.steps for _, _, r, _ in done)
     return run, t_solve, u_nodes, field, warped, total, model
+
+
+def _publish(folder, case_text, image, model, run, u_nodes, field, warped, back, removed, staged) -> None:
+    """Write the run's outputs into ``folder``: all result files appear together, or none does
+    (outputs.OutputFolder.publish). They keep the input's voxel order and affine (Image.to_input); ``removed`` the
+    last stage's resected voxels, ``staged`` the stages' results (a staged case) or None."""
+    writers = {}
+    if model.dim == 3 or image.input_affine is not None:  # a volume, or a single-slice NIfTI/NRRD file
+        affine = image.output_affine
+        fld, wrp, bck = (as_volume(image.to_input(a), model.dim) for a in (field, warped, back))
+        writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, nifti_displacement(fld, removed, image), affine)
+        writers["warped.nii.gz"] = lambda p: results.write_nifti(p, wrp, affine)
+        writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, bck, affine)
+        for st in staged or ():  # each stage's in its own folder
+            sf, sw = as_volume(image.to_input(st["field"]), model.dim), as_volume(image.to_input(st["warped"]), model.dim)
+            writers[f"{st['name']}/displacement.nii.gz"] = (
+                lambda p, sf=sf, rm=st["removed"]: results.write_nifti(p, nifti_displacement(sf, rm, image), affine))
+            writers[f"{st['name']}/warped.nii.gz"] = lambda p, sw=sw: results.write_nifti(p, sw, affine)
+    writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image, stages=staged)
+    writers["model.vtu"] = lambda p: results.write_vtu(p, model, u_nodes, run.nodal)
+    folder.publish(writers)
 
 
 def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, recorder: Recorder | None = None,
