@@ -224,3 +224,14 @@ def test_a_second_loading_stage_ends_where_a_fresh_run_of_that_loading_does(tmp_
     tol = case["solver"]["tolerance"]
     assert staged.model.n_nodes == fresh.model.n_nodes
     np.testing.assert_allclose(staged.node_displacement, fresh.node_displacement, atol=tol, rtol=0)  # measured 0.0005 mm
+
+
+def test_a_stage_that_does_not_converge_ends_the_run_with_exit_1_naming_it(tmp_path, capsys):
+    """Exit 1, one `error:` line naming the stage, and no result file."""
+    from fuzzy_mtled.app.cli import main
+
+    out = tmp_path / "out"
+    assert main(["run", _demo_case(str(tmp_path)), "--out", str(out), "--set", "solver.max_steps=300", "--quiet"]) == 1
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert len(err) == 1 and "stage 'craniotomy'" in err[0], err
+    assert not (out / "result.h5").exists()
