@@ -238,7 +238,7 @@ def _publish(folder, case_text, image, model, run, u_nodes, field, warped, back,
             writers[f"{st['name']}/displacement.nii.gz"] = (
                 lambda p, sf=sf, rm=st["removed"]: results.write_nifti(p, nifti_displacement(sf, rm, image), affine))
             writers[f"{st['name']}/warped.nii.gz"] = lambda p, sw=sw: results.write_nifti(p, sw, affine)
-    writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image, stages=staged)
+    writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image, staged)
     writers["model.vtu"] = lambda p: results.write_vtu(p, model, u_nodes, run.nodal)
     folder.publish(writers)
 
