@@ -365,7 +365,8 @@ def _check_loading(ld: dict, where: str) -> None:
         raise InputError(f"{where}: type = {ld['type']!r}: use \"craniotomy\" or \"surface-displacements\"")
 
 
-STAGE_ACTIONS = ("loading", "resection")
+STAGE_ACTIONS = ("loading", "resection", "gravity")
+STANDARD_GRAVITY = 9.81  # m/s^2
 RESECTION_REGIONS = ("class", "sphere", "ellipsoid", "mask")
 
 
@@ -389,14 +390,14 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
         seen.add(name)
         where = f"{path}: [[stage]] {name!r}"
         for key in st:
-            if key not in ("name",) + STAGE_ACTIONS + ("retraction", "gravity"):
+            if key not in ("name",) + STAGE_ACTIONS + ("retraction",):
                 raise InputError(f"{where}: unknown key {_name(key)}")
         acts = [a for a in st if a != "name"]
         if len(acts) != 1:
             raise InputError(f"{where}: give exactly one action ({', '.join(STAGE_ACTIONS)}), got {acts or 'none'}")
         act = acts[0]
-        if act in ("retraction", "gravity"):
-            raise InputError(f"{where}: {act} stages are not available in this version (use {' or '.join(STAGE_ACTIONS)})")
+        if act == "retraction":
+            raise InputError(f"{where}: {act} stages are not available in this version (use {', '.join(STAGE_ACTIONS)})")
         body = st[act]
         if not isinstance(body, dict):
             raise InputError(f"{where}: {act}: expected a table")
@@ -408,12 +409,33 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
             if ld.get("path"):
                 ld["path"] = os.path.normpath(os.path.join(base, ld["path"]))
             out.append({"name": name, "loading": ld})
+        elif act == "gravity":
+            out.append({"name": name, "gravity": _gravity(body, where)})
         else:
             out.append({"name": name, "resection": _resection(body, where, names, base)})
         if k == 1 and act != "loading":
             raise InputError(f"{where}: the first stage must be a loading (the craniotomy opens the skull first)")
     case["stage"] = out
     case["loading"] = out[0]["loading"]
+
+
+def _gravity(body: dict, where: str) -> dict:
+    """A gravity stage's body force, validated: {direction (2 or 3 numbers, not all zero; world axes), g > 0 m/s^2}."""
+    extra = set(body) - {"direction", "g"}
+    if extra:
+        raise InputError(f"{where}: gravity: unknown key {_name(sorted(extra)[0])}")
+    if "direction" not in body:
+        raise InputError(f"{where}: gravity: direction: required (the way down in the image's world axes, e.g. [0, 0, -1])")
+    if not isinstance(body["direction"], list):
+        raise InputError(f"{where}: gravity: direction: expected an array of 2 or 3 numbers")
+    _numbers(f"{where}: gravity: direction", body["direction"], (2, 3))
+    direction = [float(v) for v in body["direction"]]
+    if not math.hypot(*direction) > 0:
+        raise InputError(f"{where}: gravity: direction = {body['direction']}: must not be zero")
+    g = body.get("g", STANDARD_GRAVITY)
+    if not (isinstance(g, (int, float)) and not isinstance(g, bool) and math.isfinite(g) and g > 0):
+        raise InputError(f"{where}: gravity: g = {g!r}: must be a number > 0 (m/s^2)")
+    return {"direction": direction, "g": float(g)}
 
 
 def _resection(body: dict, where: str, names, base: str) -> dict:

@@ -107,8 +107,9 @@ def seed_region(case: dict, image: Image, seed: dict) -> np.ndarray:
     return (np.linalg.norm(x - centre, axis=1) <= float(seed["radius"])).reshape(image.data.shape)
 
 
-def loading_spec(ld: dict, node_spacing: float, d: int) -> dict:
-    """A resolved loading table as build_model takes it (a surface-displacement CSV read)."""
+def loading_spec(ld: dict, node_spacing: float, d: int, hold: bool = False) -> dict:
+    """A resolved loading table as build_model takes it (a surface-displacement CSV read). ``hold``: all-zero
+    displacements are a fixture (a gravity stage follows), not a mistake."""
     if ld["type"] == "surface-displacements":
         pts, vec = read_surface_displacements(ld["path"], d)
         return {
@@ -117,6 +118,7 @@ def loading_spec(ld: dict, node_spacing: float, d: int) -> dict:
             "vectors": vec,
             "match_distance": float(ld.get("match_distance") or node_spacing),
             "path": ld["path"],
+            "hold": hold,
         }
     if len(ld["centre"]) != d:
         raise InputError(f"[loading] centre = {ld['centre']}: needs {d} coordinates for this {d}D image")
@@ -148,7 +150,7 @@ def _build(case: dict, image: Image, mask: np.ndarray, classification, ld: dict,
         refine_band=float(dis["refine_band"]) if "refine_band" in dis else None,
         surface_smoothing=float(dis["surface_smoothing"]),
         surface_fairing=bool(dis["surface_fairing"]),
-        loading=loading_spec(ld, spacing, image.dim),
+        loading=loading_spec(ld, spacing, image.dim, hold=any("gravity" in st for st in case.get("stage", ()))),
         contact=case["contact"]["skull"] == "rigid",
         removed=removed,
         skull=skull,
@@ -188,30 +190,53 @@ def resection_region(case: dict, prepared: Prepared, spec: dict, where: str) -> 
     return region_in_ellipsoid(image.data.shape, image.spacing, image.origin, shape["centre"], radii)
 
 
+def with_gravity(model: Model, gravity: dict | None) -> Model:
+    """``model`` under a gravity stage's body force (``gravity``: {direction, g}; None: none), a dead load of the
+    case's density on every integration point."""
+    if gravity is None:
+        return model
+    from fuzzy_mtled.preprocessing.boundary import body_force
+
+    direction = np.asarray(gravity["direction"], np.float64)
+    if len(direction) != model.dim:
+        raise InputError(f"gravity: direction = {gravity['direction']}: needs {model.dim} values for this {model.dim}D image")
+    acc = gravity["g"] * direction / np.linalg.norm(direction)
+    body = body_force(model.sf, model.weights, model.density, acc, model.n_nodes)
+    return replace(model, loading=replace(model.loading, body=body))
+
+
 def prepare_stages(case: dict, prepared: Prepared) -> list:
     """The models of ``case``'s stages after the first, each with its cumulative removed voxels: a list of
     (name, Model, removed (*image shape,) bool). A resection builds the brain without its voxels, held by the intact
-    brain's skull, under the loading in force; a loading the new loading on the brain as it is. Every region is
-    checked (InputError) before any model is built."""
+    brain's skull, under the loading in force; a loading the new loading on the brain as it is; gravity the brain as
+    it is under its weight, which every later stage keeps. Every region and direction is checked (InputError) before
+    any model is built."""
     from fuzzy_mtled.preprocessing.stages import check_removal
 
     stages = case.get("stage", [])[1:]
     removed = np.zeros(prepared.mask.shape, bool)
-    plans, ld = [], case["loading"]
+    plans, ld, gravity = [], case["loading"], None
     for st in stages:  # regions first: bad input is refused before the work
         where = f"[[stage]] {st['name']!r}"
         if "resection" in st:
             cut = check_removal(resection_region(case, prepared, st["resection"], where), prepared.mask & ~removed, where)
             removed = removed | cut
+        elif "gravity" in st:
+            gravity = st["gravity"]
+            if len(gravity["direction"]) != prepared.image.dim:
+                raise InputError(f"{where}: gravity: direction = {gravity['direction']}: needs {prepared.image.dim} "
+                                 f"values for this {prepared.image.dim}D image")
         else:
             ld = st["loading"]
-        plans.append((st["name"], removed.copy(), ld))
+        plans.append((st["name"], removed.copy(), ld, gravity, "gravity" in st))
     out = []
-    base = prepared.model
-    for name, rem, ld in plans:
-        model = _build(case, prepared.image, prepared.mask, base.classification, ld,
-                       removed=rem if rem.any() else None, skull=base.domain if rem.any() else None)
+    base = last = prepared.model
+    for name, rem, ld, grav, same_brain in plans:
+        if same_brain:  # the brain and its loading as they are: the model of the stage before, now under its weight
+            model = with_gravity(last, grav)
+        else:
+            model = with_gravity(_build(case, prepared.image, prepared.mask, base.classification, ld,
+                                        removed=rem if rem.any() else None, skull=base.domain if rem.any() else None), grav)
         out.append((name, model, rem))
+        last = model
     return out
-
-

@@ -185,7 +185,8 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
         u0 = None
         if k:  # from the last stage's equilibrium; the load ramp starts from the displacement there
             prev_model, prev_run = done[-1][1], done[-1][2]
-            u0 = transfer_state(prev_model, prev_run.nodal, m)
+            same = m.nodes is prev_model.nodes  # a gravity stage: the same brain, its state as it is
+            u0 = prev_run.nodal.copy() if same else transfer_state(prev_model, prev_run.nodal, m)
             m = replace(m, loading=replace(m.loading, initial=m.node_sf.interpolate(u0)))
         state["model"] = m
         if rec is not None and len(plan) > 1:

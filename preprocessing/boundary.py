@@ -34,6 +34,18 @@ class Loading:
     # (N, d) float64 mm: the enforced displacement the load ramp starts from (a later stage: the last stage's at
     # these nodes); None: from rest
     initial: np.ndarray | None = None
+    # (N, d) float64 Pa mm^(d-1): the nodal body force of gravity (body_force), a dead load; None: none
+    body: np.ndarray | None = None
+
+
+def body_force(sf, weights: np.ndarray, density: float, acceleration, n_nodes: int) -> np.ndarray:
+    """(N, d) Pa mm^(d-1): the nodal body force of a uniform acceleration, b_j = int phi_j rho a dV, by the model's
+    quadrature: sum_q w_q phi_j(x_q) rho a. ``sf``: the shape functions at the integration points, ``weights`` (Q,)
+    mm^d, ``density`` kg/m^3, ``acceleration`` (d,) m/s^2. Units: rho a [N/m^3] = 1e-3 Pa/mm. MLS shape functions
+    form a partition of unity, so the nodal forces sum to the brain's weight rho a V."""
+    a = np.asarray(acceleration, np.float64)
+    share = np.bincount(sf.indices, weights=np.repeat(weights, sf.counts()) * sf.phi, minlength=n_nodes)
+    return share[:, None] * (density * 1e-3 * a)[None, :]
 
 
 def craniotomy_profile(s: np.ndarray, radius: float, depth: float) -> np.ndarray:
@@ -106,10 +118,13 @@ def linear_fit(x: np.ndarray, points: np.ndarray, vectors: np.ndarray, dist: np.
     return coef[:, 0, :]
 
 
-def surface_displacements(nodes, surface, points, vectors, match_distance: float, path: str = "surface displacements") -> Loading:
+def surface_displacements(nodes, surface, points, vectors, match_distance: float, path: str = "surface displacements",
+                          hold: bool = False) -> Loading:
     """Measured surface displacements: every surface node whose nearest listed point is within
     ``match_distance`` [mm] is loaded, with the displacement fitted to its nearest listed points
-    (:func:`linear_fit`; exact for a linear field and at a listed point). Other surface nodes are contact nodes."""
+    (:func:`linear_fit`; exact for a linear field and at a listed point). Other surface nodes are contact nodes.
+    All-zero displacements move nothing and are refused, unless ``hold``: a fixture that a later stage's body force
+    loads."""
     points = np.asarray(points, dtype=np.float64)
     vectors = np.asarray(vectors, dtype=np.float64)
     d = nodes.shape[1]
@@ -129,8 +144,9 @@ def surface_displacements(nodes, surface, points, vectors, match_distance: float
     loaded[sidx[hit]] = True
     prescribed = np.zeros_like(nodes)
     prescribed[sidx[hit]] = u
-    if not np.abs(u).max() > 0:
-        raise InputError(f"{path}: every listed displacement is zero: the loading moves nothing")
+    if not hold and not np.abs(u).max() > 0:
+        raise InputError(f"{path}: every listed displacement is zero: the loading moves nothing (it may hold the surface "
+                         "only for a later gravity stage)")
     return Loading(loaded=loaded, prescribed=prescribed, contact=surface & ~loaded)
 
 

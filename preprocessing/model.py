@@ -355,7 +355,8 @@ def build_model(
                                  loading["centre"], loading["radius"], loading["depth"], anchors=boundary_points(domain)[0])
     elif kind == "surface-displacements":
         ld = boundary.surface_displacements(
-            cloud.positions, outer, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements")
+            cloud.positions, outer, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements"),
+            hold=bool(loading.get("hold", False)),
         )
     elif kind == "none":
         ld = boundary.Loading(np.zeros(len(cloud.positions), bool), np.zeros_like(cloud.positions), outer.copy())

@@ -19,15 +19,15 @@ def deformation_gradients(sys: System, u: np.ndarray) -> np.ndarray:
 
 
 def internal_forces(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nodal forces f = -sum_q w_q P_q grad~phi_j (paper eq. 3 with the consistent test gradients, sign: the force
-    on the node) and J (Q,).
+    """Nodal forces f = b - sum_q w_q P_q grad~phi_j (paper eq. 3 with the consistent test gradients and the nodal
+    body force b, sign: the force on the node) and J (Q,).
 
     Units: Pa mm^(d-1) (N in 3D, N/mm in plane strain scaled by 1e-6... consistent with the mass unit)."""
     F = deformation_gradients(sys, u)
     P = first_piola_kirchhoff(F, sys.mu, sys.kappa)
     rows = np.repeat(np.arange(sys.n_points), np.diff(sys.ptr))
     pair = sys.w[rows, None] * np.einsum("nab,nb->na", P[rows], sys.tgrad)
-    f = np.zeros((sys.n_nodes, sys.dim))
+    f = sys.body.astype(np.float64).copy()  # the dead load (zero without gravity), as the kernel starts its sum
     np.add.at(f, sys.idx, -pair)
     return f, np.linalg.det(F)
 

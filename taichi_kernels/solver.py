@@ -183,6 +183,7 @@ class TLEDSolver:
         self.wP = field(r, (Q if gather else 1, d, d))  # w_q P_q, the only per-point output of the first pass
         self.nptr, self.gradT, self.qT = field(i32, N + 1), vfield(r, nnz if gather else 1), field(i32, nnz if gather else 1)
         self.mass, self.free = field(r, N), field(i32, N)
+        self.body = vfield(r, N)
         self.bptr, self.bidx, self.bphi = field(i32, self.n_b + 1), field(i32, len(s.bidx)), field(r, len(s.bphi))
         self.ubar, self.ainv = field(r, (self.n_b, d)), field(r, (d, self.n_b, self.n_b))
         self.ubar0 = field(r, (self.n_b, d))
@@ -262,7 +263,7 @@ class TLEDSolver:
         self._load(self.sdf_slope, sdf_slopes(grid.astype(self.np_real), s.sdf_spacing))  # of the values as stored
         self._load(self.wmu, s.w * s.mu)
         self._load(self.wkappa, s.w * s.kappa)
-        for name in ("ptr", "idx", "grad", "tgrad", "nptr", "mass", "free", "bptr", "bidx", "bphi", "ubar", "ubar0",
+        for name in ("ptr", "idx", "grad", "tgrad", "nptr", "mass", "free", "body", "bptr", "bidx", "bphi", "ubar", "ubar0",
                      "cnode", "cptr", "cb", "cphi", "kx", "koff", "kw", "gptr", "kptr", "kidx", "kphi", "kcoef",
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
@@ -386,7 +387,7 @@ class TLEDSolver:
 
     @ti.func
     def _forces_body(self, step, p, c, o, fs, alpha, beta):
-        """f_j = -sum_q w_q P_q grad phi_j(x_q) (eq. 3), then the damped update (eq. 5).
+        """f_j = b_j - sum_q w_q P_q grad phi_j(x_q) (eq. 3, with the nodal body force b_j), then the damped update (eq. 5).
 
         CPU: each chunk of integration points computes its stresses and scatters them at once into its own
         buffer (serially, so no atomics: on the CPU a float atomic add is a compare-and-swap loop, 4-5x slower),
@@ -425,7 +426,7 @@ class TLEDSolver:
                         wP[q, a, b] = wPq[a, b]
         ti.loop_config(serialize=self.serial_volume)
         for j in range(ti.static(self.sys.n_nodes)):
-            fj = ti.Vector([0.0] * d)
+            fj = self.body[j]  # the dead load, then the internal forces
             if ti.static(self.chunks > 0):
                 for t in ti.static(range(self.chunks)):
                     if self.nlo[t] <= j and j <= self.nhi[t]:
@@ -738,7 +739,7 @@ class TLEDSolver:
         return u, self.forces()
 
     def forces_at(self, u: np.ndarray) -> np.ndarray:
-        """(N, d): the internal forces f(u) of an arbitrary state u (N, d) mm, by the step's own force pass.
+        """(N, d): the nodal forces f(u) (internal plus body) of an arbitrary state u (N, d) mm, by the step's own force pass.
         Overwrites the state and the step's diagnostics: call :meth:`reset` before stepping again."""
         self.set_state(u, u)
         p, c, o = self._slots(self.step_index)
@@ -750,7 +751,7 @@ class TLEDSolver:
         return self.f.to_numpy()[fs][: self.sys.n_nodes].astype(np.float64)
 
     def forces(self) -> np.ndarray:
-        """(N, d): the internal forces f(u^n) of the last step."""
+        """(N, d): the nodal forces f(u^n) (internal plus body) of the last step."""
         return self.f.to_numpy()[(self.step_index - 1) % 2][: self.sys.n_nodes].astype(np.float64)
 
     @ti.kernel

@@ -73,6 +73,7 @@ class System:
     nptr: np.ndarray  # (N+1,) int32, CSR node -> its pairs
     npair: np.ndarray  # (nnz,) int32, pair ids grouped by node, ascending
     free: np.ndarray  # (N,) int32, 1 where the node is not loaded (Rayleigh quotient)
+    body: np.ndarray  # (N, d) Pa mm^(d-1), nodal body force (a gravity stage's dead load; zero without one)
     # essential BCs
     bnode: np.ndarray  # (B,) int32, loaded nodes
     bptr: np.ndarray  # (B+1,) int32, CSR of Phi_B rows
@@ -345,6 +346,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         nptr=nptr,
         npair=npair,
         free=(~loaded).astype(np.int32),
+        body=np.zeros((N, d)) if model.loading.body is None else model.loading.body,
         bnode=bnode,
         bptr=Phi.indptr.astype(np.int32),
         bidx=Phi.indices.astype(np.int32),

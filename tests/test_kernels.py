@@ -1,4 +1,6 @@
 """Taichi kernels against the NumPy reference, patch test, reproducibility, DR against Newton."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -49,7 +51,7 @@ def test_j_minus_two_thirds_is_pow_to_rounding(taichi_f64):
                                                     ((9, 7, 0), False, 0), ((6, 5, 4), False, 0), ((9, 7, 0), False, "parallel"),
                                                     pytest.param((6, 5, 4), False, "parallel", marks=pytest.mark.slow)])
 def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks):
-    """One step, kernel against NumPy; ``partial``: loaded nodes prescribe only some components (rollers);
+    """One step, kernel against NumPy, under a nodal body force; ``partial``: loaded nodes prescribe only some components (rollers);
     ``chunks``: the force pass's assembly (None: this model's default, one serial chunk, its steps run by the
     fused kernel ``_steps``; 3: three chunks in
     parallel, as a large model on the CPU; 0: the GPU's gather pass and closing loop; "parallel": every loop a large model
@@ -62,6 +64,8 @@ def test_taichi_step_matches_numpy_reference(taichi_f64, shape, partial, chunks)
     rng = np.random.default_rng(5)
     u_prev = 0.05 * rng.standard_normal(m.nodes.shape)
     u = u_prev + 0.01 * rng.standard_normal(m.nodes.shape)
+    # a nodal body force as large as the internal forces (a gravity stage's dead load)
+    s = replace(s, body=0.3 * np.abs(reference.internal_forces(s, u)[0]).max() * rng.standard_normal(m.nodes.shape))
     kw = {"serial_pairs": 0} if chunks == "parallel" else {"force_chunks": chunks}
     sol = TLEDSolver(s, 10, **kw)
     assert chunks != "parallel" or not (sol.serial_contact or sol.serial_volume)

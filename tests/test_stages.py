@@ -58,6 +58,10 @@ def test_stages_resolve_and_survive_the_trip_through_their_own_toml(tmp_path):
     (STAGES + '[[stage]]\nname = "x"\nresection = { sphere = { centre = [0.0, 0.0], radius = 2.0 }, class = "tumour" }\n',
      "give exactly one region"),
     (STAGES + '[[stage]]\nname = "x"\nretraction = { depth = 6.0 }\n', "retraction stages are not available"),
+    (STAGES + '[[stage]]\nname = "x"\ngravity = { g = 9.81 }\n', "gravity: direction: required"),
+    (STAGES + '[[stage]]\nname = "x"\ngravity = { direction = [0.0, 0.0] }\n', "direction = [0.0, 0.0]: must not be zero"),
+    (STAGES + '[[stage]]\nname = "x"\ngravity = { direction = [0.0, -1.0], g = 0.0 }\n', "g = 0.0: must be a number > 0"),
+    (STAGES + '[[stage]]\nname = "x"\ngravity = { direction = [0.0, -1.0], density = 1040.0 }\n', "gravity: unknown key density"),
     (STAGES + '[[stage]]\nname = "x"\n', "give exactly one action"),
     (STAGES + '[[stage]]\nname = "../x"\nresection = { class = "tumour" }\n', "it names the stage's output folder"),
 ])
@@ -84,6 +88,17 @@ def test_a_resection_region_that_misses_or_takes_the_brain_exits_2_before_any_wo
     assert main(["run", _demo_case(str(tmp_path), stages), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+    assert not out.exists() or not os.listdir(out)
+
+
+def test_a_gravity_direction_of_the_wrong_dimension_exits_2_before_any_work(tmp_path, capsys):
+    from fuzzy_mtled.app.cli import main
+
+    stages = STAGES + '[[stage]]\nname = "sag"\ngravity = { direction = [0.0, 0.0, -1.0] }\n'
+    out = tmp_path / "out"
+    assert main(["run", _demo_case(str(tmp_path), stages), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "needs 2 values for this 2D image" in err[0], err
     assert not out.exists() or not os.listdir(out)
 
 
@@ -235,3 +250,78 @@ def test_a_stage_that_does_not_converge_ends_the_run_with_exit_1_naming_it(tmp_p
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
     assert len(err) == 1 and "stage 'craniotomy'" in err[0], err
     assert not (out / "result.h5").exists()
+
+
+def _uniaxial_sag(s, H, E, nu, weight):
+    """(n,) mm: the exact displacement toward a fixed face of a laterally confined column of height H [mm] under
+    its weight ``weight`` = rho g [Pa/mm] pointing at that face, at distance s (n,) mm from it: the first
+    Piola-Kirchhoff stress P_ss(lambda) = -weight (H - s) of the model's neo-Hookean in uniaxial strain (a dead
+    load on the reference configuration), solved for the stretch lambda(s) and integrated, u(s) = -int_0^s (lambda - 1)."""
+    from scipy.integrate import quad
+    from scipy.optimize import brentq
+
+    from fuzzy_mtled.preprocessing.materials import bulk_modulus, shear_modulus
+    from fuzzy_mtled.taichi_kernels.neohookean import first_piola_kirchhoff
+
+    mu, kappa = np.array([shear_modulus(E, nu)]), np.array([bulk_modulus(E, nu)])
+
+    def stretch(t):
+        def residual(lam):
+            F = np.diag([1.0, lam])[None]
+            return first_piola_kirchhoff(F, mu, kappa)[0, 1, 1] + weight * (H - t)
+        return brentq(residual, 0.3, 1.0 + 1e-12, xtol=1e-14)
+
+    return np.array([-quad(lambda t: stretch(t) - 1.0, 0.0, v, epsabs=1e-12)[0] for v in np.atleast_1d(s)])
+
+
+def test_a_confined_column_sags_under_its_weight_as_the_exact_uniaxial_solution(tmp_path, taichi_f64):
+    """A gravity stage: a 20 x 20 mm block (1 mm voxels, the mask's unsmoothed contour, whose corners lose 0.1 % of
+    the area) on the frictionless rigid skull, one face held by the first stage, then gravity (9.81 m/s^2,
+    1000 kg/m^3) toward that face. The exact answer is uniaxial strain, the column's weight carried by the held face:
+    up to 4.6 % strain and 0.48 mm at the free face with E = 3000 Pa, nu = 0.3 (solved above for the model's
+    neo-Hookean, not linearised). The far face leaves its wall; the side walls hold the column in and it slides
+    along them. Measured 0.0023 mm on average, 0.014 at most (a node at the held face's corner); with E = 1000 Pa
+    (14 % strain, 1.39 mm) 0.0062 / 0.043."""
+    from fuzzy_mtled.app.cli import main
+    from tests.blocks import Block, write_block_case
+
+    E, nu, H, rho, g = 3000.0, 0.3, 20.0, 1000.0, 9.81
+    block = Block((20.0, H), np.eye(2), 0.0)
+    path = write_block_case(str(tmp_path), block, 1.0, {"surface_smoothing": 0.0}, match_distance=0.25)
+    text = open(path).read().replace("tissue = { E = 3000.0, nu = 0.49 }", f"tissue = {{ E = {E}, nu = {nu} }}")
+    text = text.replace('[loading]\ntype = "surface-displacements"\npath = "top.csv"\nmatch_distance = 0.25\n', "")
+    text += ('\n[[stage]]\nname = "fixed"\nloading = { type = "surface-displacements", path = "top.csv", match_distance = 0.25 }\n'
+             '\n[[stage]]\nname = "sag"\ngravity = { direction = [0.0, 1.0], g = 9.81 }\n')
+    open(path, "w").write(text)
+    weight = rho * g * 1e-3  # Pa/mm
+
+    def exact(x):  # toward the fixed face y = H / 2 (+y), from the distance to it
+        return np.stack([np.zeros(len(x)), _uniaxial_sag(H / 2 - x[:, 1], H, E, nu, weight)], axis=1)
+
+    # the fixed face's CSV: zero on the face (the loading holds only the nodes on it: the first stage is at rest)
+    pts = np.loadtxt(tmp_path / "top.csv", delimiter=",", skiprows=1)[:, :2]
+    pts = pts[pts[:, 1] == H / 2]  # the face alone: the side walls next to it slide
+    np.savetxt(tmp_path / "top.csv", np.concatenate([pts, np.zeros_like(pts)], axis=1), delimiter=",", header="x,y,ux,uy", comments="")
+    out = tmp_path / "out"
+    assert main(["run", path, "--out", str(out), "--quiet"]) == 0
+    with h5py.File(out / "result.h5") as f:
+        assert f["stages/1"].attrs["name"] == "sag" and f["stages/1"].attrs["converged"]
+        X = f["nodes/position"][...]
+        u = f["nodes/displacement"][...]
+    err = np.linalg.norm(u - exact(X), axis=1)
+    assert u[:, 1].max() > 0.45  # the free face moved 0.48 mm
+    assert err.mean() <= 0.005 and err.max() <= 0.03, (err.mean(), err.max())
+
+
+def test_the_nodal_body_force_sums_to_the_weight():
+    """b_j = sum_q w_q phi_j(x_q) rho a: MLS is a partition of unity, so the nodal forces sum to rho a V, and their
+    first moments to the weight's moment (linear reproduction)."""
+    from fuzzy_mtled.preprocessing.boundary import body_force
+
+    model, _, _ = _holed_block()
+    a = np.array([0.0, -9.81])
+    b = body_force(model.sf, model.weights, 1000.0, a, model.n_nodes)
+    V = model.weights.sum()
+    np.testing.assert_allclose(b.sum(axis=0), 1000.0 * 1e-3 * a * V, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(b[:, 1] @ model.nodes[:, 0], 1000.0 * 1e-3 * a[1] * (model.weights @ model.points[:, 0]),
+                               rtol=1e-9)
