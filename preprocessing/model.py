@@ -1,4 +1,5 @@
-"""From an image to a mesh-free model: the preprocessing stage's one entry point, :func:`build_model`."""
+"""From an image to a mesh-free model: the preprocessing stage's entry point, :func:`build_model`, in two parts: the
+loading-independent :class:`Discretisation`, and :func:`with_loading`, which puts a loading on it."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -124,6 +125,8 @@ class Model:
     contact_normals: np.ndarray | None = field(default=None)  # (K,) float64, outward unit normal of each contact point's element
     contact_node: np.ndarray | None = field(default=None)  # (K,) int64, the contact node nearest each contact point (its patch)
     point_memberships: np.ndarray | None = field(default=None)  # (Q, C) float64, memberships at the integration points (eq. 12)
+    # the loading-independent part it was built from (with_loading puts a new loading on it); None: built by hand
+    discretisation: "Discretisation | None" = field(default=None, repr=False)
 
     @property
     def n_nodes(self) -> int:
@@ -342,43 +345,14 @@ def build_model(
     if len(kept) < len(ip.weights):
         ip = _drop_points(ip, kept)
     node_sf = mls.shape_functions(cloud.positions, cloud.positions, radii, domain=vis, gradients=True)
-    loading = loading or {"type": "none"}
-    kind = "given" if isinstance(loading, boundary.Loading) else loading.get("type")
     # the surface the loading and the skull act on: a cavity's wall (a resected brain) is traction free
     outer = cloud.surface
     if skull is not None:
         outer = cloud.surface & (domain.skull_distance(cloud.positions) >= -SKULL_TOLERANCE * float(np.min(image.spacing)))
-    if kind == "given":  # node sets built by the caller (tests: rollers, symmetry planes)
-        ld = loading
-    elif kind == "craniotomy":
-        ld = boundary.craniotomy(cloud.positions, outer, boundary.loading_normals(domain, cloud.positions),
-                                 loading["centre"], loading["radius"], loading["depth"], anchors=boundary_points(domain)[0])
-    elif kind == "surface-displacements":
-        ld = boundary.surface_displacements(
-            cloud.positions, outer, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements"),
-            hold=bool(loading.get("hold", False)),
-        )
-    elif kind == "none":
-        ld = boundary.Loading(np.zeros(len(cloud.positions), bool), np.zeros_like(cloud.positions), outer.copy())
-    else:
-        raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
-    if not contact:
-        ld = boundary.Loading(ld.loaded, ld.prescribed, np.zeros_like(ld.contact), ld.centre)
     # the surface's quadrature points: the boundary integrals of the consistent integration, and the contact
     # points. At a convex corner too few nodes may be visible: such a point is left to its neighbours
     surf = domain.surface
     bsf, bkept = mls.shape_functions(surf.points, cloud.positions, radii, domain=vis, gradients=False, drop_singular=True)
-    bx, bva = surf.points[bkept], (surf.weights[:, None] * surf.normals)[bkept]
-    ba, bn = surf.weights[bkept], surf.normals[bkept]
-    # the loaded part of the surface is integrated on the loaded nodes, where its reactions act (lumped_boundary);
-    # the rest on the surface's own points (the contact points among them)
-    on_loaded = boundary.nearest_in(bx, cloud.positions, cloud.surface, ld.loaded)
-    held = boundary.nearest_in(bx, cloud.positions, cloud.surface, ld.contact)
-    parts = [(_rows(bsf, ~on_loaded), bva[~on_loaded])]
-    if on_loaded.any():
-        lnodes = np.flatnonzero(ld.loaded)
-        parts.append((_rows(node_sf, ld.loaded), consistency.lumped_boundary(bx[on_loaded], bva[on_loaded], cloud.positions[lnodes])))
-    sf = consistency.consistent_test_gradients(sf, ip.weights, len(cloud.positions), parts)
     # materials (eq. 12)
     u_inside = classification.memberships[:, mask].T
     if material_sampling == "nearest":
@@ -398,34 +372,108 @@ def build_model(
             f"node at {np.round(cloud.positions[j], 3).tolist()} mm supports no integration point: "
             "decrease cell_size or increase dilatation"
         )
+    disc = Discretisation(
+        dim=d, nodes=cloud.positions, surface=cloud.surface, normals=cloud.normals, outer=outer, radii=radii,
+        points=ip.positions, weights=ip.weights, sf=sf, node_sf=node_sf, boundary_points=surf.points[bkept],
+        boundary_sf=bsf, boundary_weights=surf.weights[bkept], boundary_normals=surf.normals[bkept], E=E, nu=nu,
+        density=float(density), mass=lm, dt_points=dt_q, dt=mass.stable_time_step(dt_q, time_step_safety),
+        domain=domain, classification=classification, point_memberships=u_q)
+    return with_loading(disc, loading, contact)
+
+
+@dataclass(frozen=True)
+class Discretisation:
+    """The part of a model that does not depend on its loading (:func:`with_loading` adds that): the node cloud, the
+    integration points and their materials, the MLS shape functions, the mass and the time step. Units: mm, Pa,
+    kg/m^3, s."""
+
+    dim: int
+    nodes: np.ndarray  # (N, d) float64 mm
+    surface: np.ndarray  # (N,) bool, node on the domain boundary
+    normals: np.ndarray  # (N, d) float64, outward unit normal (surface nodes)
+    outer: np.ndarray  # (N,) bool, surface nodes the loading and the skull act on (a resected brain: not the cavity's)
+    radii: np.ndarray  # (N,) float64 mm, MLS influence radius
+    points: np.ndarray  # (Q, d) float64 mm, integration points
+    weights: np.ndarray  # (Q,) float64 mm^d
+    sf: mls.ShapeFunctions  # at the integration points, with gradients [1/mm] (no consistent test gradients yet)
+    node_sf: mls.ShapeFunctions  # at the nodes, with gradients [1/mm]
+    boundary_points: np.ndarray  # (K, d) float64 mm, the smooth surface's quadrature points that see enough nodes
+    boundary_sf: mls.ShapeFunctions  # at boundary_points, values only
+    boundary_weights: np.ndarray  # (K,) float64 mm^(d-1), each point's element length / area
+    boundary_normals: np.ndarray  # (K, d) float64, outward unit normal of each point's element
+    E: np.ndarray  # (Q,) float64 Pa (eq. 12)
+    nu: np.ndarray  # (Q,) float64
+    density: float  # kg/m^3
+    mass: np.ndarray  # (N,) float64 kg (d=3) or kg/mm (d=2), lumped
+    dt_points: np.ndarray  # (Q,) float64 s
+    dt: float  # s
+    domain: Domain
+    classification: Classification | None
+    point_memberships: np.ndarray  # (Q, C) float64
+
+
+def with_loading(disc: Discretisation, loading=None, contact: bool = True) -> Model:
+    """The model of ``disc`` under ``loading`` (build_model's forms; None: none, the whole outer surface on the
+    skull), the skull's contact on the rest of the outer surface (``contact``). The loaded nodes decide the consistent
+    test gradients (their boundary integral sits on them) and the contact points, so those are computed here: a new
+    loading on the same brain (a later stage, a new intraoperative measurement) rebuilds this part only."""
+    X, outer = disc.nodes, disc.outer
+    loading = loading or {"type": "none"}
+    kind = "given" if isinstance(loading, boundary.Loading) else loading.get("type")
+    if kind == "given":  # node sets built by the caller (tests: rollers, symmetry planes)
+        ld = loading
+    elif kind == "craniotomy":
+        ld = boundary.craniotomy(X, outer, boundary.loading_normals(disc.domain, X), loading["centre"], loading["radius"],
+                                 loading["depth"], anchors=boundary_points(disc.domain)[0])
+    elif kind == "surface-displacements":
+        ld = boundary.surface_displacements(
+            X, outer, loading["points"], loading["vectors"], loading["match_distance"], loading.get("path", "surface displacements"),
+            hold=bool(loading.get("hold", False)),
+        )
+    elif kind == "none":
+        ld = boundary.Loading(np.zeros(len(X), bool), np.zeros_like(X), outer.copy())
+    else:
+        raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
+    if not contact:
+        ld = boundary.Loading(ld.loaded, ld.prescribed, np.zeros_like(ld.contact), ld.centre)
+    bx, bsf, ba, bn = disc.boundary_points, disc.boundary_sf, disc.boundary_weights, disc.boundary_normals
+    bva = ba[:, None] * bn
+    # the loaded part of the surface is integrated on the loaded nodes, where its reactions act (lumped_boundary);
+    # the rest on the surface's own points (the contact points among them)
+    on_loaded = boundary.nearest_in(bx, X, disc.surface, ld.loaded)
+    held = boundary.nearest_in(bx, X, disc.surface, ld.contact)
+    parts = [(_rows(bsf, ~on_loaded), bva[~on_loaded])]
+    if on_loaded.any():
+        lnodes = np.flatnonzero(ld.loaded)
+        parts.append((_rows(disc.node_sf, ld.loaded), consistency.lumped_boundary(bx[on_loaded], bva[on_loaded], X[lnodes])))
+    sf = consistency.consistent_test_gradients(disc.sf, disc.weights, len(X), parts)
     kx = bx[held]
-    csf = _rows(bsf, held) if held.any() else None
-    knode = boundary.nearest_surface_node(kx, cloud.positions, cloud.surface) if held.any() else None
     return Model(
-        dim=d,
-        nodes=cloud.positions,
-        surface=cloud.surface,
-        normals=cloud.normals,
-        radii=radii,
-        points=ip.positions,
-        weights=ip.weights,
-        E=E,
-        nu=nu,
-        mu=materials.shear_modulus(E, nu),
-        kappa=materials.bulk_modulus(E, nu),
-        density=float(density),
+        dim=disc.dim,
+        nodes=X,
+        surface=disc.surface,
+        normals=disc.normals,
+        radii=disc.radii,
+        points=disc.points,
+        weights=disc.weights,
+        E=disc.E,
+        nu=disc.nu,
+        mu=materials.shear_modulus(disc.E, disc.nu),
+        kappa=materials.bulk_modulus(disc.E, disc.nu),
+        density=disc.density,
         sf=sf,
-        node_sf=node_sf,
-        mass=lm,
-        dt_points=dt_q,
-        dt=mass.stable_time_step(dt_q, time_step_safety),
+        node_sf=disc.node_sf,
+        mass=disc.mass,
+        dt_points=disc.dt_points,
+        dt=disc.dt,
         loading=ld,
-        domain=domain,
-        classification=classification,
+        domain=disc.domain,
+        classification=disc.classification,
         contact_points=kx,
-        contact_sf=csf,
+        contact_sf=_rows(bsf, held) if held.any() else None,
         contact_weights=ba[held] if held.any() else None,
         contact_normals=bn[held] if held.any() else None,
-        contact_node=knode,
-        point_memberships=u_q,
+        contact_node=boundary.nearest_surface_node(kx, X, disc.surface) if held.any() else None,
+        point_memberships=disc.point_memberships,
+        discretisation=disc,
     )
