@@ -342,6 +342,19 @@ def _filled(given: dict, keys: dict, prefix: str, label) -> dict:
     return out
 
 
+def resolve_loading(table: dict, where: str = "loading") -> dict:
+    """A ``[loading]`` table given outside a case file (the Python API), checked as the case file's: unknown keys,
+    types, defaults, and the keys its type needs."""
+    if not isinstance(table, dict):
+        raise InputError(f"{where}: expected a table of the [loading] keys")
+    for key in table:
+        if key not in SCHEMA["loading"]:
+            raise InputError(f"{where}: unknown key loading.{_name(key)}")
+    ld = _filled(table, SCHEMA["loading"], where, lambda key: f"loading.{key}")
+    _check_loading(ld, where)
+    return ld
+
+
 def _check_loading(ld: dict, where: str) -> None:
     """Validate a resolved loading table (``[loading]`` or a stage's) in place; ``where`` names it in errors."""
     if ld["type"] == "craniotomy":
@@ -365,7 +378,7 @@ def _check_loading(ld: dict, where: str) -> None:
         raise InputError(f"{where}: type = {ld['type']!r}: use \"craniotomy\" or \"surface-displacements\"")
 
 
-STAGE_ACTIONS = ("loading", "resection", "gravity")
+STAGE_ACTIONS = ("loading", "resection", "gravity", "retraction")
 STANDARD_GRAVITY = 9.81  # m/s^2
 RESECTION_REGIONS = ("class", "sphere", "ellipsoid", "mask")
 
@@ -390,14 +403,12 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
         seen.add(name)
         where = f"{path}: [[stage]] {name!r}"
         for key in st:
-            if key not in ("name",) + STAGE_ACTIONS + ("retraction",):
+            if key not in ("name",) + STAGE_ACTIONS:
                 raise InputError(f"{where}: unknown key {_name(key)}")
         acts = [a for a in st if a != "name"]
         if len(acts) != 1:
             raise InputError(f"{where}: give exactly one action ({', '.join(STAGE_ACTIONS)}), got {acts or 'none'}")
         act = acts[0]
-        if act == "retraction":
-            raise InputError(f"{where}: {act} stages are not available in this version (use {', '.join(STAGE_ACTIONS)})")
         body = st[act]
         if not isinstance(body, dict):
             raise InputError(f"{where}: {act}: expected a table")
@@ -411,12 +422,45 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
             out.append({"name": name, "loading": ld})
         elif act == "gravity":
             out.append({"name": name, "gravity": _gravity(body, where)})
+        elif act == "retraction":
+            raise InputError(f"{where}: retraction stages are not available in this version")
         else:
             out.append({"name": name, "resection": _resection(body, where, names, base)})
         if k == 1 and act != "loading":
             raise InputError(f"{where}: the first stage must be a loading (the craniotomy opens the skull first)")
     case["stage"] = out
     case["loading"] = out[0]["loading"]
+
+
+RETRACTION_KEYS = {"centre": True, "normal": True, "height": True, "thickness": True, "depth": True, "direction": False,
+                   "axis": False, "width": False, "cut": False}  # key: required
+
+
+def _retraction(body: dict, where: str) -> dict:
+    """A retraction's blade, validated in form (its geometry against the image: pipeline.prepare_stages): centre,
+    normal, direction, axis (2 or 3 numbers), height, thickness, depth, width (numbers > 0, mm)."""
+    for key in body:
+        if key not in RETRACTION_KEYS:
+            raise InputError(f"{where}: retraction: unknown key {_name(key)}")
+    for key, required in RETRACTION_KEYS.items():
+        if required and key not in body:
+            raise InputError(f"{where}: retraction: {key}: required")
+    out = {}
+    for key in ("centre", "normal", "direction", "axis"):
+        if key in body:
+            if not isinstance(body[key], list):
+                raise InputError(f"{where}: retraction: {key}: expected an array of 2 or 3 numbers")
+            _numbers(f"{where}: retraction: {key}", body[key], (2, 3))
+            out[key] = [float(v) for v in body[key]]
+    for key in ("height", "thickness", "depth", "width"):
+        if key in body:
+            v = body[key]
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise InputError(f"{where}: retraction: {key} = {v!r}: must be a number > 0 (mm)")
+            out[key] = float(v)
+    if body.get("cut", False) is not False:
+        raise InputError(f"{where}: retraction: cut: opening a cut along the blade is not available in this version")
+    return out
 
 
 def _gravity(body: dict, where: str) -> dict:

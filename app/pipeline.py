@@ -205,6 +205,30 @@ def with_gravity(model: Model, gravity: dict | None) -> Model:
     return replace(model, loading=replace(model.loading, body=body))
 
 
+def retraction_blade(spec: dict, prepared: Prepared, brain: np.ndarray, where: str):
+    """The Blade of a resolved ``retraction`` table, checked against the brain as it is (``brain``: its voxels): it
+    may not start inside the brain, and its path must reach it."""
+    from fuzzy_mtled.preprocessing.blade import make_blade
+
+    image = prepared.image
+    d = image.dim
+    for key in ("centre", "normal", "direction", "axis"):
+        if key in spec and len(spec[key]) != d:
+            raise InputError(f"{where}: retraction: {key} = {spec[key]}: needs {d} values for this {d}D image")
+    blade = make_blade(spec["centre"], spec["normal"], spec["height"], spec["thickness"], spec["depth"],
+                       direction=spec.get("direction"), width=spec.get("width"), axis=spec.get("axis"),
+                       where=f"{where}: retraction")
+    x = image.origin + np.argwhere(brain) * image.spacing
+    tol = 0.5 * float(np.min(image.spacing))
+    inside = blade.distance(x, 0.0)[0] < -tol
+    if inside.any():
+        raise InputError(f"{where}: retraction: the blade starts inside the brain ({int(inside.sum())} voxels, e.g. at "
+                         f"{np.round(x[np.flatnonzero(inside)[0]], 2).tolist()} mm): start it in a cavity or outside the brain")
+    if not (blade.distance(x, 1.0)[0] < 0.0).any():
+        raise InputError(f"{where}: retraction: the blade's path (depth {np.linalg.norm(blade.motion):g} mm) never reaches the brain")
+    return blade
+
+
 def prepare_stages(case: dict, prepared: Prepared) -> list:
     """The models of ``case``'s stages after the first, each with its cumulative removed voxels: a list of
     (name, Model, removed (*image shape,) bool). A resection builds the brain without its voxels, held by the intact
@@ -215,12 +239,14 @@ def prepare_stages(case: dict, prepared: Prepared) -> list:
 
     stages = case.get("stage", [])[1:]
     removed = np.zeros(prepared.mask.shape, bool)
-    plans, ld, gravity = [], case["loading"], None
+    plans, ld, gravity, blades = [], case["loading"], None, []
     for st in stages:  # regions first: bad input is refused before the work
         where = f"[[stage]] {st['name']!r}"
         if "resection" in st:
             cut = check_removal(resection_region(case, prepared, st["resection"], where), prepared.mask & ~removed, where)
             removed = removed | cut
+        elif "retraction" in st:
+            blades.append(retraction_blade(st["retraction"], prepared, prepared.mask & ~removed, where))
         elif "gravity" in st:
             gravity = st["gravity"]
             if len(gravity["direction"]) != prepared.image.dim:
@@ -228,12 +254,17 @@ def prepare_stages(case: dict, prepared: Prepared) -> list:
                                  f"values for this {prepared.image.dim}D image")
         else:
             ld = st["loading"]
-        plans.append((st["name"], removed.copy(), ld, gravity, "gravity" in st))
+        plans.append((st["name"], removed.copy(), ld, gravity, "gravity" in st, blades[-1] if "retraction" in st else None))
     out = []
     base = last = prepared.model
-    for name, rem, ld, grav, same_brain in plans:
+    for name, rem, ld, grav, same_brain, blade in plans:
         if same_brain:  # the brain and its loading as they are: the model of the stage before, now under its weight
             model = with_gravity(last, grav)
+        elif blade is not None:  # the brain as it is, every surface node not loaded held off the blade
+            from fuzzy_mtled.preprocessing.model import with_loading
+
+            held = replace(last.loading, contact=last.surface & ~last.loading.loaded, blade=blade, initial=None)
+            model = with_loading(last.discretisation, held)
         else:
             model = with_gravity(_build(case, prepared.image, prepared.mask, base.classification, ld,
                                         removed=rem if rem.any() else None, skull=base.domain if rem.any() else None), grav)

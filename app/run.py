@@ -4,18 +4,17 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, displacement_field, pullback_field, warp_image
+from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, pullback_field
 
 from . import results
-from .pipeline import prepare, prepare_stages
 from .outputs import OutputFolder
 from .recording import Recorder
-from .runtime import generation, init_taichi, on_gpu
-from .solve import SolveFailed, check_strain_sampling, relax
+from .runtime import generation
+from .solve import SolveFailed
 
 OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz", "transform_itk.nii.gz", "model.vtu")
 STAGE_OUTPUTS = ("displacement.nii.gz", "warped.nii.gz")  # a staged case's, per stage in <stage name>/ (NIfTI-like inputs)
@@ -128,29 +127,10 @@ def solver_for(system, max_steps: int, precision: str):
     return solver
 
 
-def _relax_stage(model, sol_cfg, report, u0=None, name=None):
-    """One stage's relaxation of ``model`` (from nodal parameters ``u0``, or rest), with the strain check. A failure
-    of a named stage says which."""
-    from fuzzy_mtled.taichi_kernels.system import build_system
-
-    system = build_system(model, colour_contact=on_gpu())
-    solver = solver_for(system, sol_cfg["max_steps"], sol_cfg["precision"])
-    try:
-        run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"],
-                    progress=lambda *a: report(solver, *a), points=model.points, u0=u0)
-        check_strain_sampling(run, model)
-    except SolveFailed as exc:
-        if name is not None:
-            raise SolveFailed(f"stage {name!r}: {exc}", exc.result) from None
-        raise
-    return run
-
-
-def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
-    """The part of :func:`run_case` that runs with the recording open. ``stages``: the later stages'
-    (name, Model, removed) from pipeline.prepare_stages, each relaxed from the last one's equilibrium."""
-    from fuzzy_mtled.preprocessing.stages import transfer_state
-
+def _solve(case, case_text, folder, opened, rec, bar, t0):
+    """The part of :func:`run_case` that runs with the recording open: the opened case's stages solved
+    (api.OpenCase.solve), the recording fed as they go, then the outputs published."""
+    prepared = opened.prepared
     model = prepared.model
     sol_cfg = case["solver"]
     focus = None
@@ -161,6 +141,7 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
         rec.start(prepared.image.data, model.classification, focus)
     log_every = sol_cfg["log_every"]
     state = {"next_log": 0, "offset": 0, "model": model}  # offset: the steps of the stages before (one timeline)
+    staged = len(opened.plan()) > 1
 
     def peak_of(m):
         return float(np.linalg.norm(m.loading.prescribed, axis=1).max()) if m.loading.loaded.any() else None
@@ -177,70 +158,58 @@ def _solve(case, case_text, folder, prepared, rec, bar, t0, stages=()):
             state["next_log"] = step + log_every
         rec.flush()
 
-    t1 = time.perf_counter()
-    names = [st["name"] for st in case.get("stage", [])] or [None]
-    done = []  # per stage: (name, model, run, removed)
-    plan = [(names[0], model, np.zeros(prepared.mask.shape, bool))] + list(stages)
-    for k, (name, m, removed) in enumerate(plan):
-        u0 = None
-        if k:  # from the last stage's equilibrium; the load ramp starts from the displacement there
-            prev_model, prev_run = done[-1][1], done[-1][2]
-            same = m.nodes is prev_model.nodes  # a gravity stage: the same brain, its state as it is
-            u0 = prev_run.nodal.copy() if same else transfer_state(prev_model, prev_run.nodal, m)
-            m = replace(m, loading=replace(m.loading, initial=m.node_sf.interpolate(u0)))
+    def on_stage(k, name, m, steps_before):
+        state["offset"] = steps_before
         state["model"] = m
-        if rec is not None and len(plan) > 1:
+        if rec is not None and staged:
             rec.stage(k, name)
-        try:
-            run = _relax_stage(m, sol_cfg, report, u0, name if len(plan) > 1 else None)
-        except SolveFailed as exc:
-            if rec is not None:  # keep the last state beside the convergence curve
-                r = exc.result
-                rec.model(state["offset"] + r.steps, m.nodes, approximated_at_nodes(m, r.nodal), peak_of(m))
-            raise
-        done.append((name, m, run, removed))
-        state["offset"] += run.steps
+
+    t1 = time.perf_counter()
+    try:
+        sol = opened.solve(report=report, on_stage=on_stage)
+    except SolveFailed as exc:
+        if rec is not None:  # keep the last state beside the convergence curve
+            r, m = exc.result, state["model"]
+            rec.model(state["offset"] + r.steps, m.nodes, approximated_at_nodes(m, r.nodal), peak_of(m))
+        raise
     t_solve = time.perf_counter() - t1
-    model, run = done[-1][1], done[-1][2]
-    u_nodes = approximated_at_nodes(model, run.nodal)
-    field = displacement_field(model, run.nodal)
-    back = pullback_field(prepared.image.spacing, field)  # mm, deformed voxel centre -> its reference point
-    warped = warp_image(prepared.image.data, prepared.image.spacing, field, pullback=back, removed=done[-1][3])
+    last = sol.last
     if rec is not None:
-        rec.model(state["offset"], model.nodes, u_nodes, peak_of(model))
-        rec.finish(state["offset"], field, warped)
-    staged = None
-    if len(done) > 1:
-        staged = [dict(name=nm, model=m, run=r, removed=rm, node_displacement=approximated_at_nodes(m, r.nodal),
-                       field=displacement_field(m, r.nodal)) for nm, m, r, rm in done]
-        for st in staged:
-            st["warped"] = warp_image(prepared.image.data, prepared.image.spacing, st["field"],
-                                      pullback=pullback_field(prepared.image.spacing, st["field"]), removed=st["removed"])
+        rec.model(sol.steps, last.model.nodes, last.node_displacement, peak_of(last.model))
+        rec.finish(sol.steps, last.field, last.warped)
     if folder is not None:
-        run.seconds = time.perf_counter() - t0
-        _publish(folder, case_text, prepared.image, model, run, u_nodes, field, warped, back, done[-1][3], staged)
-    total = sum(r.steps for _, _, r, _ in done)
-    return run, t_solve, u_nodes, field, warped, total, model
+        last.run.seconds = time.perf_counter() - t0
+        publish(folder, case_text, prepared.image, sol.stages, staged)
+    return sol, t_solve
 
 
-def _publish(folder, case_text, image, model, run, u_nodes, field, warped, back, removed, staged) -> None:
-    """Write the run's outputs into ``folder``: all result files appear together, or none does
-    (outputs.OutputFolder.publish). They keep the input's voxel order and affine (Image.to_input); ``removed`` the
-    last stage's resected voxels, ``staged`` the stages' results (a staged case) or None."""
-    writers = {}
+def publish(folder, case_text, image, stages, staged: bool, extra=None) -> None:
+    """Write a solve's outputs into ``folder``: all result files appear together, or none does
+    (outputs.OutputFolder.publish). They keep the input's voxel order and affine (Image.to_input). ``stages``: the
+    api.StageResult of each stage (the last one's at the top level); ``staged``: also each stage's own
+    (``/stages/<k>``, a folder per stage); ``extra``: more {name: writer(path)}."""
+    last = stages[-1]
+    model, run, removed = last.model, last.run, last.removed
+    writers = dict(extra or {})
     if model.dim == 3 or image.input_affine is not None:  # a volume, or a single-slice NIfTI/NRRD file
         affine = image.output_affine
-        fld, wrp, bck = (as_volume(image.to_input(a), model.dim) for a in (field, warped, back))
+        back = pullback_field(image.spacing, last.field)  # mm, deformed voxel centre -> its reference point
+        fld, wrp, bck = (as_volume(image.to_input(a), model.dim) for a in (last.field, last.warped, back))
         writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, nifti_displacement(fld, removed, image), affine)
         writers["warped.nii.gz"] = lambda p: results.write_nifti(p, wrp, affine)
         writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, bck, affine)
-        for st in staged or ():  # each stage's in its own folder
-            sf, sw = as_volume(image.to_input(st["field"]), model.dim), as_volume(image.to_input(st["warped"]), model.dim)
-            writers[f"{st['name']}/displacement.nii.gz"] = (
-                lambda p, sf=sf, rm=st["removed"]: results.write_nifti(p, nifti_displacement(sf, rm, image), affine))
-            writers[f"{st['name']}/warped.nii.gz"] = lambda p, sw=sw: results.write_nifti(p, sw, affine)
-    writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, u_nodes, field, warped, image, staged)
-    writers["model.vtu"] = lambda p: results.write_vtu(p, model, u_nodes, run.nodal)
+        for st in stages if staged else ():  # each stage's in its own folder
+            sf, sw = as_volume(image.to_input(st.field), model.dim), as_volume(image.to_input(st.warped), model.dim)
+            writers[f"{st.name}/displacement.nii.gz"] = (
+                lambda p, sf=sf, rm=st.removed: results.write_nifti(p, nifti_displacement(sf, rm, image), affine))
+            writers[f"{st.name}/warped.nii.gz"] = lambda p, sw=sw: results.write_nifti(p, sw, affine)
+    per_stage = None
+    if staged:
+        per_stage = [dict(name=st.name, model=st.model, run=st.run, removed=st.removed,
+                          node_displacement=st.node_displacement, field=st.field, warped=st.warped) for st in stages]
+    writers["result.h5"] = lambda p: results.write_results(p, case_text, model, run, last.node_displacement, last.field,
+                                                           last.warped, image, per_stage)
+    writers["model.vtu"] = lambda p: results.write_vtu(p, model, last.node_displacement, run.nodal)
     folder.publish(writers)
 
 
@@ -264,42 +233,44 @@ def run_case(case: dict, case_text: str, out_dir: str, progress: bool = True, re
 
 
 def _run(case, case_text, folder, progress, recorder, memberships, t0, record=True, threads=None, connect=None) -> RunSummary:
+    from .api import prepared_case
+
     sol_cfg = case["solver"]
-    prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
-    stages = prepare_stages(case, prepared)
-    init_taichi(sol_cfg["arch"], sol_cfg["precision"], threads=threads)
-    model = prepared.model
+    opened = prepared_case(case, case_text, memberships, threads)  # all input validation, then Taichi
+    model = opened.prepared.model
     t_pre = time.perf_counter() - t0
     if folder is not None:
         folder.clean()
         # the recording's opening frames (the preoperative image and one per class, float32 slices) and the
         # blueprint's room: recording.Recorder.start
-        plane = int(np.prod(prepared.image.data.shape[:2]))
+        plane = int(np.prod(opened.image.data.shape[:2]))
         folder.require(4 * plane * (1 + len(model.classification.names)) + (64 << 10))
     own = recorder is None and folder is not None and record
     rec = Recorder(folder.file("recording.rrd"), model.dim, classes=model.classification.names,
                    tolerance=sol_cfg["tolerance"], connect=connect) if own else recorder
     bar = _Progress(sol_cfg["max_steps"], progress)
     try:  # whatever ends the run (failure, Ctrl-C, SIGTERM), the recording is flushed and closed
-        run, t_solve, u_nodes, field, warped, steps, model = _solve(case, case_text, folder, prepared, rec, bar, t0, stages)
+        sol, t_solve = _solve(case, case_text, folder, opened, rec, bar, t0)
     finally:
         bar.close()
         if rec is not None:
             rec.flush()
             if own:
                 rec.close()
+    last = sol.last
+    model, run, field = last.model, last.run, last.field
     mag = np.linalg.norm(field[model.domain.mask], axis=-1)  # the last stage's brain (a resection's voxels are gone)
     return RunSummary(
         nodes=model.n_nodes,
         integration_points=model.n_points,
-        steps=steps,
+        steps=sol.steps,
         converged=run.converged,
         peak_displacement_mm=float(mag.max()),
         mean_displacement_mm=float(mag.mean()),
         preprocess_s=t_pre,
         solve_s=t_solve,
         wall_s=time.perf_counter() - t0,
-        node_displacement=u_nodes,
+        node_displacement=last.node_displacement,
         field=field,
         nodal=run.nodal,
         max_change=run.max_change,

@@ -36,6 +36,8 @@ class Loading:
     initial: np.ndarray | None = None
     # (N, d) float64 Pa mm^(d-1): the nodal body force of gravity (body_force), a dead load; None: none
     body: np.ndarray | None = None
+    # a retraction's rigid blade (preprocessing.blade.Blade), held off every contact node, moved by the load ramp
+    blade: object | None = None
 
 
 def body_force(sf, weights: np.ndarray, density: float, acceleration, n_nodes: int) -> np.ndarray:

@@ -195,7 +195,7 @@ class FEModel:
     g0 = max(g(x), 0), the node's initial distance (zero on the skull), enforced by a smooth penalty."""
 
     def __init__(self, mesh: TriMesh, E, nu, skull: SplineField, loaded, prescribe, order: int = 2, penalty_factor: float = 1e3,
-                 eps: float = 1e-3):
+                 eps: float = 1e-3, blade=None):
         from skfem import Basis, ElementTriP1, ElementTriP2, ElementVector, MeshTri
 
         self.mesh = MeshTri(mesh.points.T.copy(), mesh.triangles.T.copy())
@@ -223,6 +223,10 @@ class FEModel:
         self.boundary = np.sort(bnodes).astype(np.int64)
         self._boundary_conditions(E, skull, loaded, prescribe, penalty_factor, eps)
         self.trace = None  # a callable(str) to follow the Newton iterations
+        # a rigid indenter (preprocessing.blade.Blade) moved with the load: every contact node is held off it by the
+        # same penalty as off the skull
+        self.blade = blade
+        self.fraction = 1.0  # the load fraction the blade is at
 
     def _boundary_conditions(self, E, skull, loaded, prescribe, penalty_factor, eps):
         """Split self.boundary into loaded and contact nodes; the contact's penalty parameters."""
@@ -278,6 +282,23 @@ class FEModel:
         g, n, H = self.skull.evaluate(x)
         return g - self.g0, n, H
 
+    def blade_gap(self, u):
+        """(g, grad g, Hess g) of every contact node against the blade at the current load fraction; g > 0
+        penetrates it (None without a blade)."""
+        if self.blade is None or not len(self.contact):
+            return None
+        x = self.X[self.contact] + u[self.node_dofs[self.contact]]
+        s, n, H = self.blade.distance(x, self.fraction)
+        return -s, -n, -H
+
+    def blade_force(self, sol: FESolution) -> np.ndarray:
+        """(2,) Pa mm (per mm of thickness): the force the brain exerts on the blade at ``sol``, the penalty's
+        reaction, sum k h'(g) grad g over the contact nodes."""
+        u = np.zeros(self.ndof)
+        u[self.node_dofs] = sol.displacement
+        g, n, _ = self.blade_gap(u)
+        return (self.penalty(g)[1][:, None] * n).sum(axis=0)
+
     def penalty(self, g):
         """The contact penalty k h(g) [Pa mm^2] and its first two derivatives, per contact node.
 
@@ -294,7 +315,9 @@ class FEModel:
 
     def energy(self, u) -> float:
         """Total potential [Pa mm^2]: strain energy plus contact penalty (inf when some J <= 0)."""
-        return self.strain_energy(u) + float(np.sum(self.penalty(self.gap(u)[0])[0]))
+        e = self.strain_energy(u) + float(np.sum(self.penalty(self.gap(u)[0])[0]))
+        b = self.blade_gap(u)
+        return e if b is None else e + float(np.sum(self.penalty(b[0])[0]))
 
     def assemble(self, u, stick_all: bool = False):
         """Gradient r [Pa mm] (ndof,) and Hessian K (sparse) of the total potential at displacement u.
@@ -327,6 +350,13 @@ class FEModel:
             rows = np.repeat(dofs, d, axis=1).ravel()
             cols = np.tile(dofs, (1, d)).ravel()
             K = K + sparse.coo_matrix((vals.ravel(), (rows, cols)), shape=K.shape)
+            b = self.blade_gap(u)
+            if b is not None:  # the blade's penalty, the same form (its actual stiffness also in a predictor)
+                g, n, H = b
+                _, f, kk = self.penalty(g)
+                np.add.at(r, dofs, f[:, None] * n)
+                vals = kk[:, None, None] * np.einsum("ni,nj->nij", n, n) + f[:, None, None] * H
+                K = K + sparse.coo_matrix((vals.ravel(), (rows, cols)), shape=K.shape)
         return r, K.tocsr()
 
     # penalty continuation: (k / E_max, eps [mm]) from soft to the final stiffness; Newton converges
@@ -353,6 +383,7 @@ class FEModel:
         try:
             while done < 1.0 - 1e-12:
                 s = min(1.0, done + inc)
+                self.fraction = s  # the blade moves with the load
                 ok, v, it, res = self._newton(u, D, free, s * target, max(tol, 1e-4), max_iter)
                 iters += it
                 if ok:
@@ -378,7 +409,10 @@ class FEModel:
                 u, prev = v, todo.pop(0)
         finally:
             self.k_pen, self.eps = final
+            self.fraction = 1.0
         g = self.gap(u)[0]
+        if self.blade is not None:
+            g = np.maximum(g, self.blade_gap(u)[0])
         return FESolution(
             displacement=u[self.node_dofs], nodes=self.X, strain_energy=self.strain_energy(u), load_steps=steps,
             newton_iterations=iters, max_penetration=float(np.max(g, initial=0.0)), residual=float(res), basis=self.basis,

@@ -1,0 +1,295 @@
+"""The Python API: a case opened once (image, classification, model, Taichi) and solved for one loading after
+another, each solve starting from the last one's equilibrium. ``mtled run`` is one :meth:`OpenCase.solve` and
+one :meth:`Solution.save`; docs/api.md shows the loop.
+
+    from fuzzy_mtled.app.api import open_case
+    m = open_case("case.toml")                             # everything before the first solve
+    r = m.solve()                                          # the case's loading (its stages)
+    r = m.solve(surface_displacements=(points, vectors))   # a new measurement, from r's equilibrium
+    r.save("out/update")
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from fuzzy_mtled.preprocessing import Image, InputError, Model
+from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, displacement_field, pullback_field, warp_image
+from fuzzy_mtled.preprocessing.model import default_node_spacing, with_loading
+
+from .case import dumps, load_case, resolve_loading
+from .pipeline import Prepared, loading_spec, prepare, prepare_stages
+from .solve import Relaxation, SolveFailed, check_strain_sampling, relax
+
+LOADING_CSV = "surface_displacements.csv"  # a solve's in-memory surface displacements, saved beside its results
+
+
+@dataclass
+class StageResult:
+    """One stage's equilibrium: its model, relaxation, the voxels removed up to it, and its fields."""
+
+    name: str | None
+    model: Model
+    run: Relaxation
+    removed: np.ndarray  # (*image shape,) bool, voxels resected up to this stage
+    node_displacement: np.ndarray  # (N, d) float64 mm, approximated at the nodes
+    field: np.ndarray  # (*image shape, d) float64 mm, at every voxel centre (0 outside the brain)
+    warped: np.ndarray  # (*image shape,) float64, the image in the predicted configuration (0 in a cavity)
+
+
+@dataclass
+class Solution:
+    """What one solve predicts: its stages' results (one for an unstaged case), the last one's in front."""
+
+    case: dict  # the resolved case this solve answers (its loading)
+    case_text: str  # that case as TOML (result.h5's ``case``)
+    image: Image
+    stages: list  # of StageResult, in order
+    seconds: float  # wall time of the solve (all its stages)
+    loading_table: np.ndarray | None = None  # (n, 2d) mm: in-memory surface displacements (saved as LOADING_CSV)
+
+    @property
+    def last(self) -> StageResult:
+        return self.stages[-1]
+
+    @property
+    def model(self) -> Model:
+        return self.last.model
+
+    @property
+    def node_displacement(self) -> np.ndarray:
+        """(N, d) mm at the last stage's nodes."""
+        return self.last.node_displacement
+
+    @property
+    def field(self) -> np.ndarray:
+        """(*image shape, d) mm on the image's grid (the last stage)."""
+        return self.last.field
+
+    @property
+    def warped(self) -> np.ndarray:
+        """(*image shape,): the image warped to the predicted configuration (the last stage)."""
+        return self.last.warped
+
+    @property
+    def converged(self) -> bool:
+        return all(st.run.converged for st in self.stages)
+
+    @property
+    def steps(self) -> int:
+        """Dynamic-relaxation steps over all stages."""
+        return sum(st.run.steps for st in self.stages)
+
+    @property
+    def convergence(self) -> np.ndarray:
+        """(steps,) mm: max |u^{n+1} - u^n| per step, the stages one after another (paper Figure 10)."""
+        return np.concatenate([st.run.max_change for st in self.stages])
+
+    def save(self, out_dir: str) -> list[str]:
+        """Write the outputs of ``mtled run`` (docs/formats.md) but the recording into ``out_dir``: all appear
+        together or none does, and a folder another run is writing is refused (OutputError). A solve with in-memory
+        surface displacements also writes them as LOADING_CSV, which the saved case names. Returns the names
+        written."""
+        from .outputs import OutputFolder
+        from .run import OUTPUTS, STAGE_OUTPUTS, case_inputs, publish
+
+        staged = len(self.stages) > 1
+        names = [n for n in OUTPUTS if n != "recording.rrd"]
+        names += [f"{st.name}/{n}" for st in self.stages for n in STAGE_OUTPUTS] if staged else []
+        extra = {}
+        case_text = self.case_text
+        if self.loading_table is not None:
+            names.append(LOADING_CSV)
+            d = self.model.dim
+            header = ",".join(["x", "y", "z"][:d] + ["ux", "uy", "uz"][:d])
+            extra[LOADING_CSV] = lambda p: np.savetxt(p, self.loading_table, delimiter=",", header=header, comments="")
+            case = _with_path(self.case, os.path.join(os.path.abspath(out_dir), LOADING_CSV))
+            case_text = dumps(case)
+        folder = OutputFolder(out_dir, tuple(names), case_inputs(self.case))
+        with folder.claim():
+            folder.clean()
+            self.last.run.seconds = self.seconds
+            publish(folder, case_text, self.image, self.stages if staged else self.stages[:1], staged, extra)
+        return [n for n in names if os.path.exists(os.path.join(out_dir, n))]
+
+
+def _with_path(case: dict, path: str) -> dict:
+    """``case`` with its (last) loading's CSV path set to ``path``."""
+    case = dict(case)
+    case["loading"] = dict(case["loading"], path=path)
+    if "stage" in case:
+        stages = [dict(s) for s in case["stage"]]
+        for s in reversed(stages):
+            if "loading" in s:
+                s["loading"] = dict(s["loading"], path=path)
+                break
+        case["stage"] = stages
+    return case
+
+
+class OpenCase:
+    """A case prepared once: its image, classification and models (of every stage), with Taichi started. Each
+    :meth:`solve` starts from the last one's equilibrium unless asked not to, and reuses the compiled kernels
+    where the model's layout is the same (a new craniotomy depth; the same surface points moved again)."""
+
+    def __init__(self, case: dict, case_text: str, prepared: Prepared, stages: list):
+        self.case, self.case_text = case, case_text
+        self.prepared = prepared
+        self.stages = stages  # the later stages' (name, Model, removed), pipeline.prepare_stages
+        self.last: Solution | None = None
+
+    @property
+    def image(self) -> Image:
+        return self.prepared.image
+
+    def plan(self) -> list:
+        """The case's stages as (name, Model, removed): the first stage (or the whole unstaged case) first."""
+        names = [st["name"] for st in self.case.get("stage", [])] or [None]
+        return [(names[0], self.prepared.model, np.zeros(self.prepared.mask.shape, bool))] + list(self.stages)
+
+    def solve(self, surface_displacements=None, loading: dict | None = None, from_rest: bool = False,
+              report=None, on_stage=None) -> Solution:
+        """Solve, and keep the equilibrium for the next solve.
+
+        With neither ``surface_displacements`` nor ``loading``: the case's own loading (a staged case: all its
+        stages, in order). ``surface_displacements`` = (points (n, d) mm, vectors (n, d) mm), or ``loading`` (a
+        ``[loading]`` table: a craniotomy's keys, or a surface-displacement CSV ``path``): that loading on the brain
+        of the last stage (after a resection, the resected brain), in place of the case's. The solve starts from the
+        last solve's equilibrium on the same brain, or from rest (``from_rest``, or the first solve; a staged case's
+        first stage always from rest). ``report(solver, first, mc, est, window)``: the relaxation's progress;
+        ``on_stage(index, name, model, steps_before)``: a stage begins. Raises InputError (bad loading) or SolveFailed (a stage did
+        not converge, named)."""
+        t0 = time.perf_counter()
+        if surface_displacements is not None or loading is not None:
+            case, model, table = self._loaded(surface_displacements, loading)
+            plan = [(self.plan()[-1][0], model, self.plan()[-1][2])]
+        else:
+            case, table = self.case, None
+            plan = self.plan()
+        prev = self.last.last if (self.last is not None and not from_rest) else None
+        staged = len(plan) > 1
+        done = []
+        for k, (name, m, removed) in enumerate(plan):
+            before = done[-1] if done else (prev if prev is not None and prev.model.nodes is m.nodes else None)
+            u0 = None
+            if before is not None:  # from the equilibrium before; the load ramp starts from the displacement there
+                u0 = _transferred(before, m)
+                m = replace(m, loading=replace(m.loading, initial=m.node_sf.interpolate(u0)))
+            if on_stage is not None:
+                on_stage(k, name, m, sum(st.run.steps for st in done))
+            run = relax_model(m, case["solver"], report, u0, name if staged else None)
+            done.append(self._result(name, m, run, removed))
+        text = self.case_text if case is self.case else dumps(case)
+        sol = Solution(case=case, case_text=text, image=self.image, stages=done, seconds=time.perf_counter() - t0,
+                       loading_table=table)
+        self.last = sol
+        return sol
+
+    def _loaded(self, surface_displacements, loading):
+        """(case, model, table) for a new loading on the last stage's brain."""
+        if surface_displacements is not None and loading is not None:
+            raise InputError("give surface_displacements or loading, not both")
+        base = self.plan()[-1][1]
+        if base.discretisation is None:
+            raise InputError("this model was built without its discretisation: it cannot take a new loading")
+        d = base.dim
+        node_spacing = float(self.case["discretisation"].get("node_spacing") or default_node_spacing(d))
+        table = None
+        if surface_displacements is not None:
+            pts, vec = (np.asarray(a, np.float64) for a in surface_displacements)
+            if pts.ndim != 2 or pts.shape[1] != d or vec.shape != pts.shape:
+                raise InputError(f"surface_displacements: expected two (n, {d}) arrays of points and vectors in mm")
+            if not (np.isfinite(pts).all() and np.isfinite(vec).all()):
+                raise InputError("surface_displacements: non-finite value")
+            table = np.concatenate([pts, vec], axis=1)
+            spec = {"type": "surface-displacements", "points": pts, "vectors": vec, "match_distance": node_spacing,
+                    "path": "surface_displacements"}
+            ld = {"type": "surface-displacements", "path": LOADING_CSV}
+        else:
+            ld = resolve_loading(loading)
+            if ld.get("path"):
+                ld["path"] = os.path.abspath(ld["path"])
+            spec = loading_spec(ld, node_spacing, d)
+        model = with_loading(base.discretisation, spec, self.case["contact"]["skull"] == "rigid")
+        if base.loading.body is not None:  # a gravity stage's weight stays on the brain
+            model = replace(model, loading=replace(model.loading, body=base.loading.body))
+        return _replace_loading(self.case, ld), model, table
+
+    def _result(self, name, model, run, removed) -> StageResult:
+        field = displacement_field(model, run.nodal)
+        sp = self.image.spacing
+        warped = warp_image(self.image.data, sp, field, pullback=pullback_field(sp, field), removed=removed)
+        return StageResult(name=name, model=model, run=run, removed=removed,
+                           node_displacement=approximated_at_nodes(model, run.nodal), field=field, warped=warped)
+
+
+def _replace_loading(case: dict, ld: dict) -> dict:
+    """``case`` whose loading (a staged case: the last loading stage's) is ``ld``."""
+    case = dict(case, loading=ld)
+    if "stage" in case:
+        stages = [dict(s) for s in case["stage"]]
+        for s in reversed(stages):
+            if "loading" in s:
+                s["loading"] = ld
+                break
+        case["stage"] = stages
+    return case
+
+
+def _transferred(before: StageResult, model: Model) -> np.ndarray:
+    """(N, d): ``before``'s equilibrium as nodal parameters of ``model`` (the same nodes: as they are)."""
+    from fuzzy_mtled.preprocessing.stages import transfer_state
+
+    if model.nodes is before.model.nodes:
+        return before.run.nodal.copy()
+    return transfer_state(before.model, before.run.nodal, model)
+
+
+def relax_model(model: Model, sol_cfg: dict, report=None, u0=None, name=None) -> Relaxation:
+    """One relaxation of ``model`` (from nodal parameters ``u0``, or rest) with the strain check, on the last
+    solver where its layout fits (no compilation) or a new one. A failure of a named stage says which."""
+    from fuzzy_mtled.taichi_kernels.system import build_system
+
+    from .run import solver_for
+    from .runtime import on_gpu
+
+    system = build_system(model, colour_contact=on_gpu())
+    solver = solver_for(system, sol_cfg["max_steps"], sol_cfg["precision"])
+    progress = None if report is None else (lambda *a: report(solver, *a))
+    try:
+        run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"],
+                    progress=progress, points=model.points, u0=u0)
+        check_strain_sampling(run, model)
+    except SolveFailed as exc:
+        if name is not None:
+            raise SolveFailed(f"stage {name!r}: {exc}", exc.result) from None
+        raise
+    return run
+
+
+def demo_case(three_d: bool = False, stages: bool = False) -> str:
+    """The path of an embedded demo case (``mtled demo``'s: 2D, ``three_d``, in ``stages``)."""
+    from .cli import demo_case_path
+
+    return demo_case_path(three_d, stages)
+
+
+def open_case(path: str, overrides=(), memberships: np.ndarray | None = None, threads: int | None = None) -> OpenCase:
+    """Read and prepare the case file ``path`` (``overrides``: ``section.key=value`` strings, as ``--set``) and start
+    Taichi: everything before the first solve. ``memberships`` (C, *image shape) replaces the fuzzy classification.
+    Raises InputError naming what is wrong."""
+    case, text = load_case(path, overrides)
+    return prepared_case(case, text, memberships, threads)
+
+
+def prepared_case(case: dict, case_text: str, memberships=None, threads=None) -> OpenCase:
+    """:func:`open_case` from a resolved case (load_case's)."""
+    from .runtime import init_taichi
+
+    prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
+    stages = prepare_stages(case, prepared)
+    init_taichi(case["solver"]["arch"], case["solver"]["precision"], threads=threads)
+    return OpenCase(case, case_text, prepared, stages)

@@ -1,0 +1,65 @@
+"""The Python API: a case opened once and solved again, warm; the documented example runs."""
+import os
+import re
+
+import numpy as np
+import pytest
+
+from fuzzy_mtled.preprocessing import InputError
+
+DOC = os.path.join(os.path.dirname(__file__), "..", "docs", "api.md")
+
+
+def test_the_documented_example_runs_and_saves_the_outputs_of_a_run(tmp_path, monkeypatch, taichi_f64):
+    """docs/api.md's example as written: its second solve starts warm and its folder holds a run's outputs with the
+    in-memory surface displacements, which the saved case names (result.h5 reads back through the case file)."""
+    import h5py
+
+    from fuzzy_mtled.app.case import load_case
+
+    code = re.search(r"```python\n(.*?)```", open(DOC).read(), re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    scope = {}
+    exec(compile(code, DOC, "exec"), scope)
+    r, r2 = scope["r"], scope["r2"]
+    assert r.converged and r2.converged and r2.steps < r.steps
+    out = tmp_path / "out" / "api-example"
+    assert {"result.h5", "model.vtu", "displacement.nii.gz", "surface_displacements.csv"} <= set(os.listdir(out))
+    with h5py.File(out / "result.h5") as f:
+        text = f.attrs["case"]
+        np.testing.assert_array_equal(f["nodes/displacement"][...], r2.node_displacement)
+    (tmp_path / "again.toml").write_text(text)
+    case, _ = load_case(str(tmp_path / "again.toml"))
+    assert case["loading"]["path"] == str(out / "surface_displacements.csv")
+
+
+def test_a_warm_solve_equals_a_solve_from_rest_and_takes_fewer_steps(taichi_f64):
+    """The demo's craniotomy 10 % deeper (the same loaded nodes: the kernels of the first solve), from the first
+    solve's equilibrium and from rest, both to 0.001 mm: the same answer within 0.005 mm, the warm one in fewer
+    steps (measured 0.00008 mm; 650 against 725 steps; at the default tolerance 375 against 600, 0.012 mm apart)."""
+    from fuzzy_mtled.app.api import demo_case, open_case
+
+    m = open_case(demo_case(), ["solver.tolerance=0.001"])
+    first = m.solve()
+    deeper = dict(m.case["loading"], depth=1.1 * m.case["loading"]["depth"])
+    warm = m.solve(loading=deeper)
+    cold = m.solve(loading=deeper, from_rest=True)
+    assert warm.converged and cold.converged and warm.steps < cold.steps
+    assert np.abs(warm.node_displacement - cold.node_displacement).max() <= 0.005
+    assert np.linalg.norm(warm.node_displacement, axis=1).max() > 1.05 * np.linalg.norm(first.node_displacement, axis=1).max()
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(surface_displacements=(np.zeros((3, 3)), np.zeros((3, 3)))), "expected two (n, 2) arrays"),
+    (dict(surface_displacements=(np.zeros((3, 2)), np.full((3, 2), np.nan))), "non-finite value"),
+    (dict(loading={"type": "craniotomy", "depth": 2.0}), "centre is required"),
+    (dict(loading={"type": "craniotomy", "centre": [0.0, 0.0], "speed": 1.0}), "unknown key loading.speed"),
+    (dict(loading={"type": "craniotomy"}, surface_displacements=(np.zeros((1, 2)), np.ones((1, 2)))), "not both"),
+])
+def test_a_bad_loading_raises_one_line_naming_it(kwargs, message, taichi_f64):
+    from fuzzy_mtled.app.api import demo_case, open_case
+
+    m = open_case(demo_case())
+    with pytest.raises(InputError) as err:
+        m.solve(**kwargs)
+    assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
