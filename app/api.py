@@ -178,6 +178,8 @@ class OpenCase:
             if before is not None:  # from the equilibrium before; the load ramp starts from the displacement there
                 u0 = _transferred(before, m)
                 m = replace(m, loading=replace(m.loading, initial=m.node_sf.interpolate(u0)))
+            if m.loading.blade is not None:
+                _check_blade_start(m, u0, name)
             if on_stage is not None:
                 on_stage(k, name, m, sum(st.run.steps for st in done))
             run = relax_model(m, case["solver"], report, u0, name if staged else None)
@@ -239,6 +241,18 @@ def _replace_loading(case: dict, ld: dict) -> dict:
     return case
 
 
+def _check_blade_start(model: Model, u0, name) -> None:
+    """InputError when a retraction's blade starts inside the brain as the stages before left it (prepare_stages
+    checks the preoperative brain; the stages before move it)."""
+    pts = model.contact_points
+    x = pts if u0 is None else pts + model.contact_sf.interpolate(u0)
+    s, _, _ = model.loading.blade.distance(x, 0.0)
+    tol = 0.5 * float(np.min(model.domain.spacing))
+    if (s < -tol).any():
+        raise InputError(f"[[stage]] {name!r}: retraction: the blade starts inside the brain as the stages before leave it "
+                         f"(at {np.round(x[int(np.argmin(s))], 2).tolist()} mm, {-float(s.min()):.2f} mm deep): move its centre")
+
+
 def _transferred(before: StageResult, model: Model) -> np.ndarray:
     """(N, d): ``before``'s equilibrium as nodal parameters of ``model`` (the same nodes: as they are)."""
     from fuzzy_mtled.preprocessing.stages import transfer_state
@@ -263,6 +277,8 @@ def relax_model(model: Model, sol_cfg: dict, report=None, u0=None, name=None) ->
         run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"],
                     progress=progress, points=model.points, u0=u0)
         check_strain_sampling(run, model)
+        if model.loading.blade is not None:
+            run.blade_force = blade_force(solver, system, run.nodal)
     except SolveFailed as exc:
         if name is not None:
             raise SolveFailed(f"stage {name!r}: {exc}", exc.result) from None
@@ -275,6 +291,16 @@ def demo_case(three_d: bool = False, stages: bool = False) -> str:
     from .cli import demo_case_path
 
     return demo_case_path(three_d, stages)
+
+
+def blade_force(solver, system, nodal: np.ndarray) -> np.ndarray:
+    """(d,) Pa mm^(d-1): the force of the brain on the blade at the solver's last step, the contact reactions
+    (TLEDSolver.contact_reactions) of the patches the blade holds (reference.blade_patches)."""
+    from fuzzy_mtled.taichi_kernels import reference
+
+    held, _ = reference.blade_patches(system, nodal, 1.0)
+    patch = np.repeat(np.arange(len(held)), np.diff(system.gptr))
+    return solver.contact_reactions()[held[patch]].sum(axis=0)
 
 
 def open_case(path: str, overrides=(), memberships: np.ndarray | None = None, threads: int | None = None) -> OpenCase:

@@ -423,7 +423,7 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
         elif act == "gravity":
             out.append({"name": name, "gravity": _gravity(body, where)})
         elif act == "retraction":
-            raise InputError(f"{where}: retraction stages are not available in this version")
+            out.append({"name": name, "retraction": _retraction(body, where)})
         else:
             out.append({"name": name, "resection": _resection(body, where, names, base)})
         if k == 1 and act != "loading":
@@ -432,13 +432,13 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
     case["loading"] = out[0]["loading"]
 
 
-RETRACTION_KEYS = {"centre": True, "normal": True, "height": True, "thickness": True, "depth": True, "direction": False,
+RETRACTION_KEYS = {"centre": True, "normal": True, "height": True, "thickness": True, "depth": True, "path": False,
                    "axis": False, "width": False, "cut": False}  # key: required
 
 
 def _retraction(body: dict, where: str) -> dict:
     """A retraction's blade, validated in form (its geometry against the image: pipeline.prepare_stages): centre,
-    normal, direction, axis (2 or 3 numbers), height, thickness, depth, width (numbers > 0, mm)."""
+    normal, path, axis (2 or 3 numbers), height, thickness, depth, width (numbers > 0, mm)."""
     for key in body:
         if key not in RETRACTION_KEYS:
             raise InputError(f"{where}: retraction: unknown key {_name(key)}")
@@ -446,7 +446,7 @@ def _retraction(body: dict, where: str) -> dict:
         if required and key not in body:
             raise InputError(f"{where}: retraction: {key}: required")
     out = {}
-    for key in ("centre", "normal", "direction", "axis"):
+    for key in ("centre", "normal", "path", "axis"):
         if key in body:
             if not isinstance(body[key], list):
                 raise InputError(f"{where}: retraction: {key}: expected an array of 2 or 3 numbers")

@@ -150,7 +150,7 @@ def _build(case: dict, image: Image, mask: np.ndarray, classification, ld: dict,
         refine_band=float(dis["refine_band"]) if "refine_band" in dis else None,
         surface_smoothing=float(dis["surface_smoothing"]),
         surface_fairing=bool(dis["surface_fairing"]),
-        loading=loading_spec(ld, spacing, image.dim, hold=any("gravity" in st for st in case.get("stage", ()))),
+        loading=loading_spec(ld, spacing, image.dim, hold=any("gravity" in st or "retraction" in st for st in case.get("stage", ()))),
         contact=case["contact"]["skull"] == "rigid",
         removed=removed,
         skull=skull,
@@ -212,11 +212,11 @@ def retraction_blade(spec: dict, prepared: Prepared, brain: np.ndarray, where: s
 
     image = prepared.image
     d = image.dim
-    for key in ("centre", "normal", "direction", "axis"):
+    for key in ("centre", "normal", "path", "axis"):
         if key in spec and len(spec[key]) != d:
             raise InputError(f"{where}: retraction: {key} = {spec[key]}: needs {d} values for this {d}D image")
     blade = make_blade(spec["centre"], spec["normal"], spec["height"], spec["thickness"], spec["depth"],
-                       direction=spec.get("direction"), width=spec.get("width"), axis=spec.get("axis"),
+                       path=spec.get("path"), width=spec.get("width"), axis=spec.get("axis"),
                        where=f"{where}: retraction")
     x = image.origin + np.argwhere(brain) * image.spacing
     tol = 0.5 * float(np.min(image.spacing))
@@ -263,7 +263,8 @@ def prepare_stages(case: dict, prepared: Prepared) -> list:
         elif blade is not None:  # the brain as it is, every surface node not loaded held off the blade
             from fuzzy_mtled.preprocessing.model import with_loading
 
-            held = replace(last.loading, contact=last.surface & ~last.loading.loaded, blade=blade, initial=None)
+            held = replace(last.loading, contact=last.surface & ~last.loading.loaded, blade=blade, initial=None,
+                           skull=case["contact"]["skull"] == "rigid")
             model = with_loading(last.discretisation, held)
         else:
             model = with_gravity(_build(case, prepared.image, prepared.mask, base.classification, ld,

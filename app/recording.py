@@ -143,7 +143,7 @@ class Recorder:
         if dim == 3:  # world millimetres are RAS: x right, y anterior, z superior (up)
             self.rec.log(f"{prefix}model", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         else:  # rerun's 2D views draw +y downwards; the image views show anterior up: the same by a mirror, the data in mm
-            for name in ("nodes", "displacement"):
+            for name in ("nodes", "displacement", "blade"):
                 self.rec.log(f"{prefix}model/{name}", rr.Transform3D(mat3x3=[[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]]), static=True)
 
     def _img(self, name, volume, depth=False, static=False):
@@ -188,6 +188,12 @@ class Recorder:
         else:
             self.rec.log(f"{self.prefix}model/nodes", rr.Points3D(nodes, colors=colors, radii=0.8))
             self.rec.log(f"{self.prefix}model/displacement", rr.Arrows3D(origins=nodes, vectors=displacement, colors=colors))
+
+    def blade(self, step: int, edges: np.ndarray):
+        """A retraction's blade at ``step``: the edges (k, 2, d) mm of its box (Blade.box) under ``model/blade``."""
+        self.rec.set_time("step", sequence=step)
+        strips = rr.LineStrips2D(edges, colors=[(230, 230, 230)]) if self.dim == 2 else rr.LineStrips3D(edges, colors=[(230, 230, 230)])
+        self.rec.log(f"{self.prefix}model/blade", strips)
 
     def stage(self, index: int, name: str):
         """A staged run's stage ``index`` (from 0) begins: the timeline ``stage`` and its name under ``stage``."""

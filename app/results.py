@@ -41,6 +41,11 @@ def write_text(path: str, text: str) -> None:
     os.replace(tmp, path)
 
 
+def blade_size(blade) -> np.ndarray:
+    """(d,) mm: a blade's thickness, height and (3D) width, along its frame's rows."""
+    return np.concatenate([[2 * blade.radius], 2 * blade.half + 2 * blade.radius])
+
+
 def write_results(path: str, case_text: str, model, run, node_displacement, field, warped, image=None, stages=None) -> None:
     """Write result.h5; ``run`` is an app.solve.Relaxation; ``field``, ``warped`` and the memberships on the
     canonical grid, written in the voxel order of ``image`` (a preprocessing Image: its ``to_input``), whose
@@ -93,6 +98,13 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
                 ds(f"{g}/removed", own(st["removed"]), "1")
                 ds(f"{g}/convergence/max_displacement_change", st["run"].max_change, "mm")
                 ds(f"{g}/convergence/estimated_error", st["run"].estimated_error, "mm")
+                blade = st["model"].loading.blade
+                if blade is not None:  # a retraction: its blade at the end of the path, and the brain's force on it
+                    d = st["model"].dim
+                    ds(f"{g}/blade/centre", blade.centre_at(1.0), "mm")
+                    ds(f"{g}/blade/frame", blade.frame, "1")
+                    ds(f"{g}/blade/size", blade_size(blade), "mm")
+                    ds(f"{g}/blade/force", 1e-6 * st["run"].blade_force, "N" if d == 3 else "N/mm")
                 f[g].attrs["name"] = st["name"]
                 f[g].attrs["converged"] = bool(st["run"].converged)
                 f[g].attrs["steps"] = int(st["run"].steps)

@@ -10,6 +10,8 @@ import numpy as np
 
 from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, pullback_field
 
+from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
+
 from . import results
 from .outputs import OutputFolder
 from .recording import Recorder
@@ -155,6 +157,8 @@ def _solve(case, case_text, folder, opened, rec, bar, t0):
         m = state["model"]
         if step >= state["next_log"]:
             rec.model(step, m.nodes, approximated_at_nodes(m, solver.displacement()), peak_of(m))
+            if m.loading.blade is not None:  # where the load ramp has moved it
+                rec.blade(step, m.loading.blade.box(load_ramp(first + len(mc), sol_cfg["ramp_steps"])))
             state["next_log"] = step + log_every
         rec.flush()
 
@@ -176,6 +180,8 @@ def _solve(case, case_text, folder, opened, rec, bar, t0):
     last = sol.last
     if rec is not None:
         rec.model(sol.steps, last.model.nodes, last.node_displacement, peak_of(last.model))
+        if last.model.loading.blade is not None:
+            rec.blade(sol.steps, last.model.loading.blade.box(1.0))
         rec.finish(sol.steps, last.field, last.warped)
     if folder is not None:
         last.run.seconds = time.perf_counter() - t0

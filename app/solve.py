@@ -173,6 +173,8 @@ class Relaxation:
     dt: float = math.nan  # s, the (fictitious) time step the run used
     lambda_max: float = math.nan  # 1/s^2, the largest-eigenvalue bound the time step was set for
     strain_ratio: float = math.nan  # strain_sampling_ratio of the final state (set by check_strain_sampling)
+    # (d,) Pa mm^(d-1): a retraction's force of the brain on its blade at equilibrium (api.blade_force); None: no blade
+    blade_force: np.ndarray | None = None
 
 
 class Damping:

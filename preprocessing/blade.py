@@ -32,6 +32,16 @@ class Blade:
         """(d,) mm: the plate's centre at load factor ``ramp`` (0 the start, 1 the end of the path)."""
         return self.centre + float(ramp) * self.motion
 
+    def box(self, ramp: float = 1.0) -> np.ndarray:
+        """(2^(d-1) d, 2, d) mm: the edges of the plate's bounding box (thickness x height [x width]) at ``ramp``, as
+        segments (a drawing of the blade)."""
+        d = self.dim
+        half = np.concatenate([[self.radius], self.half + self.radius])
+        signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * d, indexing="ij")).reshape(d, -1).T  # (2^d, d)
+        corners = self.centre_at(ramp) + (signs * half) @ self.frame
+        edges = [(i, j) for i in range(len(signs)) for j in range(i + 1, len(signs)) if np.sum(signs[i] != signs[j]) == 1]
+        return np.stack([corners[[i, j]] for i, j in edges])
+
     def distance(self, x: np.ndarray, ramp: float = 1.0):
         """(s, grad s, Hess s) of the signed distance s (n,) mm to the blade's surface at ``ramp`` (< 0 inside), with
         its gradient (n, d) and Hessian (n, d, d) [1/mm] (the core's clamped directions and the normal curve; zero
@@ -51,12 +61,13 @@ class Blade:
         return dist - self.radius, g, Hw
 
 
-def make_blade(centre, normal, height: float, thickness: float, depth: float, direction=None, width: float | None = None,
+def make_blade(centre, normal, height: float, thickness: float, depth: float, path=None, width: float | None = None,
                axis=None, where: str = "retraction") -> Blade:
     """The blade of a retraction stage: a plate centred at ``centre`` (d,) mm, its faces normal to ``normal``,
-    ``height`` mm along ``axis`` (2D: default the in-plane perpendicular of the normal; 3D: required, made
-    perpendicular to the normal), ``width`` mm along normal x axis (3D only), ``thickness`` mm; moved by ``depth``
-    mm along ``direction`` (default the normal)."""
+    ``height`` mm along ``axis`` (made perpendicular to the normal; default: in 2D the in-plane perpendicular of the
+    normal, in 3D the image axis most perpendicular to it), ``width`` mm along normal x axis (3D; a 2D blade spans
+    the slice, and its width is not used), ``thickness`` mm; moved by ``depth`` mm along ``path`` (a direction;
+    default the normal)."""
     centre = np.asarray(centre, np.float64)
     d = len(centre)
     nrm = np.asarray(normal, np.float64)
@@ -64,13 +75,11 @@ def make_blade(centre, normal, height: float, thickness: float, depth: float, di
         raise InputError(f"{where}: normal = {list(np.atleast_1d(normal))}: needs {d} values, not all zero, for this {d}D image")
     nrm = nrm / np.linalg.norm(nrm)
     if d == 2:
-        if width is not None:
-            raise InputError(f"{where}: width: a 2D blade has no width (plane strain: it spans the slice's thickness)")
         ax = np.array([-nrm[1], nrm[0]]) if axis is None else np.asarray(axis, np.float64)
     else:
-        if axis is None or width is None:
-            raise InputError(f"{where}: a 3D blade needs axis (its height's direction) and width")
-        ax = np.asarray(axis, np.float64)
+        if width is None:
+            raise InputError(f"{where}: width: required for a 3D blade")
+        ax = np.eye(3)[int(np.argmin(np.abs(nrm)))] if axis is None else np.asarray(axis, np.float64)
     if ax.shape != (d,):
         raise InputError(f"{where}: axis: needs {d} values for this {d}D image")
     ax = ax - (ax @ nrm) * nrm
@@ -85,8 +94,8 @@ def make_blade(centre, normal, height: float, thickness: float, depth: float, di
     if min(extents) < thickness:
         raise InputError(f"{where}: thickness = {thickness} mm exceeds the blade's height or width")
     half = np.array([0.5 * (e - thickness) for e in extents])
-    way = nrm if direction is None else np.asarray(direction, np.float64)
+    way = nrm if path is None else np.asarray(path, np.float64)
     if way.shape != (d,) or not np.linalg.norm(way) > 0:
-        raise InputError(f"{where}: direction: needs {d} values, not all zero, for this {d}D image")
+        raise InputError(f"{where}: path: needs {d} values, not all zero, for this {d}D image")
     return Blade(centre=centre, frame=np.array(rows), half=half, radius=0.5 * float(thickness),
                  motion=float(depth) * way / np.linalg.norm(way))

@@ -38,6 +38,7 @@ class Loading:
     body: np.ndarray | None = None
     # a retraction's rigid blade (preprocessing.blade.Blade), held off every contact node, moved by the load ramp
     blade: object | None = None
+    skull: bool = True  # the contact nodes are held by the skull too (False: by the blade only, [contact] skull = "none")
 
 
 def body_force(sf, weights: np.ndarray, density: float, acceleration, n_nodes: int) -> np.ndarray:

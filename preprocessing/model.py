@@ -123,7 +123,8 @@ class Model:
     contact_sf: mls.ShapeFunctions | None = field(default=None)  # at contact_points, values only
     contact_weights: np.ndarray | None = field(default=None)  # (K,) float64 mm^(d-1), length / area of each contact point's element
     contact_normals: np.ndarray | None = field(default=None)  # (K,) float64, outward unit normal of each contact point's element
-    contact_node: np.ndarray | None = field(default=None)  # (K,) int64, the contact node nearest each contact point (its patch)
+    # (K,) int64, each contact point's patch: the contact node nearest it (a model with a blade: the point itself)
+    contact_node: np.ndarray | None = field(default=None)
     point_memberships: np.ndarray | None = field(default=None)  # (Q, C) float64, memberships at the integration points (eq. 12)
     # the loading-independent part it was built from (with_loading puts a new loading on it); None: built by hand
     discretisation: "Discretisation | None" = field(default=None, repr=False)
@@ -435,7 +436,7 @@ def with_loading(disc: Discretisation, loading=None, contact: bool = True) -> Mo
     else:
         raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
     if not contact:
-        ld = boundary.Loading(ld.loaded, ld.prescribed, np.zeros_like(ld.contact), ld.centre)
+        ld = replace(ld, contact=np.zeros_like(ld.contact))
     bx, bsf, ba, bn = disc.boundary_points, disc.boundary_sf, disc.boundary_weights, disc.boundary_normals
     bva = ba[:, None] * bn
     # the loaded part of the surface is integrated on the loaded nodes, where its reactions act (lumped_boundary);
@@ -473,7 +474,9 @@ def with_loading(disc: Discretisation, loading=None, contact: bool = True) -> Mo
         contact_sf=_rows(bsf, held) if held.any() else None,
         contact_weights=ba[held] if held.any() else None,
         contact_normals=bn[held] if held.any() else None,
-        contact_node=boundary.nearest_surface_node(kx, X, disc.surface) if held.any() else None,
+        # one patch per contact node; with a blade, whose edge may fall anywhere, one per contact point
+        contact_node=(np.arange(len(kx)) if ld.blade is not None else boundary.nearest_surface_node(kx, X, disc.surface))
+        if held.any() else None,
         point_memberships=disc.point_memberships,
         discretisation=disc,
     )

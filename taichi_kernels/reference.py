@@ -47,8 +47,17 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
     return u + corr / sys.mass[:, None]
 
 
+def blade_gaps(sys: System, x: np.ndarray, ramp: float) -> tuple[np.ndarray, np.ndarray]:
+    """(p (K,) mm, out (K, d)): how far points x (K, d) lie inside the blade at load factor ``ramp`` (> 0 inside;
+    -inf without a blade) and the unit direction out of it."""
+    if sys.blade is None:
+        return np.full(len(x), -np.inf), np.zeros_like(x)
+    s, n, _ = sys.blade.distance(x, ramp)
+    return -s, n
+
+
 def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, lam: np.ndarray | None = None,
-                    flag: np.ndarray | None = None, normals: np.ndarray | None = None) -> np.ndarray:
+                    flag: np.ndarray | None = None, normals: np.ndarray | None = None, ramp: float = 1.0) -> np.ndarray:
     """Frictionless rigid skull on approximated positions (see system.py): one projected Gauss-Seidel pass over the
     contact patches in order. Patch g's mean gap g_g = sum_b w_b (d(x_b) - off_b) (d: the multilinear distance)
     sets its accumulated correction lam_g = max(lam_g + g_g, 0) [mm], and its points' parameters move by the
@@ -56,7 +65,8 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
     default: the reference normals), through ``kcoef``. ``lam`` (G,) carries the corrections between the passes of one step (updated in
     place; default: zeros). Only the patches flagged in ``near`` (G,) bool are swept (default: all). ``flag`` (G,)
     bool, the step's first pass: every patch is visited, flag[g] set to whether its mean gap lies within
-    CONTACT_MARGIN of the skull when its turn comes or its lam (the last step's) is positive, and lam zeroed."""
+    CONTACT_MARGIN of the skull when its turn comes or its lam (the last step's) is positive, and lam zeroed. A
+    blade (System.blade, at load factor ``ramp``) counts where a point lies further into it than into the skull."""
     G = len(sys.knode)
     if G == 0:
         return u
@@ -67,13 +77,15 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
     for g in range(G):
         if near is not None and not near[g]:
             continue
-        gap, moves = 0.0, []
+        gap, deepest, moves = 0.0, -np.inf, []
         for b in range(sys.gptr[g], sys.gptr[g + 1]):
             sl = slice(sys.kptr[b], sys.kptr[b + 1])
             x = sys.kx[b] + sys.kphi[sl] @ u[sys.kidx[sl]]
             c = ((x - sys.sdf_origin) / sys.sdf_spacing)[:, None]
             gap += sys.kw[b] * (ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[b])
+            deepest = max(deepest, blade_gaps(sys, x[None], ramp)[0][0])
             moves.append((sl, normals[b]))
+        gap = max(gap, deepest)  # the skull's mean gap, or the blade's deepest point
         if flag is not None:
             flag[g] = gap > -CONTACT_MARGIN or lam[g] > 0.0
             lam[g] = 0.0
@@ -101,10 +113,11 @@ def contact_positions(sys: System, u: np.ndarray) -> np.ndarray:
     return x
 
 
-def contact_gaps(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def contact_gaps(sys: System, u: np.ndarray, ramp: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(gap (K,) mm, normal (K, d)) at the contact points' approximated positions: signed distance beyond
     the allowed level (<= 0 where the skull holds) and the unit skull normal, both as the kernel samples
-    them (multilinear distance; multilinear interpolant of the central-difference gradient)."""
+    them (multilinear distance; multilinear interpolant of the central-difference gradient). With ``ramp``, the blade
+    there too: a point's gap is the larger, its normal into whichever it is (the direction its corrections take)."""
     d = sys.dim
     if len(sys.kx) == 0:
         return np.zeros(0), np.zeros((0, d))
@@ -112,14 +125,38 @@ def contact_gaps(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     c = ((contact_positions(sys, u) - sys.sdf_origin) / sys.sdf_spacing).T
     gap = ndimage.map_coordinates(grid, c, order=1, mode="nearest") - sys.koff
     n = np.stack([ndimage.map_coordinates(g, c, order=1, mode="nearest") for g in np.gradient(grid, *sys.sdf_spacing)], 1)
-    return gap, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    if ramp is not None and sys.blade is not None:
+        pen, out = blade_gaps(sys, contact_positions(sys, u), ramp)
+        on = pen > gap
+        gap, n = np.where(on, pen, gap), np.where(on[:, None], -out, n)
+    return gap, n
 
 
-def contact_normals(sys: System, u: np.ndarray, near: np.ndarray, normals: np.ndarray) -> None:
+def blade_patches(sys: System, u: np.ndarray, ramp: float) -> tuple[np.ndarray, np.ndarray]:
+    """(held (G,) bool, away (G, d)): the patches whose deepest point lies further into the blade than the patch
+    (its mean) into the skull, and the unit direction out of the blade at that point."""
+    G = len(sys.knode)
+    if sys.blade is None or G == 0:
+        return np.zeros(G, bool), np.zeros((G, sys.dim))
+    skull, _ = contact_gaps(sys, u)
+    pen, out = blade_gaps(sys, contact_positions(sys, u), ramp)
+    patch = np.repeat(np.arange(G), np.diff(sys.gptr))
+    mean = np.bincount(patch, weights=sys.kw * skull, minlength=G)
+    held, away = np.zeros(G, bool), np.zeros((G, sys.dim))
+    for g in range(G):
+        b = sys.gptr[g] + int(np.argmax(pen[sys.gptr[g]:sys.gptr[g + 1]]))
+        held[g], away[g] = pen[b] > mean[g], out[b]
+    return held, away
+
+
+def contact_normals(sys: System, u: np.ndarray, near: np.ndarray, normals: np.ndarray, ramp: float = 1.0) -> None:
     """Set ``normals`` (K, d) of the points of the patches flagged ``near`` (G,) to the unit skull normal at their
     approximated positions (the multilinear interpolant of the distance field's central-difference gradient)."""
     _, n = contact_gaps(sys, u)
     patch = np.repeat(np.arange(len(sys.knode)), np.diff(sys.gptr))
+    held, away = blade_patches(sys, u, ramp)
+    n = np.where(held[patch][:, None], -away[patch], n)  # a blade's patch moves out of it as one
     sel = near[patch]
     normals[sel] = n[sel]
 
@@ -140,7 +177,7 @@ def relaxation_step(sys: System, u_prev, u, alpha: float, beta: float, ramp: flo
         for p in range(CONTACT_PASSES):
             first = sweep == 0 and p == 0
             u_new = project_contact(sys, u_new, None if first else near, lam=lam, flag=near if first else None,
-                                    normals=normals)
+                                    normals=normals, ramp=ramp)
     if normals is not None and step % NORMALS_EVERY == 0:
-        contact_normals(sys, u_new, near, normals)
+        contact_normals(sys, u_new, near, normals, ramp)
     return u_new, f, J, float(np.abs(u_new - u).max())

@@ -108,7 +108,7 @@ def _layout(s: System, max_steps: int, precision: str, on_cpu: bool, serial_pair
     noff = np.concatenate([[0], np.cumsum(nhi - nlo + 1)])
     sizes = (s.dim, N, Q, nnz, len(s.bnode), len(s.bidx), len(s.cnode), len(s.cb), len(s.knode), len(s.kx), len(s.kidx),
              len(s.sdf))
-    key = (precision, on_cpu, int(max_steps), sizes, chunks, fused, serial_volume, serial_contact, int(noff[-1]),
+    key = (precision, on_cpu, int(max_steps), sizes, s.blade is not None, chunks, fused, serial_volume, serial_contact, int(noff[-1]),
            colours, n_colours if colours else 0)
     return Layout(serial_surface=bool(on_cpu), serial_volume=serial_volume, serial_contact=serial_contact, chunks=chunks,
                   fused=fused, colours=colours, n_colours=n_colours, cut=cut, nlo=nlo, nhi=nhi, noff=noff, key=key)
@@ -199,6 +199,11 @@ class TLEDSolver:
         # the colour sweep: the colours' starts, padded with n_g to whole launches of COLOURS_PER_LAUNCH
         self.kcol = field(i32, -(-self.n_colours // COLOURS_PER_LAUNCH) * COLOURS_PER_LAUNCH + 1)
         self.knear = field(i32, self.n_g)  # contact patch within CONTACT_MARGIN of the skull this step
+        # a retraction's blade (System.blade): its centre at the start, its motion over the ramp, its frame (rows:
+        # normal, height, width), the core's half-extents (0 along the normal) and its radius
+        self.has_blade = s.blade is not None
+        self.bl_c0, self.bl_mv, self.bl_half = field(ti.f64, d), field(ti.f64, d), field(ti.f64, d)
+        self.bl_R, self.bl_r = field(ti.f64, (d, d)), field(ti.f64, 1)
         # the distance grid cell each contact point was in at the last scan, and a sink for the loads that bring
         # those cells back into the cache before the scan (_prefetch_cells)
         self.kcell = field(i32, self.n_k)
@@ -268,6 +273,11 @@ class TLEDSolver:
                      "sdf_shape", "sdf_origin", "sdf_spacing"):
             self._load(getattr(self, name), getattr(s, name))
         self._load(self.ainv, s.ainv if self.n_b else np.zeros((d, 1, 1)))
+        if s.blade is not None:
+            b = s.blade
+            for f, a in ((self.bl_c0, b.centre), (self.bl_mv, b.motion), (self.bl_half, np.concatenate([[0.0], b.half])),
+                         (self.bl_R, b.frame), (self.bl_r, [b.radius])):
+                f.from_numpy(np.asarray(a, np.float64))
         self._ramps_loaded = None
         self.reset()
 
@@ -324,6 +334,7 @@ class TLEDSolver:
         launch's Python and dispatch was a fifth of the 2D demo's step (measured here). Otherwise two
         launches per step."""
         ramps = [float(r) for r in ramps]
+        self.beta = float(beta)  # the last step's, for contact_reactions
         n = self.step_index
         if n + len(ramps) > self.max_steps:
             raise RuntimeError("step limit of the history buffer reached")
@@ -455,7 +466,7 @@ class TLEDSolver:
         return x
 
     @ti.func
-    def _contact_patch(self, g, o, scan: ti.template()):
+    def _contact_patch(self, g, o, scan: ti.template(), ramp):
         """Contact patch g's projection in state slot o (see _constraints): its mean gap sum_b w_b gap_b over its
         points' approximated positions, then one projected Gauss-Seidel update of its correction,
         lam <- max(lam + gap, 0), whose change moves each point's supporting parameters along the skull normal at
@@ -465,6 +476,9 @@ class TLEDSolver:
         that pass either: its correction starts at 0 and its gap is negative.) Why the held ones: the step's later
         passes and its second essential-BC projection can move a patch by more than the margin, and a held patch
         left out would meet the skull only every other step and chatter (0.1 mm a step on an oblique 3D block).
+
+        With a blade, a patch's gap is the larger of its mean gap to the skull and its deepest point's gap to the
+        blade: a blade's edge may fall inside a patch, whose mean would let the points under the edge into it.
 
         A patch whose correction is 0 and whose mean gap lies below the pass's threshold (0; -CONTACT_MARGIN in the
         scan) stays where it is, and is not near in the scan. Its points' gaps are bounded without a lookup from
@@ -482,13 +496,19 @@ class TLEDSolver:
                 held = self.klam[g] > 0.0
                 self.klam[g] = 0.0
             bound = ti.cast(0.0, ti.f64)
+            deepest = ti.cast(-1e30, ti.f64)  # the blade: its patch's deepest point (exact, no bound needed)
             for b in range(b0, b1):
                 x = self._contact_position(b, o)
                 self.kxc[b] = x
                 e = self.kglook[b]
                 for a in ti.static(range(d)):
                     e += self.sdf_slope[a] * ti.abs(x[a] - self.kxlook[b][a])
+                if ti.static(self.has_blade):
+                    pen, _out = self._blade_gap(x, ramp)
+                    deepest = ti.max(deepest, pen)
                 bound += self.kw[b] * e
+            if ti.static(self.has_blade):
+                bound = ti.max(bound, deepest)
             threshold = -CONTACT_MARGIN if ti.static(scan) else 0.0
             look = True
             if not held and self.klam[g] == 0.0 and bound < threshold - ti.static(LOOKUP_SLACK[self.precision]):
@@ -506,6 +526,8 @@ class TLEDSolver:
                     if ti.static(scan):
                         self.kcell[b] = self._sdf_cell(x)
                     gap += self.kw[b] * gb
+                if ti.static(self.has_blade):  # the skull's mean gap, or the blade's deepest point
+                    gap = ti.max(gap, deepest)
                 if ti.static(scan):
                     self.knear[g] = 1 if gap > -CONTACT_MARGIN or held else 0
                 dl = ti.max(self.klam[g] + gap, 0.0) - self.klam[g]
@@ -530,23 +552,39 @@ class TLEDSolver:
         for _sweep in ti.static(range(PROJECTION_SWEEPS)):
             self._ebc_body(o, ramp)
             for _pass in ti.static(range(CONTACT_PASSES)):
-                self._contact_pass(o, ti.static(_sweep == 0 and _pass == 0))
+                self._contact_pass(o, ti.static(_sweep == 0 and _pass == 0), ramp)
         if step % ti.static(NORMALS_EVERY) == 0:
-            self._contact_normals(o)
+            self._contact_normals(o, ramp)
         self._change_body(step, c, o)
 
     @ti.func
-    def _contact_normals(self, o):
+    def _contact_normals(self, o, ramp):
         """The skull normal at each point of the near patches at the end of the step (slot o), the direction of
-        its corrections in the next NORMALS_EVERY steps (see _contact_patch)."""
+        its corrections in the next NORMALS_EVERY steps (see _contact_patch); for a patch whose deepest point lies
+        further into the blade than the patch into the skull, the blade's normal at that point, for all its points."""
         d = ti.static(self.d)
         ti.loop_config(serialize=self.serial_contact)  # each patch writes its own points' normals: any order
         for g in range(ti.static(self.n_g)):
             if self.knear[g] != 0:
+                blade = False
+                away = ti.Vector([0.0] * d, dt=ti.f64)
+                if ti.static(self.has_blade):  # a patch the blade holds (see _contact_patch) moves out of it as one
+                    deepest, mean = ti.cast(-1e30, ti.f64), ti.cast(0.0, ti.f64)
+                    for b in range(self.gptr[g], self.gptr[g + 1]):
+                        x = self._contact_position(b, o)
+                        val, _n = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
+                        mean += self.kw[b] * ti.cast(val - self.koff[b], ti.f64)
+                        pen, out = self._blade_gap(x, ramp)
+                        if pen > deepest:
+                            deepest, away = pen, out
+                    blade = deepest > mean
                 for b in range(self.gptr[g], self.gptr[g + 1]):
                     x = self._contact_position(b, o)
                     _val, n = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
-                    self.kn[b] = ti.cast(n / ti.max(n.norm(), 1e-30), ti.f64)
+                    nb = ti.cast(n / ti.max(n.norm(), 1e-30), ti.f64)
+                    if blade:
+                        nb = -away
+                    self.kn[b] = nb
 
     @ti.func
     def _ebc_body(self, o, ramp):
@@ -584,7 +622,7 @@ class TLEDSolver:
                 u[o, j][a] += acc / mass[j]
 
     @ti.func
-    def _contact_pass(self, o, scan: ti.template()):
+    def _contact_pass(self, o, scan: ti.template(), ramp):
         """One pass of the frictionless rigid-skull contact over the patches, in index order (Gauss-Seidel: each
         patch sees the corrections of the patches before it): serially, or the pairs of blocks of
         contact_schedule two at a time (they share no parameter, so this is still Gauss-Seidel in index order),
@@ -598,16 +636,34 @@ class TLEDSolver:
         if ti.static(self.serial_contact):  # one thread: the same order in one loop (a third of the code
             ti.loop_config(serialize=True)  # to compile, or to load from the cache: 0.5 s of the demo)
             for g in range(n_g):
-                self._contact_patch(g, o, scan)
+                self._contact_patch(g, o, scan, ramp)
         else:
             for level in ti.static(range(CONTACT_LEVELS)):
                 ti.loop_config(block_dim=1)
                 for h in range(2):
                     for g in range(self.ksplit[2 * level + h], self.ksplit[2 * level + h + 1]):
-                        self._contact_patch(g, o, scan)
+                        self._contact_patch(g, o, scan, ramp)
             ti.loop_config(serialize=True)
             for g in range(self.ksplit[2 * CONTACT_LEVELS], n_g):
-                self._contact_patch(g, o, scan)
+                self._contact_patch(g, o, scan, ramp)
+
+    @ti.func
+    def _blade_gap(self, x, ramp):
+        """(p, out): how far x [mm] lies inside the blade at load factor ``ramp``, p = r - |x - core(x)| (> 0
+        inside; preprocessing/blade.py), and the unit direction out of it there (world axes)."""
+        d = ti.static(self.d)
+        q = ti.Vector([0.0] * d, dt=ti.f64)  # x's offset from its nearest core point, in the blade's frame
+        for a in ti.static(range(d)):
+            t = ti.cast(0.0, ti.f64)
+            for c in ti.static(range(d)):
+                t += self.bl_R[a, c] * (x[c] - self.bl_c0[c] - ti.cast(ramp, ti.f64) * self.bl_mv[c])
+            q[a] = t - ti.min(ti.max(t, -self.bl_half[a]), self.bl_half[a])
+        dist = q.norm()
+        out = ti.Vector([0.0] * d, dt=ti.f64)
+        for c in ti.static(range(d)):
+            for a in ti.static(range(d)):
+                out[c] += self.bl_R[a, c] * q[a]
+        return self.bl_r[0] - dist, out / ti.max(dist, 1e-30)
 
     @ti.func
     def _sdf_cell(self, x):
@@ -661,22 +717,22 @@ class TLEDSolver:
         self._ebc_body(o, ramp)
 
     @ti.kernel
-    def _contact_colours(self, o: ti.i32, first: ti.i32, scan: ti.template()):
+    def _contact_colours(self, o: ti.i32, first: ti.i32, scan: ti.template(), ramp: float):
         """Colours first .. first + COLOURS_PER_LAUNCH - 1 of a coloured model (system.contact_colours), one
         after the other, each colour's points at once (they share no parameter: the same result as sweeping
         them in index order). One launch holds several colours (each its own parallel loop) so that a pass
         costs ~n_colours / COLOURS_PER_LAUNCH launches, not n_colours."""
         for cc in ti.static(range(COLOURS_PER_LAUNCH)):
             for g in range(self.kcol[first + cc], self.kcol[first + cc + 1]):
-                self._contact_patch(g, o, scan)
+                self._contact_patch(g, o, scan, ramp)
 
     @ti.kernel
     def _change(self, step: ti.i32, c: ti.i32, o: ti.i32):
         self._change_body(step, c, o)
 
     @ti.kernel
-    def _normals(self, o: ti.i32):
-        self._contact_normals(o)
+    def _normals(self, o: ti.i32, ramp: float):
+        self._contact_normals(o, ramp)
 
     def _constraints_coloured(self, step: int, c: int, o: int, ramp: float):
         """_constraints for the colour sweep: the same projections in the same order, from the host."""
@@ -684,9 +740,9 @@ class TLEDSolver:
             self._ebc(o, ramp)
             for p in range(CONTACT_PASSES):
                 for first in range(0, self.n_colours, COLOURS_PER_LAUNCH):
-                    self._contact_colours(o, first, sweep == 0 and p == 0)
+                    self._contact_colours(o, first, sweep == 0 and p == 0, ramp)
         if step % NORMALS_EVERY == 0:
-            self._normals(o)
+            self._normals(o, ramp)
         self._change(step, c, o)
 
     @ti.func
@@ -749,6 +805,21 @@ class TLEDSolver:
         else:
             self._forces_update(min(self.step_index, self.max_steps - 1), p, c, o, fs, 0.0, 0.0)
         return self.f.to_numpy()[fs][: self.sys.n_nodes].astype(np.float64)
+
+    def contact_reactions(self) -> np.ndarray:
+        """(Kc, d) Pa mm^(d-1): the force on the skull or blade at each contact point in the last step (in the
+        System's patch order). A patch's correction dl [mm] of a step stands for the force dl / (beta D_g) (the
+        step's update moves a parameter by beta f / m, and the mass-metric projection spreads dl over its
+        parameters with weights summing to D_g), shared by its points by their weights along their normals; at
+        equilibrium it balances the internal forces there."""
+        s = self.sys
+        G, K = len(s.knode), len(s.kx)
+        if G == 0:
+            return np.zeros((0, s.dim))
+        lam = self.klam.to_numpy()[:G].astype(np.float64)
+        patch = np.repeat(np.arange(G), np.diff(s.gptr))
+        per = lam / (getattr(self, "beta", np.nan) * np.maximum(s.kD, 1e-300))
+        return per[patch][:, None] * s.kw[:, None] * self.kn.to_numpy()[:K].astype(np.float64)
 
     def forces(self) -> np.ndarray:
         """(N, d): the nodal forces f(u^n) (internal plus body) of the last step."""

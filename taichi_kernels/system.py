@@ -110,6 +110,9 @@ class System:
     sdf_shape: np.ndarray  # (d,) int32
     sdf_origin: np.ndarray  # (d,) mm
     sdf_spacing: np.ndarray  # (d,) mm
+    # a retraction's rigid blade (preprocessing/blade.py: Blade), held off every contact point like the skull; None
+    blade: object | None
+    kD: np.ndarray  # (G,) each patch's D_g (contact_groups): its correction of dl [mm] is a force dl / (beta D_g)
     # the time step, and the nodal shape functions
     dt: float  # s
     lam_max: float  # 1/s^2, bound on the largest eigenvalue of M^-1 K
@@ -268,6 +271,9 @@ def contact_colours(Phi) -> tuple[np.ndarray, np.ndarray]:
     return perm, starts
 
 
+SKULL_OFF = 1e20  # mm: the allowed skull distance of a contact point that only a blade holds (finite in f32)
+
+
 def build_system(model, mass_scaling: bool = True, safety: float = 1.1, components: np.ndarray | None = None,
                  colour_contact: bool = False) -> System:
     """The solver's arrays for ``model``. ``components`` (N, d) bool, optional: which displacement components
@@ -331,6 +337,8 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     kcoef = kw[rows] * PhiK.data / (mass[PhiK.indices] * np.maximum(D[perm], 1e-300)[gsorted[rows]])
     contact = gnode[perm].astype(np.int32)
     koff = np.maximum(model.domain.skull_distance(kx), 0.0) if len(kx) else np.zeros(0)
+    if not model.loading.skull:  # held by a blade only: the skull never reaches them
+        koff = koff + SKULL_OFF
     return System(
         dim=d,
         n_nodes=N,
@@ -374,6 +382,8 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         sdf_shape=np.array(model.domain.skull.shape, np.int32),
         sdf_origin=model.domain.sdf_origin,
         sdf_spacing=model.domain.spacing,
+        blade=model.loading.blade,
+        kD=np.asarray(D, np.float64)[perm] if G else np.zeros(0),
         dt=dt,
         lam_max=(2.0 / (dt * safety)) ** 2,
         aptr=node_phi.indptr.astype(np.int32),

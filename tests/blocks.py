@@ -162,3 +162,16 @@ def write_rotation_case(folder, dim: int, radius: float, spacing: float, angle: 
     with open(path, "w") as f:
         f.write("\n".join(lines) + "\n")
     return path, centre, R
+
+
+def outline(surface) -> np.ndarray:
+    """(n, 2) mm: a 2D model's smooth surface (closed segments) as a counter-clockwise polygon."""
+    nxt = {int(a): int(b) for a, b in surface.elements}
+    first = int(surface.elements[0, 0])
+    chain, cur = [first], nxt[first]
+    while cur != first:
+        chain.append(cur)
+        cur = nxt[cur]
+    poly = surface.vertices[chain]
+    area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    return poly if area > 0 else poly[::-1]

@@ -232,7 +232,7 @@ def test_the_embedded_cases_resolve_from_the_package():
         case, _ = load_case(demo_case_path(three_d))
         assert os.path.isfile(case["image"]["path"]) and os.path.dirname(case["image"]["path"]) == os.path.dirname(demo_case_path(three_d))
         staged, _ = load_case(demo_case_path(three_d, stages=True))  # `mtled demo --stages`: the same case in stages
-        assert [s["name"] for s in staged["stage"]] == ["craniotomy", "resection"]
+        assert [s["name"] for s in staged["stage"]] == ["craniotomy", "resection", "retraction"]
         assert staged["loading"] == case["loading"] and staged["image"] == case["image"]
     assert load_case(demo_case_path(True))[0]["discretisation"]["node_spacing"] == 4.0
 

@@ -111,6 +111,41 @@ def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel, ste
     assert not far or (bound < -CONTACT_MARGIN).sum() >= 5
 
 
+def _blade_block(shape=(20, 14, 0)):
+    """The 40 x 28 mm block of block_model, its bottom face held, every other surface node held off the skull and off
+    a blade (12 x 2 mm) that starts on the middle of the top face and is pushed 2 mm down into it."""
+    from fuzzy_mtled.preprocessing.blade import make_blade
+    from fuzzy_mtled.preprocessing.model import with_loading
+
+    loading = dict(face_loading({"shape": shape}, {(1, 0): [0.0, 0.0]}), hold=True)
+    m = block_model(shape=shape, loading=loading, cell_size=1.0)  # 4 points per node: no spurious mode to excite
+    top = m.nodes[:, 1].max()
+    blade = make_blade([23.0, top + 1.0], [0.0, -1.0], 12.0, 2.0, 2.0)
+    return with_loading(m.discretisation, replace(m.loading, contact=m.surface & ~m.loading.loaded, blade=blade))
+
+
+def test_steps_against_a_moving_blade_match_the_reference(taichi_f64):
+    """Sixty steps of a blade pushed into a block, kernel against NumPy: the points it presses take its gap and
+    its normals (the larger of the skull's and the blade's), the blade moving with the load ramp."""
+    from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+
+    m = _blade_block()
+    s = build_system(m)
+    assert s.blade is not None
+    sol = TLEDSolver(s, 100)
+    u_prev = u = np.zeros(m.nodes.shape)
+    lam, normals = np.zeros(len(s.knode)), s.kn0.copy()
+    held = 0
+    for n in range(60):
+        ramp = load_ramp(n, 40)
+        sol.step(0.95, 0.5 * s.dt**2, ramp)
+        u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp, lam, normals, n)[0]
+        held = max(held, int((reference.blade_gaps(s, reference.contact_positions(s, u), ramp)[0] > -1e-9).sum()))
+    assert held >= 4 and m.node_sf.interpolate(u)[:, 1].min() < -0.5  # the blade held points and pressed them in
+    np.testing.assert_allclose(sol.displacement(), u, rtol=0, atol=1e-10 * np.abs(u).max())
+
+
 def test_distance_grid_slopes_bound_the_interpolated_distance():
     """sdf_slopes: |f(x) - f(y)| <= sum_a L_a |x_a - y_a| for the distance grid's multilinear interpolant f
     (clamped at the border, as the kernel samples it), for pairs inside the grid, outside it and across cells; and

@@ -18,7 +18,7 @@ from fuzzy_mtled.app.case import load_case
 from fuzzy_mtled.app.pipeline import prepare
 from fuzzy_mtled.app.run import run_case
 from fuzzy_mtled.app.solve import SolveFailed
-from tests.blocks import Block, rotation, write_block_case
+from tests.blocks import Block, outline, rotation, write_block_case
 
 # (dimension, rotation angles [deg], box size [mm], voxel [mm]): axis-aligned, rotated in-plane, about oblique axes
 BLOCKS = {
@@ -152,17 +152,6 @@ def test_a_cube_at_ten_percent_strain_in_its_faired_skull_converges(tmp_path, ta
     assert converged and err.mean() <= 0.1 and err.max() <= 0.45, (err.mean(), err.max())
 
 
-def _outline(surface) -> np.ndarray:
-    """(n, 2) mm: a 2D model's smooth surface (closed segments) as a counter-clockwise polygon."""
-    nxt = {int(a): int(b) for a, b in surface.elements}
-    first = int(surface.elements[0, 0])
-    chain, cur = [first], nxt[first]
-    while cur != first:
-        chain.append(cur)
-        cur = nxt[cur]
-    poly = surface.vertices[chain]
-    area = 0.5 * np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
-    return poly if area > 0 else poly[::-1]
 
 
 @pytest.mark.slow
@@ -184,7 +173,7 @@ def test_confined_compression_agrees_with_fe_on_the_same_smooth_surface(tmp_path
     _, X, u, converged = _run(path, tmp_path / "confined-out")
     assert converged
     dom = model.domain
-    mesh = curve_mesh(Anatomy(brain=_outline(dom.surface), ventricles=(), tumour_centre=block.centre, tumour_radius=2.0), 4.0, 0.5)
+    mesh = curve_mesh(Anatomy(brain=outline(dom.surface), ventricles=(), tumour_centre=block.centre, tumour_radius=2.0), 4.0, 0.5)
     tree = cKDTree(block.loaded_points(0.5 * voxel, 2 * voxel))
     fem = FEModel(mesh, [0.0] + [3000.0] * 3, [0.3] + [0.49] * 3, SplineField(dom.skull, dom.sdf_origin, dom.spacing),
                   lambda x: tree.query(x)[0] <= voxel, block.exact, order=2)

@@ -57,7 +57,13 @@ def test_stages_resolve_and_survive_the_trip_through_their_own_toml(tmp_path):
     (STAGES + '[[stage]]\nname = "x"\nresection = { sphere = { centre = [0.0, 0.0] } }\n', "expected { centre = [...], radius = ... }"),
     (STAGES + '[[stage]]\nname = "x"\nresection = { sphere = { centre = [0.0, 0.0], radius = 2.0 }, class = "tumour" }\n',
      "give exactly one region"),
-    (STAGES + '[[stage]]\nname = "x"\nretraction = { depth = 6.0 }\n', "retraction stages are not available"),
+    (STAGES + '[[stage]]\nname = "x"\nretraction = { depth = 6.0 }\n', "retraction: centre: required"),
+    (STAGES + '[[stage]]\nname = "x"\nretraction = { centre = [0.0, 0.0], normal = [1.0, 0.0], height = 9.0, thickness = 2.0, '
+     'depth = 3.0, speed = 1.0 }\n', "retraction: unknown key speed"),
+    (STAGES + '[[stage]]\nname = "x"\nretraction = { centre = [0.0, 0.0], normal = [1.0, 0.0], height = 9.0, thickness = 0.0, '
+     'depth = 3.0 }\n', "thickness = 0.0: must be a number > 0"),
+    (STAGES + '[[stage]]\nname = "x"\nretraction = { centre = [0.0, 0.0], normal = [1.0, 0.0], height = 9.0, thickness = 2.0, '
+     'depth = 3.0, cut = true }\n', "opening a cut along the blade is not available"),
     (STAGES + '[[stage]]\nname = "x"\ngravity = { g = 9.81 }\n', "gravity: direction: required"),
     (STAGES + '[[stage]]\nname = "x"\ngravity = { direction = [0.0, 0.0] }\n', "direction = [0.0, 0.0]: must not be zero"),
     (STAGES + '[[stage]]\nname = "x"\ngravity = { direction = [0.0, -1.0], g = 0.0 }\n', "g = 0.0: must be a number > 0"),
@@ -99,6 +105,23 @@ def test_a_gravity_direction_of_the_wrong_dimension_exits_2_before_any_work(tmp_
     assert main(["run", _demo_case(str(tmp_path), stages), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "needs 2 values for this 2D image" in err[0], err
+    assert not out.exists() or not os.listdir(out)
+
+
+@pytest.mark.parametrize("blade, message", [
+    ("centre = [0.0, 0.0], normal = [1.0, 0.0], height = 10.0, thickness = 2.0, depth = 3.0", "the blade starts inside the brain"),
+    ("centre = [-200.0, 20.0], normal = [1.0, 0.0], height = 10.0, thickness = 2.0, depth = 3.0", "never reaches the brain"),
+    ("centre = [-40.0, 20.0, 0.0], normal = [1.0, 0.0], height = 10.0, thickness = 2.0, depth = 3.0", "needs 2 values for this 2D image"),
+    ("centre = [-200.0, 20.0], normal = [1.0, 0.0], height = 1.0, thickness = 2.0, depth = 3.0", "exceeds the blade's height"),
+])
+def test_a_blade_that_cannot_work_exits_2_before_any_work(tmp_path, capsys, blade, message):
+    from fuzzy_mtled.app.cli import main
+
+    stages = STAGES + f'[[stage]]\nname = "retraction"\nretraction = {{ {blade} }}\n'
+    out = tmp_path / "out"
+    assert main(["run", _demo_case(str(tmp_path), stages), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
     assert not out.exists() or not os.listdir(out)
 
 
@@ -325,3 +348,85 @@ def test_the_nodal_body_force_sums_to_the_weight():
     np.testing.assert_allclose(b.sum(axis=0), 1000.0 * 1e-3 * a * V, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(b[:, 1] @ model.nodes[:, 0], 1000.0 * 1e-3 * a[1] * (model.weights @ model.points[:, 0]),
                                rtol=1e-9)
+
+
+def _retraction_block_case(folder, skull="none", depth=2.0):
+    """A 40 x 30 mm block (1 mm voxels, unfaired), its bottom face held by the first stage, then a blade (12 mm high,
+    2 mm thick, its long side on the top face's middle) pushed ``depth`` mm into it. Returns (case path, Block)."""
+    from tests.blocks import Block, write_block_case
+
+    block = Block((40.0, 30.0), np.eye(2), 0.0)
+    path = write_block_case(str(folder), block, 1.0, match_distance=0.25)
+    text = open(path).read()
+    text = text.replace('[loading]\ntype = "surface-displacements"\npath = "top.csv"\nmatch_distance = 0.25\n', "")
+    text = text.replace("[discretisation]", f'[contact]\nskull = "{skull}"\n\n[discretisation]')
+    text += ('\n[[stage]]\nname = "hold"\nloading = { type = "surface-displacements", path = "bottom.csv", match_distance = 0.25 }\n'
+             f'\n[[stage]]\nname = "retraction"\nretraction = {{ centre = [0.0, 16.0], normal = [0.0, -1.0], height = 12.0, '
+             f'thickness = 2.0, depth = {depth} }}\n')
+    open(path, "w").write(text)
+    xs = np.arange(-20.0, 20.01, 0.5)
+    np.savetxt(os.path.join(str(folder), "bottom.csv"), np.c_[xs, np.full_like(xs, -15.0), 0 * xs, 0 * xs], delimiter=",",
+               header="x,y,ux,uy", comments="")
+    return path, block
+
+
+@pytest.mark.slow
+def test_a_blade_pushed_into_a_block_agrees_with_fe_with_a_rigid_indenter(tmp_path, taichi_f64):
+    """A retraction: the blade pushed 2 mm into the top of a block whose bottom face is held (no skull), against FE
+    of the same geometry (quadratic triangles on the model's own surface, 0.5 mm chords) with the blade as a rigid
+    indenter (penalty contact, the same rounded plate). Within the paper's bar (measured 0.043 mm on average, 0.34
+    at most, next to the blade's edge), and the force on the blade within 5 % (measured 3.1 % above the FE's
+    6.74e-3 N per mm of thickness); the stage converges in 350 steps."""
+    from fuzzy_mtled.app.case import load_case as load
+    from fuzzy_mtled.app.cli import main
+    from fuzzy_mtled.app.pipeline import prepare
+    from fuzzy_mtled.app.verification.fe import FEModel, SplineField
+    from fuzzy_mtled.app.verification.geometry import Anatomy, curve_mesh
+    from fuzzy_mtled.preprocessing.blade import make_blade
+    from tests.blocks import outline
+
+    path, block = _retraction_block_case(tmp_path)
+    out = tmp_path / "out"
+    assert main(["run", path, "--out", str(out), "--quiet"]) == 0
+    with h5py.File(out / "result.h5") as f:
+        st = f["stages/1"]
+        assert st.attrs["name"] == "retraction" and st.attrs["converged"] and st.attrs["steps"] <= 2000
+        X, u = f["nodes/position"][...], f["nodes/displacement"][...]
+        force = st["blade/force"][...]
+        assert st["blade/force"].attrs["unit"] == "N/mm"
+        np.testing.assert_allclose(st["blade/centre"][...], [0.0, 14.0])
+    dom = prepare(load(path)[0]).model.domain
+    mesh = curve_mesh(Anatomy(brain=outline(dom.surface), ventricles=(), tumour_centre=block.centre, tumour_radius=2.0), 4.0, 0.5)
+    fem = FEModel(mesh, [0.0] + [3000.0] * 3, [0.3] + [0.49] * 3, SplineField(np.full_like(dom.skull, -1e3), dom.sdf_origin,
+                  dom.spacing), lambda x: np.abs(x[:, 1] + 15.0) < 0.25, np.zeros_like, order=2,
+                  blade=make_blade([0.0, 16.0], [0.0, -1.0], 12.0, 2.0, 2.0))
+    sol = fem.solve(load_steps=8)
+    err = np.linalg.norm(u - fem.interpolate(sol, X), axis=1)
+    assert err.mean() <= 0.05 and err.max() <= 0.6, (err.mean(), err.max())
+    f_fe = 1e-6 * fem.blade_force(sol)
+    assert abs(force[1] / f_fe[1] - 1.0) <= 0.05 and abs(force[0]) <= 0.01 * force[1], (force, f_fe)
+
+
+@pytest.mark.slow
+def test_the_stage_demo_retracts_the_cavity_wall_after_the_resection(tmp_path, taichi_f64):
+    """`mtled demo --stages`: craniotomy, the tumour resected, then a blade in the cavity pushed 3 mm into its
+    medial wall. Every stage converges within the paper's 2000 steps; the wall moves away from the blade (measured
+    2.0 mm on average within 4 mm of the wall's middle), the brain pushes back on the blade, and the recording draws
+    the blade under model/blade."""
+    import rerun as rr
+
+    from fuzzy_mtled.app.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--stages", "--out", str(out), "--quiet"]) == 0
+    with h5py.File(out / "result.h5") as f:
+        names = [f[f"stages/{k}"].attrs["name"] for k in range(3)]
+        assert names == ["craniotomy", "resection", "retraction"]
+        assert all(f[f"stages/{k}"].attrs["converged"] and f[f"stages/{k}"].attrs["steps"] <= 2000 for k in range(3))
+        X = f["stages/2/nodes/position"][...]
+        change = f["stages/2/nodes/displacement"][...] - f["stages/1/nodes/displacement"][...]
+        force = f["stages/2/blade/force"][...]
+    wall = np.linalg.norm(X - [-26.0, 20.0], axis=1) < 4.0
+    assert change[wall, 0].mean() > 1.5 and force[0] < 0.0, (change[wall].mean(axis=0), force)
+    rec = rr.chunk.RrdReader(str(out / "recording.rrd"))
+    assert rec.stream().filter(content="/model/blade").to_chunks()
