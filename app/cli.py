@@ -66,6 +66,29 @@ def cmd_run(args, case_path, default_out):
     return 0
 
 
+def cmd_serve(args):
+    from .api import open_case
+    from .recording import Recorder
+    from .serve import serve
+
+    if not 0 < args.port < 65536:
+        raise InputError(f"--port {args.port}: a TCP port is 1 to 65535")
+    opened = open_case(args.case, args.set or [])
+    rec = None
+    if args.record:
+        model = opened.prepared.model
+        rec = Recorder(args.record, model.dim, classes=model.classification.names, tolerance=opened.case["solver"]["tolerance"])
+        rec.start(opened.image.data, model.classification)
+    try:
+        serve(opened, args.port, rec, ready=lambda: print(f"ready on 127.0.0.1:{args.port}", flush=True))
+    except OSError as exc:
+        raise InputError(f"--port {args.port}: cannot listen ({exc.strerror or exc})") from None
+    finally:
+        if rec is not None:
+            rec.close()
+    return 0
+
+
 VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"  # where a rerun viewer started with its defaults listens
 
 
@@ -321,6 +344,14 @@ def build_parser():
     wp.add_argument("--out", required=True, metavar="OUT", help="the warped image (.nii.gz) or the moved points (.csv)")
     wp.add_argument("--labels", action="store_true", help="a label map: nearest-neighbour, the label values kept")
     wp.add_argument("--stage", metavar="NAME", help="a staged run's stage (default: the last)")
+    sv = sub.add_parser("serve", help="the operating-room loop: answer OpenIGTLink updates of surface points",
+                        description="Build the model once, print 'ready', then answer each update over OpenIGTLink "
+                                    "on 127.0.0.1 (docs/api.md: POINT or POLYDATA 'preop' and 'intraop' in; IMAGE "
+                                    "'displacement' and 'warped' and STRING 'status' out). Ctrl-C ends it.")
+    sv.add_argument("case", metavar="CASE.toml", help="the case file (docs/case-file.md)")
+    sv.add_argument("--port", type=int, default=18944, help="TCP port (default 18944, OpenIGTLink's)")
+    sv.add_argument("--record", metavar="FILE.rrd", help="log every update to this recording, on the timeline 'update'")
+    sv.add_argument("--set", **SET)
     w = sub.add_parser("view", help="open the rerun viewer on a recording (--web: in a browser)")
     w.add_argument("file", metavar="FILE.rrd", help="a recording (recording.rrd of a run, a sweep or verify)")
     w.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 and print its address")
@@ -351,6 +382,8 @@ def main(argv=None) -> int:
             return cmd_sweep(args)
         if args.command == "view":
             return cmd_view(args)
+        if args.command == "serve":
+            return cmd_serve(args)
         if args.command == "warp":
             return cmd_warp(args)
         if args.command == "bench":

@@ -195,6 +195,15 @@ class Recorder:
         strips = rr.LineStrips2D(edges, colors=[(230, 230, 230)]) if self.dim == 2 else rr.LineStrips3D(edges, colors=[(230, 230, 230)])
         self.rec.log(f"{self.prefix}model/blade", strips)
 
+    def update(self, index: int, field: np.ndarray, warped: np.ndarray, status: str):
+        """``mtled serve``'s update ``index`` (from 1): its |u| and warped images and its status, on the timeline
+        ``update``."""
+        self.rec.set_time("update", sequence=index)
+        self._img("displacement_magnitude", np.linalg.norm(field, axis=-1), depth=True)
+        self._img("warped", warped)
+        self.rec.log(f"{self.prefix}update", rr.TextLog(status))
+        self.flush()
+
     def stage(self, index: int, name: str):
         """A staged run's stage ``index`` (from 0) begins: the timeline ``stage`` and its name under ``stage``."""
         self.rec.set_time("stage", sequence=index)
