@@ -1,6 +1,6 @@
 """The Python API: a case opened once (image, classification, model, Taichi) and solved for one loading after
 another, each solve starting from the last one's equilibrium. ``mtled run`` is one :meth:`OpenCase.solve` and
-one :meth:`Solution.save`; docs/api.md shows the loop.
+one :meth:`Result.save`; docs/api.md shows the loop.
 
     from fuzzy_mtled.app.api import open_case
     m = open_case("case.toml")                             # everything before the first solve
@@ -41,7 +41,7 @@ class StageResult:
 
 
 @dataclass
-class Solution:
+class Result:
     """What one solve predicts: its stages' results (one for an unstaged case), the last one's in front."""
 
     case: dict  # the resolved case this solve answers (its loading)
@@ -139,7 +139,7 @@ class OpenCase:
         self.case, self.case_text = case, case_text
         self.prepared = prepared
         self.stages = stages  # the later stages' (name, Model, removed), pipeline.prepare_stages
-        self.last: Solution | None = None
+        self.last: Result | None = None
 
     @property
     def image(self) -> Image:
@@ -151,7 +151,7 @@ class OpenCase:
         return [(names[0], self.prepared.model, np.zeros(self.prepared.mask.shape, bool))] + list(self.stages)
 
     def solve(self, surface_displacements=None, loading: dict | None = None, from_rest: bool = False,
-              report=None, on_stage=None) -> Solution:
+              report=None, on_stage=None) -> Result:
         """Solve, and keep the equilibrium for the next solve.
 
         With neither ``surface_displacements`` nor ``loading``: the case's own loading (a staged case: all its
@@ -185,7 +185,7 @@ class OpenCase:
             run = relax_model(m, case["solver"], report, u0, name if staged else None)
             done.append(self._result(name, m, run, removed))
         text = self.case_text if case is self.case else dumps(case)
-        sol = Solution(case=case, case_text=text, image=self.image, stages=done, seconds=time.perf_counter() - t0,
+        sol = Result(case=case, case_text=text, image=self.image, stages=done, seconds=time.perf_counter() - t0,
                        loading_table=table)
         self.last = sol
         return sol
