@@ -409,7 +409,7 @@ def test_a_blade_pushed_into_a_block_agrees_with_fe_with_a_rigid_indenter(tmp_pa
 
 @pytest.mark.slow
 def test_the_stage_demo_retracts_the_cavity_wall_after_the_resection(tmp_path, taichi_f64):
-    """`mtled demo --stages`: craniotomy, the tumour resected, then a blade in the cavity pushed 3 mm into its
+    """`mtled demo --stages`: craniotomy, the tumour resected, then a blade moved 15 mm across the cavity into its
     medial wall. Every stage converges within the paper's 2000 steps; the wall moves away from the blade (measured
     2.0 mm on average within 4 mm of the wall's middle), the brain pushes back on the blade, and the recording draws
     the blade under model/blade."""
