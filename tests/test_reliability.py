@@ -514,7 +514,8 @@ def test_a_3d_run_terminated_while_writing_its_results_leaves_none(tmp_path, cap
 def test_the_distribution_lists_every_package_under_one_import_name():
     """`pip install .` (not editable) installs what pyproject.toml lists: every folder of the three stages that
     is a package must be there (a missing app.verification made `mtled verify` fail once installed), each under
-    the one import package fuzzy_mtled and mapped to its own folder, so no generic top-level name is installed."""
+    the one import package fuzzy_mtled and mapped to its own folder, so no generic top-level name is installed;
+    fuzzy_mtled's own __init__ (open_case) is app/_top's."""
     import pathlib
     import tomllib
 
@@ -522,9 +523,9 @@ def test_the_distribution_lists_every_package_under_one_import_name():
     tool = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
     found = {".".join(("fuzzy_mtled",) + p.parent.relative_to(root).parts)
              for top in ("app", "preprocessing", "taichi_kernels") for p in (root / top).rglob("__init__.py")}
-    assert set(tool["packages"]) == found
-    assert tool["package-dir"] == {f"fuzzy_mtled.{top}": top for top in ("app", "preprocessing", "taichi_kernels")}
-    assert all(name.startswith("fuzzy_mtled.") for name in tool["packages"])
+    assert set(tool["packages"]) == found - {"fuzzy_mtled.app._top"} | {"fuzzy_mtled"}
+    assert tool["package-dir"] == {"fuzzy_mtled": "app/_top"} | {f"fuzzy_mtled.{top}": top for top in ("app", "preprocessing", "taichi_kernels")}
+    assert all(name == "fuzzy_mtled" or name.startswith("fuzzy_mtled.") for name in tool["packages"])
 
 
 _PARALLEL_RUN = """
