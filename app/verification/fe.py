@@ -241,6 +241,8 @@ class FEModel:
         self.eps = eps  # mm, width of the penalty's smoothing band
 
     dim = 2
+    blade = None  # a rigid indenter (preprocessing.blade.Blade), as __init__ sets it; the 3D model has none
+    fraction = 1.0  # the load fraction the blade is at
 
     def _F(self, u):
         from skfem.helpers import grad
