@@ -106,7 +106,8 @@ class Result:
             d = self.model.dim
             header = ",".join(["x", "y", "z"][:d] + ["ux", "uy", "uz"][:d])
             extra[LOADING_CSV] = lambda p: np.savetxt(p, self.loading_table, delimiter=",", header=header, comments="")
-            case = _with_path(self.case, os.path.join(os.path.abspath(out_dir), LOADING_CSV))
+            path = os.path.join(os.path.abspath(out_dir), LOADING_CSV)
+            case = _replace_loading(self.case, dict(self.case["loading"], path=path))
             case_text = dumps(case)
         folder = OutputFolder(out_dir, tuple(names), case_inputs(self.case))
         with folder.claim():
@@ -114,20 +115,6 @@ class Result:
             self.last.run.seconds = self.seconds
             publish(folder, case_text, self.image, self.stages if staged else self.stages[:1], staged, extra)
         return [n for n in names if os.path.exists(os.path.join(out_dir, n))]
-
-
-def _with_path(case: dict, path: str) -> dict:
-    """``case`` with its (last) loading's CSV path set to ``path``."""
-    case = dict(case)
-    case["loading"] = dict(case["loading"], path=path)
-    if "stage" in case:
-        stages = [dict(s) for s in case["stage"]]
-        for s in reversed(stages):
-            if "loading" in s:
-                s["loading"] = dict(s["loading"], path=path)
-                break
-        case["stage"] = stages
-    return case
 
 
 class OpenCase:
