@@ -37,6 +37,7 @@ class StageResult:
     removed: np.ndarray  # (*image shape,) bool, voxels resected up to this stage
     node_displacement: np.ndarray  # (N, d) float64 mm, approximated at the nodes
     field: np.ndarray  # (*image shape, d) float64 mm, at every voxel centre (0 outside the brain)
+    pullback: np.ndarray  # (*image shape, d) float64 mm, deformed voxel centre -> its reference point (the warp's)
     warped: np.ndarray  # (*image shape,) float64, the image in the predicted configuration (0 in a cavity)
 
 
@@ -210,9 +211,11 @@ class OpenCase:
     def _result(self, name, model, run, removed) -> StageResult:
         field = displacement_field(model, run.nodal)
         sp = self.image.spacing
-        warped = warp_image(self.image.data, sp, field, pullback=pullback_field(sp, field), removed=removed)
+        back = pullback_field(sp, field)
+        warped = warp_image(self.image.data, sp, field, pullback=back, removed=removed)
         return StageResult(name=name, model=model, run=run, removed=removed,
-                           node_displacement=approximated_at_nodes(model, run.nodal), field=field, warped=warped)
+                           node_displacement=approximated_at_nodes(model, run.nodal), field=field, pullback=back,
+                           warped=warped)
 
 
 def _replace_loading(case: dict, ld: dict) -> dict:

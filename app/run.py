@@ -8,8 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, pullback_field
-
+from fuzzy_mtled.preprocessing.fields import approximated_at_nodes
 from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
 
 from . import results
@@ -199,8 +198,7 @@ def publish(folder, case_text, image, stages, staged: bool, extra=None) -> None:
     writers = dict(extra or {})
     if model.dim == 3 or image.input_affine is not None:  # a volume, or a single-slice NIfTI/NRRD file
         affine = image.output_affine
-        back = pullback_field(image.spacing, last.field)  # mm, deformed voxel centre -> its reference point
-        fld, wrp, bck = (as_volume(image.to_input(a), model.dim) for a in (last.field, last.warped, back))
+        fld, wrp, bck = (as_volume(image.to_input(a), model.dim) for a in (last.field, last.warped, last.pullback))
         writers["displacement.nii.gz"] = lambda p: results.write_nifti(p, nifti_displacement(fld, removed, image), affine)
         writers["warped.nii.gz"] = lambda p: results.write_nifti(p, wrp, affine)
         writers["transform_itk.nii.gz"] = lambda p: results.write_itk_displacement(p, bck, affine)
