@@ -113,11 +113,10 @@ def contact_positions(sys: System, u: np.ndarray) -> np.ndarray:
     return x
 
 
-def contact_gaps(sys: System, u: np.ndarray, ramp: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def contact_gaps(sys: System, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(gap (K,) mm, normal (K, d)) at the contact points' approximated positions: signed distance beyond
     the allowed level (<= 0 where the skull holds) and the unit skull normal, both as the kernel samples
-    them (multilinear distance; multilinear interpolant of the central-difference gradient). With ``ramp``, the blade
-    there too: a point's gap is the larger, its normal into whichever it is (the direction its corrections take)."""
+    them (multilinear distance; multilinear interpolant of the central-difference gradient)."""
     d = sys.dim
     if len(sys.kx) == 0:
         return np.zeros(0), np.zeros((0, d))
@@ -125,12 +124,7 @@ def contact_gaps(sys: System, u: np.ndarray, ramp: float | None = None) -> tuple
     c = ((contact_positions(sys, u) - sys.sdf_origin) / sys.sdf_spacing).T
     gap = ndimage.map_coordinates(grid, c, order=1, mode="nearest") - sys.koff
     n = np.stack([ndimage.map_coordinates(g, c, order=1, mode="nearest") for g in np.gradient(grid, *sys.sdf_spacing)], 1)
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-    if ramp is not None and sys.blade is not None:
-        pen, out = blade_gaps(sys, contact_positions(sys, u), ramp)
-        on = pen > gap
-        gap, n = np.where(on, pen, gap), np.where(on[:, None], -out, n)
-    return gap, n
+    return gap, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
 def blade_patches(sys: System, u: np.ndarray, ramp: float) -> tuple[np.ndarray, np.ndarray]:
