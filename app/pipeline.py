@@ -239,14 +239,15 @@ def prepare_stages(case: dict, prepared: Prepared) -> list:
 
     stages = case.get("stage", [])[1:]
     removed = np.zeros(prepared.mask.shape, bool)
-    plans, ld, gravity, blades = [], case["loading"], None, []
+    plans, ld, gravity = [], case["loading"], None
     for st in stages:  # regions first: bad input is refused before the work
         where = f"[[stage]] {st['name']!r}"
+        blade = None
         if "resection" in st:
             cut = check_removal(resection_region(case, prepared, st["resection"], where), prepared.mask & ~removed, where)
             removed = removed | cut
         elif "retraction" in st:
-            blades.append(retraction_blade(st["retraction"], prepared, prepared.mask & ~removed, where))
+            blade = retraction_blade(st["retraction"], prepared, prepared.mask & ~removed, where)
         elif "gravity" in st:
             gravity = st["gravity"]
             if len(gravity["direction"]) != prepared.image.dim:
@@ -254,7 +255,7 @@ def prepare_stages(case: dict, prepared: Prepared) -> list:
                                  f"values for this {prepared.image.dim}D image")
         else:
             ld = st["loading"]
-        plans.append((st["name"], removed.copy(), ld, gravity, "gravity" in st, blades[-1] if "retraction" in st else None))
+        plans.append((st["name"], removed.copy(), ld, gravity, "gravity" in st, blade))
     out = []
     base = last = prepared.model
     for name, rem, ld, grav, same_brain, blade in plans:

@@ -202,6 +202,7 @@ class TLEDSolver:
         # a retraction's blade (System.blade): its centre at the start, its motion over the ramp, its frame (rows:
         # normal, height, width), the core's half-extents (0 along the normal) and its radius
         self.has_blade = s.blade is not None
+        self.beta = np.nan  # the last step's beta (advance): no step, no reaction
         self.bl_c0, self.bl_mv, self.bl_half = field(ti.f64, d), field(ti.f64, d), field(ti.f64, d)
         self.bl_R, self.bl_r = field(ti.f64, (d, d)), field(ti.f64, 1)
         # the distance grid cell each contact point was in at the last scan, and a sink for the loads that bring
@@ -334,7 +335,7 @@ class TLEDSolver:
         launch's Python and dispatch was a fifth of the 2D demo's step (measured here). Otherwise two
         launches per step."""
         ramps = [float(r) for r in ramps]
-        self.beta = float(beta)  # the last step's, for contact_reactions
+        self.beta = float(beta)  # the last step's: contact_reactions
         n = self.step_index
         if n + len(ramps) > self.max_steps:
             raise RuntimeError("step limit of the history buffer reached")
@@ -818,7 +819,7 @@ class TLEDSolver:
             return np.zeros((0, s.dim))
         lam = self.klam.to_numpy()[:G].astype(np.float64)
         patch = np.repeat(np.arange(G), np.diff(s.gptr))
-        per = lam / (getattr(self, "beta", np.nan) * np.maximum(s.kD, 1e-300))
+        per = lam / (self.beta * np.maximum(s.kD, 1e-300))
         return per[patch][:, None] * s.kw[:, None] * self.kn.to_numpy()[:K].astype(np.float64)
 
     def forces(self) -> np.ndarray:
