@@ -20,9 +20,11 @@ from fuzzy_mtled.preprocessing import Image, InputError, Model
 from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, displacement_field, pullback_field, warp_image
 from fuzzy_mtled.preprocessing.model import default_node_spacing, with_loading
 
+from fuzzy_mtled.taichi_kernels.relax import Solution, SolveFailed, solve
+
 from .case import dumps, load_case, resolve_loading
 from .pipeline import Prepared, loading_spec, prepare, prepare_stages
-from .solve import Relaxation, SolveFailed, check_strain_sampling, relax
+from .runtime import solve_settings
 
 LOADING_CSV = "surface_displacements.csv"  # a solve's in-memory surface displacements, saved beside its results
 
@@ -33,7 +35,7 @@ class StageResult:
 
     name: str | None
     model: Model
-    run: Relaxation
+    run: Solution
     removed: np.ndarray  # (*image shape,) bool, voxels resected up to this stage
     node_displacement: np.ndarray  # (N, d) float64 mm, approximated at the nodes
     field: np.ndarray  # (*image shape, d) float64 mm, at every voxel centre (0 outside the brain)
@@ -252,28 +254,18 @@ def _transferred(before: StageResult, model: Model) -> np.ndarray:
     return transfer_state(before.model, before.run.nodal, model)
 
 
-def relax_model(model: Model, sol_cfg: dict, report=None, u0=None, name=None) -> Relaxation:
-    """One relaxation of ``model`` (from nodal parameters ``u0``, or rest) with the strain check, on the last
-    solver where its layout fits (no compilation) or a new one. A failure of a named stage says which."""
-    from fuzzy_mtled.taichi_kernels.system import build_system
-
+def relax_model(model: Model, sol_cfg: dict, report=None, u0=None, name=None) -> Solution:
+    """One solve of ``model`` (from nodal parameters ``u0``, or rest; relax.solve) with the case's ``[solver]``
+    values, on the last solver where its layout fits (no compilation) or a new one. A failure of a named stage
+    says which."""
     from .run import solver_for
-    from .runtime import on_gpu
 
-    system = build_system(model, colour_contact=on_gpu())
-    solver = solver_for(system, sol_cfg["max_steps"], sol_cfg["precision"])
-    progress = None if report is None else (lambda *a: report(solver, *a))
     try:
-        run = relax(solver, sol_cfg["tolerance"], sol_cfg["consecutive"], sol_cfg["max_steps"], sol_cfg["ramp_steps"],
-                    progress=progress, points=model.points, u0=u0)
-        check_strain_sampling(run, model)
-        if model.loading.blade is not None:
-            run.blade_force = blade_force(solver, system, run.nodal)
+        return solve(model, solve_settings(sol_cfg), u0=u0, progress=report, solver_for=solver_for)
     except SolveFailed as exc:
         if name is not None:
             raise SolveFailed(f"stage {name!r}: {exc}", exc.result) from None
         raise
-    return run
 
 
 def demo_case(three_d: bool = False, stages: bool = False) -> str:
@@ -281,16 +273,6 @@ def demo_case(three_d: bool = False, stages: bool = False) -> str:
     from .cli import demo_case_path
 
     return demo_case_path(three_d, stages)
-
-
-def blade_force(solver, system, nodal: np.ndarray) -> np.ndarray:
-    """(d,) Pa mm^(d-1): the force of the brain on the blade at the solver's last step, the contact reactions
-    (TLEDSolver.contact_reactions) of the patches the blade holds (reference.blade_patches)."""
-    from fuzzy_mtled.taichi_kernels import reference
-
-    held, _ = reference.blade_patches(system, nodal, 1.0)
-    patch = np.repeat(np.arange(len(held)), np.diff(system.gptr))
-    return solver.contact_reactions()[held[patch]].sum(axis=0)
 
 
 def open_case(path: str, overrides=(), memberships: np.ndarray | None = None, threads: int | None = None) -> OpenCase:

@@ -21,11 +21,12 @@ from importlib import resources
 
 import numpy as np
 
+from fuzzy_mtled.preprocessing.model import default_node_spacing
+from fuzzy_mtled.taichi_kernels.relax import solve
+
 from .case import load_case
 from .pipeline import prepare
-from fuzzy_mtled.preprocessing.model import default_node_spacing
-from .runtime import init_taichi, on_gpu
-from .solve import relax
+from .runtime import init_taichi, on_gpu, solve_settings
 
 CASES = (
     ("2d-demo", ("app", "data/demo.toml")),
@@ -141,7 +142,7 @@ def bench_case(name: str, case: dict, numpy_repeats: int = 3) -> dict:
 
     solver.advance = timed_advance
     try:
-        run = relax(solver, sol["tolerance"], sol["consecutive"], sol["max_steps"], sol["ramp_steps"], points=model.points)
+        run = solve(model, solve_settings(sol), system=system, solver_for=lambda *_: solver)
     finally:
         del solver.advance
     solve_s = run.seconds

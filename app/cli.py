@@ -12,12 +12,12 @@ import traceback
 from importlib import resources
 
 from fuzzy_mtled.preprocessing import InputError
+from fuzzy_mtled.taichi_kernels.relax import SolveFailed
 
 from . import outputs
 from .case import load_case
 from .outputs import OutputError
 from .results import VERSION
-from .solve import SolveFailed
 
 DEMO_CASE = "demo.toml"
 DEMO_3D_CASE = "demo3d.toml"

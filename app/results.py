@@ -47,7 +47,7 @@ def blade_size(blade) -> np.ndarray:
 
 
 def write_results(path: str, case_text: str, model, run, node_displacement, field, warped, image=None, stages=None) -> None:
-    """Write result.h5; ``run`` is an app.solve.Relaxation; ``field``, ``warped`` and the memberships on the
+    """Write result.h5; ``run`` is an taichi_kernels.relax.Solution; ``field``, ``warped`` and the memberships on the
     canonical grid, written in the voxel order of ``image`` (a preprocessing Image: its ``to_input``), whose
     affine and axes ``/field`` carries. ``stages``: per stage a dict of ``name``, ``model``, ``run``, ``removed``
     (*image shape,) bool (the voxels resected up to it), ``node_displacement`` and ``field``, written to
@@ -62,7 +62,7 @@ def write_results(path: str, case_text: str, model, run, node_displacement, fiel
             f.attrs["steps"] = int(run.steps)
             f.attrs["wall_seconds"] = float(run.seconds)
             f.attrs["version"] = VERSION
-            f.attrs["strain_ratio"] = float(run.strain_ratio)  # app.solve.strain_sampling_ratio of the result
+            f.attrs["strain_ratio"] = float(run.strain_ratio)  # relax.strain_sampling_ratio of the result
 
             def ds(name, data, unit):
                 d = f.create_dataset(name, data=data, compression="gzip" if np.asarray(data).size > 4096 else None)

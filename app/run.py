@@ -10,12 +10,12 @@ import numpy as np
 
 from fuzzy_mtled.preprocessing.fields import approximated_at_nodes
 from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
+from fuzzy_mtled.taichi_kernels.relax import SolveFailed
 
 from . import results
 from .outputs import OutputFolder
 from .recording import Recorder
 from .runtime import generation
-from .solve import SolveFailed
 
 OUTPUTS = ("result.h5", "recording.rrd", "displacement.nii.gz", "warped.nii.gz", "transform_itk.nii.gz", "model.vtu")
 STAGE_OUTPUTS = ("displacement.nii.gz", "warped.nii.gz")  # a staged case's, per stage in <stage name>/ (NIfTI-like inputs)
@@ -42,7 +42,7 @@ class RunSummary:
     nodal: np.ndarray  # (N, d) mm, MLS nodal parameters (evaluate elsewhere with the model's shape functions)
     max_change: np.ndarray  # (steps,) mm, max |u^{n+1} - u^n| per step (paper Figure 10)
     model: object  # the preprocessing Model the run solved
-    strain_ratio: float = float("nan")  # app.solve.strain_sampling_ratio of the result (about 1; > 1.5 fails)
+    strain_ratio: float = float("nan")  # relax.strain_sampling_ratio of the result (about 1; > 1.5 fails)
 
 
 class _Progress:

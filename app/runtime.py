@@ -59,3 +59,13 @@ def on_gpu() -> bool:
     """Whether Taichi runs on a GPU (CUDA or Vulkan): the contact points are then swept colour by colour
     (taichi_kernels/system.py: contact_colours), not in the CPU's nested-dissection blocks."""
     return _state["arch"] not in (None, "x64", "arm64")
+
+
+def solve_settings(solver: dict):
+    """The case file's resolved ``[solver]`` section as relax.SolveSettings for this process's Taichi (on a GPU the
+    contact colours are built for its colour sweep)."""
+    from fuzzy_mtled.taichi_kernels.relax import SolveSettings
+
+    return SolveSettings(tolerance=float(solver["tolerance"]), consecutive=int(solver["consecutive"]),
+                         max_steps=int(solver["max_steps"]), ramp_steps=int(solver["ramp_steps"]),
+                         precision=str(solver["precision"]), colour_contact=on_gpu())

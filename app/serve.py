@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from fuzzy_mtled.preprocessing import InputError
+from fuzzy_mtled.taichi_kernels.relax import SolveFailed
 
-from .solve import SolveFailed
 
 HEADER_BYTES = 58  # an OpenIGTLink header
 POLL_S = 0.5  # how often a waiting server looks up from accept (Ctrl-C)

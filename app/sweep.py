@@ -154,7 +154,7 @@ def execute(case_path: str, sets, run_dir: str, threads: int | None = None) -> d
     process (a local cluster's share of the cores).
     """
     from .run import run_case
-    from .solve import SolveFailed
+    from fuzzy_mtled.taichi_kernels.relax import SolveFailed
 
     with _RUN_LOCK:
         try:

@@ -277,7 +277,7 @@ def run_verify(out: str, specs=vc.CASES, h_max: float = 16.0, max_levels: int = 
 def run_studies(res: CaseResult, out: str, log=print) -> list:
     """Mesh-free convergence in node spacing, cell size, dilatation and Gauss points per cell, and fuzzy
     against hard materials, all on the first case against its finest FE solution."""
-    from ..solve import SolveFailed
+    from fuzzy_mtled.taichi_kernels.relax import SolveFailed
 
     path = os.path.join(out, res.spec.name, "case.toml")
     sol = res.fe_solution

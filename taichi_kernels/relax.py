@@ -1,7 +1,12 @@
-"""The step loop: adaptive dynamic relaxation driven from the host, with the termination of eq. 9 and a
-windowed check of the same estimate over the last half of the run (``Snapshots``, ``dr.window_error``). The
-damping follows the lower of two lowest-eigenvalue estimates: the last increment's Rayleigh quotient and the
-Rayleigh-Ritz values on the kept states (``dr.ritz_lowest``)."""
+"""The relaxation loop and its one entry point, :func:`solve` (model, settings) -> :class:`Solution`.
+
+:func:`relax` is adaptive dynamic relaxation driven from the host on a :class:`~.solver.TLEDSolver`, with the
+termination of eq. 9 and a windowed check of the same estimate over the last half of the run (``Snapshots``,
+``dr.window_error``). The damping follows the lower of two lowest-eigenvalue estimates: the last increment's Rayleigh
+quotient and the Rayleigh-Ritz values on the kept states (``dr.ritz_lowest``). After termination, the checks a
+converged state must pass: the strain sampled at the nodes against the integration points' (:func:`check_strain_sampling`).
+:func:`solve` chains them: the System of a model, a solver for it, the relaxation, the checks, and a retraction's
+force on its blade. Pure computation: the caller owns Taichi's start, progress reports and files."""
 from __future__ import annotations
 
 import math
@@ -10,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fuzzy_mtled.taichi_kernels import relaxation as dr
+from . import relaxation as dr
 
 
 RAYLEIGH_WINDOW = 4  # lowest-eigenvalue estimates averaged (geometric mean) for the damping
@@ -152,13 +157,13 @@ def strain_excess_node(sf, node_sf, weights: np.ndarray, n_nodes: int, nodal: np
 class SolveFailed(RuntimeError):
     """The solve diverged or did not converge; ``result`` keeps the diagnostics so far."""
 
-    def __init__(self, message: str, result: "Relaxation"):
+    def __init__(self, message: str, result: "Solution"):
         super().__init__(message)
         self.result = result
 
 
 @dataclass
-class Relaxation:
+class Solution:
     converged: bool
     steps: int
     nodal: np.ndarray  # (N, d) mm, MLS nodal parameters (not the approximated displacement)
@@ -173,7 +178,7 @@ class Relaxation:
     dt: float = math.nan  # s, the (fictitious) time step the run used
     lambda_max: float = math.nan  # 1/s^2, the largest-eigenvalue bound the time step was set for
     strain_ratio: float = math.nan  # strain_sampling_ratio of the final state (set by check_strain_sampling)
-    # (d,) Pa mm^(d-1): a retraction's force of the brain on its blade at equilibrium (api.blade_force); None: no blade
+    # (d,) Pa mm^(d-1): a retraction's force of the brain on its blade at equilibrium (blade_force); None: no blade
     blade_force: np.ndarray | None = None
 
 
@@ -254,7 +259,7 @@ def relax(
     points=None,
     estimate_lambda_max: bool = True,
     u0: np.ndarray | None = None,
-) -> Relaxation:
+) -> Solution:
     """Run dynamic relaxation until the estimated error stays below ``tolerance`` [mm] for
     ``consecutive`` steps after the load ramp (eq. 9) and the windowed estimate over the last half of the
     run (``dr.window_error``, checked every ``check_every`` steps) is below it too, or fail.
@@ -287,7 +292,7 @@ def relax(
 
     def snapshot(steps):
         mc, jm = solver.history(0, steps)
-        return Relaxation(
+        return Solution(
             stop.converged, steps, solver.displacement(), mc, dr.estimated_error(mc, rhos[:steps]), rhos[:steps].copy(),
             jm, time.perf_counter() - t0, damping.lam_min, stop.werr, damping.window, dt, lam_max,
         )
@@ -350,7 +355,7 @@ def _why_not(est: float, werr: float, run: int, consecutive: int, tolerance: flo
     return f"eq. 9's estimated error {est:.3g} mm > tolerance {tolerance} mm"
 
 
-def check_strain_sampling(run: Relaxation, model) -> Relaxation:
+def check_strain_sampling(run: Solution, model) -> Solution:
     """Set ``run.strain_ratio`` (:func:`strain_sampling_ratio` of the final state of ``model``, a preprocessing
     Model) and raise :class:`SolveFailed` (not converged) if it exceeds STRAIN_RATIO_LIMIT: the termination
     tests watch the state change, and a mode that the quadrature does not strain neither changes nor resists."""
@@ -367,3 +372,58 @@ def check_strain_sampling(run: Relaxation, model) -> Relaxation:
             "kinks there (where loaded and contact nodes meet: check the loading and its match_distance)", run)
     return run
 
+
+
+@dataclass(frozen=True)
+class SolveSettings:
+    """How :func:`solve` runs a model: the case file's ``[solver]`` values (docs/case-file.md; app/case.py checks
+    them) and where the run is."""
+
+    tolerance: float = 0.01  # mm, eq. 9's estimated error at termination
+    consecutive: int = 50  # steps the estimate must stay below the tolerance
+    max_steps: int = 20000  # steps at most (the solver's history is this long)
+    ramp_steps: int = 200  # steps of the load ramp (dr.load_ramp)
+    precision: str = "f64"  # "f64" or "f32": as ti.init(default_fp=...)
+    estimate_lambda_max: bool = True  # the time step from Lanczos' lambda_max (relax), else the System's bound alone
+    colour_contact: bool = False  # build the contact colours (a GPU's colour sweep, system.contact_colours)
+    strain_check: bool = True  # fail a converged state whose strain sampled at the nodes is too high (check_strain_sampling)
+
+
+def new_solver(system, max_steps: int, precision: str):
+    """A fresh TLEDSolver (:func:`solve`'s default): a caller that solves many models of one layout passes a pool
+    that reuses one (app/run.py: solver_for)."""
+    from .solver import TLEDSolver
+
+    return TLEDSolver(system, max_steps, precision)
+
+
+def solve(model, settings: SolveSettings, u0: np.ndarray | None = None, progress=None, solver_for=new_solver,
+          system=None) -> Solution:
+    """The equilibrium of ``model`` (a preprocessing Model) under its loading: its System (system.build_system, or
+    ``system`` when the caller has built it), a solver (``solver_for(system, max_steps, precision)``), the relaxation
+    from nodal parameters ``u0`` (N, d) mm or rest (:func:`relax`), the strain check, and with a blade its force
+    (:func:`blade_force`). ``progress(solver, first_step, max_change, estimated_error, window_error)`` every check.
+    Raises :class:`SolveFailed`."""
+    from .system import build_system
+
+    if system is None:
+        system = build_system(model, colour_contact=settings.colour_contact)
+    solver = solver_for(system, settings.max_steps, settings.precision)
+    report = None if progress is None else (lambda *a: progress(solver, *a))
+    run = relax(solver, settings.tolerance, settings.consecutive, settings.max_steps, settings.ramp_steps,
+                progress=report, points=model.points, estimate_lambda_max=settings.estimate_lambda_max, u0=u0)
+    if settings.strain_check:
+        check_strain_sampling(run, model)
+    if system.blade is not None:
+        run.blade_force = blade_force(solver, system)
+    return run
+
+
+def blade_force(solver, system) -> np.ndarray:
+    """(d,) Pa mm^(d-1): the force of the brain on the blade at the solver's last step, the contact reactions
+    (Constraints.contact_reactions) of the patches the blade holds (reference.blade_patches)."""
+    from . import reference
+
+    held, _ = reference.blade_patches(system, solver.displacement(), 1.0)
+    patch = np.repeat(np.arange(len(held)), np.diff(system.gptr))
+    return solver.contact_reactions()[held[patch]].sum(axis=0)
