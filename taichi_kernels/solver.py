@@ -24,7 +24,7 @@ import taichi as ti
 
 from .constraints import Constraints
 from .forces import ForcePass
-from .layout import SERIAL_PAIRS, STEP_BLOCK, Layout, Storage, plan_layout  # noqa: F401 (Layout: the solvers' type)
+from .layout import SERIAL_PAIRS, STEP_BLOCK, Storage, plan_layout
 from .system import System
 
 NODE_BLOCK = 1024  # nodes per task of the step's closing loop (_change_body)

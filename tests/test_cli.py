@@ -18,7 +18,7 @@ def test_run_writes_results_and_recording(tiny):
     assert p.returncode == 0, p.stderr
     with h5py.File(out / "result.h5") as f:
         assert f.attrs["converged"] and f.attrs["steps"] > 0
-        assert 0.9 <= f.attrs["strain_ratio"] <= 1.2  # app.solve.strain_sampling_ratio: a smooth result
+        assert 0.9 <= f.attrs["strain_ratio"] <= 1.2  # relax.strain_sampling_ratio: a smooth result
         assert "tolerance = 0.02" in f.attrs["case"]
         N = f["nodes/position"].shape[0]
         assert f["nodes/displacement"].shape == (N, 2)

@@ -4,9 +4,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from fuzzy_mtled.app.solve import relax
 from fuzzy_mtled.taichi_kernels import reference
 from fuzzy_mtled.taichi_kernels.neohookean import first_piola_kirchhoff, strain_energy_density
+from fuzzy_mtled.taichi_kernels.relax import SolveSettings, solve
 from fuzzy_mtled.taichi_kernels.system import build_system
 from tests.models import block_model, face_loading
 
@@ -85,7 +85,8 @@ def test_steps_with_contact_match_the_reference(taichi_f64, shape, parallel, ste
     from the second step on) move, and are flagged near, as the reference's lookups say. ``parallel``: the
     contact blocks and the force chunks in parallel, as the 3D case runs them."""
     from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver, sdf_slopes
+    from fuzzy_mtled.taichi_kernels.layout import sdf_slopes
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
     from fuzzy_mtled.taichi_kernels.system import CONTACT_MARGIN
 
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0] + [0.0] * (shape[2] > 0)}))
@@ -152,7 +153,7 @@ def test_distance_grid_slopes_bound_the_interpolated_distance():
     the bound is tight along an axis (so the kernel's skipped lookups are not few by a loose L)."""
     from scipy import ndimage
 
-    from fuzzy_mtled.taichi_kernels.solver import sdf_slopes
+    from fuzzy_mtled.taichi_kernels.layout import sdf_slopes
 
     for shape in ((20, 14, 0), (7, 6, 5)):
         s = build_system(block_model(shape=shape))
@@ -217,7 +218,8 @@ def test_blocks_of_steps_in_one_launch_equal_single_steps(taichi_f64, shape):
     what one pair of launches per step gives, to rounding (the same arithmetic, but fast-math LLVM contracts
     the two kernels' expressions differently: 3e-15 mm of 3e-3 after one 3D step)."""
     from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
-    from fuzzy_mtled.taichi_kernels.solver import STEP_BLOCK, TLEDSolver
+    from fuzzy_mtled.taichi_kernels.layout import STEP_BLOCK
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     m = block_model(shape=shape, loading=face_loading({"shape": shape}, {(1, 1): [0.0, -1.0] + [0.0] * (shape[2] > 0)}))
     s = build_system(m)
@@ -318,7 +320,7 @@ def test_dynamic_relaxation_reaches_the_newton_solution(taichi_f64):
     s = build_system(m)
     u_newton = newton_reference(s, m.node_sf)
     tol = 1e-4
-    run = relax(TLEDSolver(s, 20000), tol, 50, 20000, ramp_steps=50)
+    run = solve(m, SolveSettings(tolerance=tol, ramp_steps=50), system=s)
     approx_dr = m.node_sf.interpolate(run.nodal)
     approx_nt = m.node_sf.interpolate(u_newton)
     assert run.converged
@@ -366,7 +368,7 @@ def test_window_error_is_exact_for_one_geometric_mode_and_sees_a_slow_mode_that_
 
 
 def test_snapshots_stay_few_and_cover_the_window():
-    from fuzzy_mtled.app.solve import MAX_SNAPSHOTS, Snapshots
+    from fuzzy_mtled.taichi_kernels.relax import MAX_SNAPSHOTS, Snapshots
 
     snaps = Snapshots(25)
     for n in range(25, 20001, 25):
@@ -448,7 +450,7 @@ def test_windowed_check_looks_at_the_approximated_displacement():
     """Snapshots.window_error applies the system's approximation (nodal parameters -> displacement at the nodes):
     parameters still drifting along a direction the approximation does not see (the light damping of the slowest
     mode lets them, measured in 3D) do not hold the run, a drift it sees does."""
-    from fuzzy_mtled.app.solve import Snapshots
+    from fuzzy_mtled.taichi_kernels.relax import Snapshots
 
     P = np.diag([1.0, 1.0, 0.0])  # the approximation ignores the third parameter
     snaps, seen = Snapshots(25, lambda u: P @ u), Snapshots(25)

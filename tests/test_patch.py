@@ -17,7 +17,7 @@ import pytest
 from fuzzy_mtled.app.case import load_case
 from fuzzy_mtled.app.pipeline import prepare
 from fuzzy_mtled.app.run import run_case
-from fuzzy_mtled.app.solve import SolveFailed
+from fuzzy_mtled.taichi_kernels.relax import SolveFailed
 from tests.blocks import Block, outline, rotation, write_block_case
 
 # (dimension, rotation angles [deg], box size [mm], voxel [mm]): axis-aligned, rotated in-plane, about oblique axes

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from fuzzy_mtled.app.solve import relax
 from fuzzy_mtled.taichi_kernels.neohookean import second_piola_kirchhoff
+from fuzzy_mtled.taichi_kernels.relax import SolveSettings, solve
 from fuzzy_mtled.taichi_kernels.reference import contact_gaps, contact_positions, deformation_gradients, internal_forces, patch_gaps
 from fuzzy_mtled.taichi_kernels.system import build_system
 from tests.models import block_model
@@ -15,7 +15,6 @@ LEVELS = (2.0, 1.0, 0.5)  # mm: node spacing = cell size, halved twice
 def _confined(h, gauss):
     """Block 24 x 20 mm (voxels h / 2) in rigid frictionless walls, top face pushed down 5 %: approximated
     displacement error against u = (0, -delta (y - y0) / H) at the nodes, and the model/system/run."""
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     kw = {"shape": (int(round(48 / h)), int(round(40 / h)), 0), "spacing": h / 2, "node_spacing": h, "cell_size": h,
           "gauss_per_cell": gauss}
@@ -28,7 +27,7 @@ def _confined(h, gauss):
     vec = np.stack([np.zeros(top.sum()), -delta * (Xs[top, 1] - y0) / (y1 - y0)], axis=1)
     m = block_model(**kw, loading={"type": "surface-displacements", "points": Xs[top], "vectors": vec, "match_distance": 1e-6})
     s = build_system(m)
-    run = relax(TLEDSolver(s, 20000), 1e-4, 50, 20000, ramp_steps=100)
+    run = solve(m, SolveSettings(tolerance=1e-4, ramp_steps=100), system=s)
     assert run.converged
     exact = np.stack([np.zeros(len(m.nodes)), -delta * (m.nodes[:, 1] - y0) / (y1 - y0)], axis=1)
     err = np.linalg.norm(m.node_sf.interpolate(run.nodal) - exact, axis=1)
@@ -67,7 +66,6 @@ def _rollers(h, gauss):
 
     from fuzzy_mtled.preprocessing.boundary import Loading
     from fuzzy_mtled.taichi_kernels.neohookean import first_piola_kirchhoff
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     kw = dict(shape=(int(round(48 / h)), int(round(40 / h)), 0), spacing=h / 2, node_spacing=h, cell_size=h, nu=0.45,
               contact=False, gauss_per_cell=gauss)
@@ -87,7 +85,7 @@ def _rollers(h, gauss):
     # boundary integral at the loaded nodes
     m = block_model(**kw, loading=Loading(loaded=bottom | top | left, prescribed=prescribed, contact=np.zeros(m.n_nodes, bool)))
     s = build_system(m, components=comp)
-    run = relax(TLEDSolver(s, 20000), 1e-4, 50, 20000, ramp_steps=100)
+    run = solve(m, SolveSettings(tolerance=1e-4, ramp_steps=100), system=s)
     assert run.converged
     lam_y = 1.0 - delta / H
     mu, kappa = m.mu[:1], m.kappa[:1]
@@ -151,12 +149,11 @@ def test_the_default_cell_size_is_well_posed_on_a_small_domain_at_a_coarse_spaci
 def test_heterogeneous_phantom_converges_within_2000_steps_without_penetrating(taichi_f64):
     """Paper materials (parenchyma 3000/0.49, ventricles 10/0.1, tumour 6000/0.49) on a blurred phantom,
     craniotomy loading, rigid skull: converged in <= 2000 steps, contact nodes stay inside the skull."""
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
     from tests.models import phantom_model
 
     m = phantom_model(node_spacing=3.0)
     s = build_system(m)
-    run = relax(TLEDSolver(s, 5000), 0.01, 50, 2000)
+    run = solve(m, SolveSettings(tolerance=0.01, max_steps=2000), system=s)
     assert run.converged and run.steps <= 2000
     # contact holds approximated positions (boundary faces), not parameters: each patch's mean gap (one constraint
     # per contact node, system.contact_groups), so a face inside a held patch may lie a little beyond the skull
@@ -182,7 +179,6 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
 
     from fuzzy_mtled.preprocessing import build_model
     from fuzzy_mtled.preprocessing.image import Image
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
     from tests.models import uniform_classification
 
     n, h = 40, 1.0
@@ -195,7 +191,7 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
     load = {"type": "surface-displacements", "points": X[top], "vectors": np.tile([1.5, -1.0], (top.sum(), 1)), "match_distance": 1e-6}
     m = build_model(im, mask, uniform_classification(mask), [3000.0], [0.45], 1000.0, 2.0, None, 1, 2.0, True, loading=load)
     s = build_system(m)
-    run = relax(TLEDSolver(s, 20000), 1e-3, 50, 20000, ramp_steps=100)
+    run = solve(m, SolveSettings(tolerance=1e-3, ramp_steps=100), system=s)
     assert run.converged and run.steps <= 1000, run.steps
     gap, nrm = contact_gaps(s, run.nodal)
     patch = patch_gaps(s, run.nodal)
@@ -236,7 +232,6 @@ def test_converged_contact_state_does_not_depend_on_the_time_step(taichi_f64):
     lands within the feasible set. Measured 0.0103 mm (max)."""
     import dataclasses
 
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
     from tests.models import phantom_model
 
     m = phantom_model(node_spacing=3.0, cell_size=2.0)
@@ -244,7 +239,7 @@ def test_converged_contact_state_does_not_depend_on_the_time_step(taichi_f64):
     u = []
     for f in (1.0, 4.0):
         sf = dataclasses.replace(s, dt=s.dt / np.sqrt(f), lam_max=s.lam_max * f)
-        run = relax(TLEDSolver(sf, 20000), 1e-7, 50, 20000, estimate_lambda_max=False)
+        run = solve(m, SolveSettings(tolerance=1e-7, estimate_lambda_max=False), system=sf)
         u.append(m.node_sf.interpolate(run.nodal))
     assert np.abs(u[0] - u[1]).max() <= 0.012, np.abs(u[0] - u[1]).max()
 
@@ -253,11 +248,10 @@ def _demo_relax(tolerance, overrides=()):
     from fuzzy_mtled.app.case import load_case
     from fuzzy_mtled.app.cli import demo_case_path
     from fuzzy_mtled.app.pipeline import prepare
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     case, _ = load_case(demo_case_path(), list(overrides))
     m = prepare(case).model
-    run = relax(TLEDSolver(build_system(m), 20000), tolerance, 50, 20000)
+    run = solve(m, SolveSettings(tolerance=tolerance))
     assert run.converged
     return m, run
 
@@ -295,7 +289,7 @@ def _point_strain_operator(m):
 def test_the_strain_check_passes_smooth_fields_and_flags_patterns_the_points_do_not_strain():
     """strain_sampling_ratio: 1 for a linear field (both rules exact), about 1 for a quadratic one; above the limit
     for the least-strained pattern of a one-point-per-node quadrature (measured 3.8: its strain is at the nodes)."""
-    from fuzzy_mtled.app.solve import STRAIN_RATIO_LIMIT, strain_sampling_ratio
+    from fuzzy_mtled.taichi_kernels.relax import STRAIN_RATIO_LIMIT, strain_sampling_ratio
 
     def ratio(m, u):
         return strain_sampling_ratio(m.sf, m.node_sf, m.weights, m.n_nodes, u)
@@ -315,7 +309,7 @@ def test_the_strain_check_passes_smooth_fields_and_flags_patterns_the_points_do_
 def test_the_strain_check_names_where_the_nodes_see_more_strain_than_the_points():
     """strain_excess_node: a linear field with one node's parameters kinked; the node it names lies within one
     node spacing of the kink, inside the block and on its boundary (measured 0-4 mm, 3 mm nodes)."""
-    from fuzzy_mtled.app.solve import strain_excess_node
+    from fuzzy_mtled.taichi_kernels.relax import strain_excess_node
 
     m = block_model(shape=(15, 10, 0), spacing=2.0, node_spacing=3.0, cell_size=2.0)
     X = m.nodes
@@ -330,7 +324,7 @@ def test_the_strain_check_names_where_the_nodes_see_more_strain_than_the_points(
 def test_a_state_over_the_strain_limit_fails_and_writes_nothing(tmp_path, taichi_f64, monkeypatch):
     """The check runs after termination in every run: with the limit below the tiny phantom's own ratio (about 1)
     the run fails as not converged, naming the ratio, and leaves no result file."""
-    import fuzzy_mtled.app.solve as solve
+    import fuzzy_mtled.taichi_kernels.relax as relax
     from fuzzy_mtled.app.case import load_case
     from fuzzy_mtled.app.run import run_case
     from tests.phantoms import brain_phantom
@@ -342,7 +336,7 @@ def test_a_state_over_the_strain_limit_fails_and_writes_nothing(tmp_path, taichi
     case, text = load_case(str(tmp_path / "case.toml"), ["solver.tolerance=0.05"])
     ok = run_case(case, text, str(tmp_path / "ok"), progress=False)
     assert 0.9 <= ok.strain_ratio <= 1.2
-    monkeypatch.setattr(solve, "STRAIN_RATIO_LIMIT", 0.5 * ok.strain_ratio)
-    with pytest.raises(solve.SolveFailed, match=r"spurious mode: .* the strain sampled at the nodes is .* node at x = \["):
+    monkeypatch.setattr(relax, "STRAIN_RATIO_LIMIT", 0.5 * ok.strain_ratio)
+    with pytest.raises(relax.SolveFailed, match=r"spurious mode: .* the strain sampled at the nodes is .* node at x = \["):
         run_case(case, text, str(tmp_path / "bad"), progress=False)
     assert not (tmp_path / "bad" / "result.h5").exists()

@@ -319,7 +319,7 @@ def test_a_fuzziness_near_one_gives_the_hard_labels():
 
 
 def test_the_non_convergence_message_names_the_test_that_held_the_run():
-    from fuzzy_mtled.app.solve import _why_not
+    from fuzzy_mtled.taichi_kernels.relax import _why_not
 
     assert "windowed estimate 0.02 mm > tolerance 0.01 mm" in _why_not(0.008, 0.02, 50, 50, 0.01)
     assert "below the tolerance 0.01 mm for only the last 12 of the consecutive = 50 steps" in _why_not(0.00838, float("nan"), 12, 50, 0.01)
@@ -534,15 +534,16 @@ import numpy as np
 from fuzzy_mtled.app.case import load_case
 from fuzzy_mtled.app.pipeline import prepare
 from fuzzy_mtled.app.runtime import init_taichi
-from fuzzy_mtled.app.solve import relax
+from fuzzy_mtled.taichi_kernels.relax import SolveSettings, solve
 from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 from fuzzy_mtled.taichi_kernels.system import build_system
 
 init_taichi("cpu", "f64", threads=int(sys.argv[2]))
 model = prepare(load_case(sys.argv[1])[0]).model
-solver = TLEDSolver(build_system(model), 4000, serial_pairs=0)  # every loop parallel, whatever the model's size
+system = build_system(model)
+solver = TLEDSolver(system, 4000, serial_pairs=0)  # every loop parallel, whatever the model's size
 assert not solver.serial_volume and not solver.serial_contact and solver.chunks > 1
-run = relax(solver, 0.02, 50, 4000)
+run = solve(model, SolveSettings(tolerance=0.02, max_steps=4000), system=system, solver_for=lambda *_: solver)
 print(run.steps, hashlib.sha256(np.ascontiguousarray(run.nodal).tobytes()).hexdigest())
 """
 

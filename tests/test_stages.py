@@ -156,16 +156,14 @@ def test_a_resected_block_reproduces_a_linear_field_imposed_on_all_its_surface(t
     """The patch test after removal: the cavity's wall is part of the surface (its boundary quadrature keeps the
     divergence theorem exact) and supports do not reach across the cavity, so the inside reproduces the field to
     1e-6 mm: the cavity leaves no spurious mode."""
-    from fuzzy_mtled.app.solve import relax
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
-    from fuzzy_mtled.taichi_kernels.system import build_system
+    from fuzzy_mtled.taichi_kernels.relax import SolveSettings, solve
 
     model, field, hole = _holed_block()
     # no node or integration point in the cavity (its surface lies within a voxel of the disc's outline)
     for x in (model.nodes, model.points):
         assert np.linalg.norm(x - [21.7, 18.3], axis=1).min() > 5.0
     assert model.loading.loaded.sum() == model.surface.sum()
-    run = relax(TLEDSolver(build_system(model), 20000), 1e-8, 50, 20000, 200)
+    run = solve(model, SolveSettings(tolerance=1e-8))
     u = model.node_sf.interpolate(run.nodal)
     assert run.converged
     np.testing.assert_allclose(u, field(model.nodes), atol=1e-6, rtol=0)

@@ -249,13 +249,11 @@ def test_with_the_true_labels_the_meshfree_model_converges_to_the_fe_model(ci_ve
     # the termination is honest at 1.5 mm: the default-tolerance result lies within the tolerance of a
     # 1e-5 mm one. Eq. 9 alone stopped at 1433 steps, 0.016 mm away (a slow sliding mode it does not see);
     # with the windowed check it stopped at 1750 steps, 0.005 mm away, and with the Ritz damping at 1550 steps,
-    # 0.006 mm away (app/solve.py).
-    from fuzzy_mtled.app.solve import relax
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
-    from fuzzy_mtled.taichi_kernels.system import build_system
+    # 0.006 mm away (taichi_kernels/relax.py).
+    from fuzzy_mtled.taichi_kernels.relax import SolveSettings, solve
 
     tol = case["solver"]["tolerance"]
-    tight = relax(TLEDSolver(build_system(run.model), 20000), 1e-5, 50, 20000, case["solver"]["ramp_steps"])
+    tight = solve(run.model, SolveSettings(tolerance=1e-5, ramp_steps=case["solver"]["ramp_steps"]))
     sf = run.model.node_sf
     assert np.abs(sf.interpolate(run.nodal) - sf.interpolate(tight.nodal)).max() <= tol
 
