@@ -26,6 +26,7 @@ from fuzzy_mtled.taichi_kernels.relax import solve
 
 from .case import load_case
 from .pipeline import prepare
+from .run import solver_for
 from .runtime import init_taichi, on_gpu, solve_settings
 
 CASES = (
@@ -105,20 +106,21 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def bench_case(name: str, case: dict, numpy_repeats: int = 3) -> dict:
+def bench_case(name: str, case: dict, numpy_repeats: int = 3, case_text: str = "") -> dict:
     """One case's figures; the bandwidth bound is filled in by :func:`with_bound` once the bandwidth measured
-    around the case is known."""
+    around the case is known. ``ready_s``: from the image to a model whose kernels are compiled (preprocessing and
+    the first launches); ``update_s``: the operating-room loop's answer to new data (:func:`warm_update`)."""
     from fuzzy_mtled.taichi_kernels import reference
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
     from fuzzy_mtled.taichi_kernels.system import build_system
 
     sol = case["solver"]
     t0 = time.perf_counter()
-    model = prepare(case).model
+    prepared = prepare(case)
+    model = prepared.model
     system = build_system(model, colour_contact=on_gpu())
     preprocess_s = time.perf_counter() - t0
     t1 = time.perf_counter()
-    solver = TLEDSolver(system, sol["max_steps"], sol["precision"])
+    solver = solver_for(system, sol["max_steps"], sol["precision"])  # the pool's: the warm update reuses it
     solver.step(0.99, 0.5 * system.dt**2, 0.0)  # first launches: compile (or load from the offline cache) every
     solver.rayleigh_sums()  # kernel the loop calls, the copies out (to_numpy) included: ~0.5 s of the demo's
     solver.history(0, 1)  # solve when left to the first relaxation
@@ -155,6 +157,7 @@ def bench_case(name: str, case: dict, numpy_repeats: int = 3) -> dict:
         t = time.perf_counter()
         reference.relaxation_step(system, u, u, 0.99, 0.5 * system.dt**2, 1.0)
         numpy_times.append(time.perf_counter() - t)
+    update = warm_update(case, case_text, prepared, run)
     solver.close()
     nbytes = step_bytes(system, real_bytes)
     return {
@@ -172,8 +175,33 @@ def bench_case(name: str, case: dict, numpy_repeats: int = 3) -> dict:
         "step_s": step_s,
         "numpy_step_s": statistics.median(numpy_times),
         "bytes_per_step": nbytes,
+        "ready_s": preprocess_s + first_s,
+        "update_s": update["seconds"] if update else math.nan,
+        "update_steps": update["steps"] if update else 0,
+        "update": update["what"] if update else "",
         "peak_rss_mb": _peak_rss_mb(),
     }
+
+
+UPDATE_DEPTH = 1.1  # the warm update: the craniotomy 10 % deeper
+
+
+def warm_update(case: dict, case_text: str, prepared, run) -> dict | None:
+    """The operating-room loop's answer to new data as ``OpenCase.solve`` gives it (the API's and ``mtled serve``'s
+    path): the case's craniotomy UPDATE_DEPTH times deeper, from the cold solve ``run``'s equilibrium, on the same
+    compiled solver (the same layout: the pool's solver takes the new model), the field and the warped image
+    included. None for a case without a craniotomy or a cold solve that did not converge."""
+    from .api import OpenCase, Result
+
+    ld = case["loading"]
+    if ld.get("type") != "craniotomy" or case.get("stage") or not run.converged:
+        return None
+    opened = OpenCase(case, case_text, prepared, [])
+    first = opened._result(None, prepared.model, run, np.zeros(prepared.mask.shape, bool))
+    opened.last = Result(case=case, case_text=case_text, image=prepared.image, stages=[first], seconds=run.seconds)
+    t = time.perf_counter()
+    res = opened.solve(loading=dict(ld, depth=UPDATE_DEPTH * ld["depth"]))
+    return {"seconds": time.perf_counter() - t, "steps": res.steps, "what": f"craniotomy depth x {UPDATE_DEPTH}"}
 
 
 def with_bound(record: dict, samples) -> dict:
@@ -234,10 +262,10 @@ def run_bench(out_dir: str, arch: str = "cpu", precision: str = "f64", scaling_s
     before = sample_bandwidth()
     for name, where in cases:
         path = _case_path(where)
-        case, _ = load_case(path, [f'solver.arch="{arch}"', f'solver.precision="{precision}"'])
+        case, text = load_case(path, [f'solver.arch="{arch}"', f'solver.precision="{precision}"'])
         if name.startswith("3d"):
             mni = case
-        record = bench_case(name, case)
+        record = bench_case(name, case, case_text=text)
         after = sample_bandwidth()  # also the next case's "before"
         results.append(with_bound(record, (before, after)))
         before = after
@@ -261,8 +289,10 @@ def run_bench(out_dir: str, arch: str = "cpu", precision: str = "f64", scaling_s
 
 
 def _line(c: dict) -> str:
+    update = f", update {c['update_s']:.2f} s ({c['update_steps']} steps, {c['update']})" if c.get("update") else ""
     return (f"{c['name']}: {c['nodes']} nodes, {c['integration_points']} points, {c['steps']} steps "
-            f"(converged {c['converged']}), solve {c['solve_s']:.2f} s, total {c['total_s']:.2f} s")
+            f"(converged {c['converged']}), solve {c['solve_s']:.2f} s, total {c['total_s']:.2f} s, ready {c['ready_s']:.2f} s"
+            + update)
 
 
 def summary(r: dict) -> str:
@@ -270,13 +300,14 @@ def summary(r: dict) -> str:
     lines = [f"machine: {m['cpu']}, {m['cores']} cores, arch {m['arch']}" + (f", GPU {m['gpu']}" if m.get("gpu") else "")
              + f", copy bandwidth up to {m['memory_bandwidth_gb_s']:.1f} GB/s, {r['precision']}"]
     hdr = f"{'case':8} {'nodes':>7} {'points':>7} {'steps':>6} {'prep s':>7} {'compile s':>9} {'solve s':>8} {'total s':>8} " \
-          f"{'step ms':>8} {'numpy/step':>10} {'GB/s':>5} {'bound/step':>10} {'RSS MB':>7}"
+          f"{'step ms':>8} {'numpy/step':>10} {'GB/s':>5} {'bound/step':>10} {'RSS MB':>7} {'ready s':>7} {'update s':>8}"
     lines.append(hdr)
     for c in r["cases"]:
         lines.append(
             f"{c['name']:8} {c['nodes']:7d} {c['integration_points']:7d} {c['steps']:6d} {c['preprocess_s']:7.2f} {c['compile_s']:9.2f} "
             f"{c['solve_s']:8.2f} {c['total_s']:8.2f} {1e3 * c['step_s']:8.3f} {c['numpy_step_s'] / c['step_s']:9.1f}x "
-            f"{c['memory_bandwidth_gb_s']:5.1f} {c['bound_step_s'] / c['step_s']:10.0%} {c['peak_rss_mb']:7.0f}"
+            f"{c['memory_bandwidth_gb_s']:5.1f} {c['bound_step_s'] / c['step_s']:10.0%} {c['peak_rss_mb']:7.0f} "
+            f"{c['ready_s']:7.2f} {c['update_s']:8.2f}"
         )
     if "scaling" in r:
         pts = ", ".join(f"{s['integration_points']}: {1e3 * s['step_s']:.2f} ms" for s in r["scaling"])

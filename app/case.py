@@ -12,8 +12,8 @@ import re
 import tomllib
 
 from fuzzy_mtled.preprocessing import InputError
-from fuzzy_mtled.preprocessing.materials import MIXING_RULES
-from fuzzy_mtled.preprocessing.surface import MAX_SIGMA, SURFACE_SIGMA
+from fuzzy_mtled.preprocessing.model import DiscretisationSettings, Materials
+from fuzzy_mtled.preprocessing.surface import SURFACE_SIGMA
 
 PAPER_MATERIALS = {
     "parenchyma": {"E": 3000.0, "nu": 0.49},
@@ -206,15 +206,7 @@ def resolve(raw: dict, path: str) -> dict:
         E, nu = m["E"], m["nu"]
         _check_type(f"{path}: [materials] {n}.E", E, (int, float))
         _check_type(f"{path}: [materials] {n}.nu", nu, (int, float))
-        if not (math.isfinite(E) and E > 0):
-            raise InputError(f"{path}: [materials] {n}.E = {E}: must be > 0 Pa")
-        if not (-1.0 < nu < 0.5):
-            raise InputError(f"{path}: [materials] {n}.nu = {nu}: must lie in (-1, 0.5)")
         case["materials"][n] = {"E": float(E), "nu": float(nu)}
-    if case["materials"]["mixing"] not in MIXING_RULES:
-        raise InputError(f"{path}: [materials] mixing = {case['materials']['mixing']!r}: use one of {', '.join(MIXING_RULES)}")
-    if not case["materials"]["density"] > 0:
-        raise InputError(f"{path}: [materials] density = {case['materials']['density']}: must be > 0")
     if "stage" in raw:
         _stages(raw["stage"], case, path, names, base)
     _validate(case, path, names)
@@ -286,24 +278,14 @@ def _validate(case, path, names):
                 raise InputError(f"{where}: radius = {seed['radius']}: must be > 0 mm")
     if not cls["fuzziness"] > 1:
         raise InputError(f"{path}: [classes] fuzziness = {cls['fuzziness']}: must be > 1")
-    dis = case["discretisation"]
-    for key in ("node_spacing", "cell_size", "dilatation"):
-        if key in dis and not (math.isfinite(dis[key]) and dis[key] > 0):
-            raise InputError(f"{path}: [discretisation] {key} = {dis[key]}: must be > 0")
-    if dis["dilatation"] < 1.0:
-        raise InputError(f"{path}: [discretisation] dilatation = {dis['dilatation']}: must be >= 1 (supports would be empty)")
-    if not 1 <= dis["gauss_per_cell"] <= 5:
-        raise InputError(f"{path}: [discretisation] gauss_per_cell = {dis['gauss_per_cell']}: must be 1..5")
-    if dis["material_sampling"] not in ("nearest", "cell-average"):
-        raise InputError(f"{path}: [discretisation] material_sampling = {dis['material_sampling']!r}: use 'nearest' or 'cell-average'")
-    for c in dis["refine_classes"]:
+    for c in case["discretisation"]["refine_classes"]:
         if c not in names:
             raise InputError(f"{path}: [discretisation] refine_classes: {c!r} is not a class in {names}")
-    if "refine_band" in dis and not (math.isfinite(dis["refine_band"]) and dis["refine_band"] > 0):
-        raise InputError(f"{path}: [discretisation] refine_band = {dis['refine_band']}: must be > 0 mm")
-    if not (math.isfinite(dis["surface_smoothing"]) and 0.0 <= dis["surface_smoothing"] <= MAX_SIGMA):
-        raise InputError(f"{path}: [discretisation] surface_smoothing = {dis['surface_smoothing']}: must be between 0 "
-                         f"and {MAX_SIGMA:g} voxels")
+    try:  # the ranges: checked where they are defined
+        materials_of(case)
+        discretisation_of(case)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
     if "stage" not in case:
         _check_loading(case["loading"], f"{path}: [loading]")
     if case["contact"]["skull"] not in ("rigid", "none"):
@@ -327,6 +309,23 @@ def _validate(case, path, names):
                          "(the load is in full only after the ramp)")
 
 
+def materials_of(case: dict) -> Materials:
+    """A resolved case's ``[materials]`` as build_model takes them (its classes in ``names`` order)."""
+    mats, names = case["materials"], case["classes"]["names"]
+    return Materials(E=[mats[n]["E"] for n in names], nu=[mats[n]["nu"] for n in names], density=float(mats["density"]),
+                     mixing=mats["mixing"], names=tuple(names))
+
+
+def discretisation_of(case: dict) -> DiscretisationSettings:
+    """A resolved case's ``[discretisation]`` as build_model takes it (absent sizes: the model's defaults)."""
+    dis, names = case["discretisation"], case["classes"]["names"]
+    opt = {k: float(dis[k]) for k in ("node_spacing", "cell_size", "refine_band") if k in dis}
+    return DiscretisationSettings(
+        **opt, gauss_per_cell=dis["gauss_per_cell"], dilatation=float(dis["dilatation"]), visibility=bool(dis["visibility"]),
+        material_sampling=dis["material_sampling"], refine=tuple(names.index(c) for c in dis["refine_classes"]),
+        surface_smoothing=float(dis["surface_smoothing"]), surface_fairing=bool(dis["surface_fairing"]))
+
+
 def _filled(given: dict, keys: dict, prefix: str, label) -> dict:
     """``given`` (a table) type-checked against ``keys`` ({key: (type, default)}) with its defaults filled in; errors
     read "``prefix``: ``label(key)``" (a wrong type) or "``prefix``: missing required key ``label(key)``"."""
@@ -342,16 +341,17 @@ def _filled(given: dict, keys: dict, prefix: str, label) -> dict:
     return out
 
 
-def resolve_loading(table: dict, where: str = "loading") -> dict:
-    """A ``[loading]`` table given outside a case file (the Python API), checked as the case file's: unknown keys,
-    types, defaults, and the keys its type needs."""
+def resolve_loading(table: dict, where: str = "loading", check: bool = True) -> dict:
+    """A loading table (a stage's, or one given to the Python API) resolved as the case file's ``[loading]``: unknown
+    keys, types, defaults, and (``check``) the keys its type needs and their values (:func:`_check_loading`)."""
     if not isinstance(table, dict):
         raise InputError(f"{where}: expected a table of the [loading] keys")
     for key in table:
         if key not in SCHEMA["loading"]:
             raise InputError(f"{where}: unknown key loading.{_name(key)}")
     ld = _filled(table, SCHEMA["loading"], where, lambda key: f"loading.{key}")
-    _check_loading(ld, where)
+    if check:
+        _check_loading(ld, where)
     return ld
 
 
@@ -412,11 +412,8 @@ def _stages(raw_stages, case: dict, path: str, names, base: str) -> None:
         body = st[act]
         if not isinstance(body, dict):
             raise InputError(f"{where}: {act}: expected a table")
-        if act == "loading":
-            for key in body:
-                if key not in SCHEMA["loading"]:
-                    raise InputError(f"{where}: unknown key loading.{_name(key)}")
-            ld = _filled(body, SCHEMA["loading"], where, lambda key: f"loading.{key}")
+        if act == "loading":  # its keys and types now, its values with the case's (_check_loading, in resolve)
+            ld = resolve_loading(body, where, check=False)
             if ld.get("path"):
                 ld["path"] = os.path.normpath(os.path.join(base, ld["path"]))
             out.append({"name": name, "loading": ld})

@@ -13,6 +13,8 @@ from fuzzy_mtled.preprocessing.image import load_channel_like
 from fuzzy_mtled.preprocessing.model import default_node_spacing
 from fuzzy_mtled.preprocessing.mask import check_mask, compute_mask
 
+from .case import discretisation_of, materials_of
+
 
 @dataclass(frozen=True)
 class Prepared:
@@ -128,33 +130,12 @@ def loading_spec(ld: dict, node_spacing: float, d: int, hold: bool = False) -> d
 def _build(case: dict, image: Image, mask: np.ndarray, classification, ld: dict, removed=None, skull=None) -> Model:
     """build_model with the case's materials and discretisation, the loading table ``ld``, and for a resected brain
     ``removed`` voxels and the intact brain's ``skull`` (a Domain)."""
-    mats = case["materials"]
-    names = case["classes"]["names"]
-    dis = case["discretisation"]
-    spacing = float(dis.get("node_spacing") or default_node_spacing(image.dim))
-    return build_model(
-        image,
-        mask,
-        classification,
-        class_E=[mats[n]["E"] for n in names],
-        class_nu=[mats[n]["nu"] for n in names],
-        density=float(mats["density"]),
-        node_spacing=spacing,
-        cell_size=float(dis["cell_size"]) if "cell_size" in dis else None,
-        gauss_per_cell=int(dis["gauss_per_cell"]),
-        dilatation=float(dis["dilatation"]),
-        visibility=bool(dis["visibility"]),
-        material_sampling=dis["material_sampling"],
-        mixing=mats["mixing"],
-        refine=[names.index(c) for c in dis["refine_classes"]],
-        refine_band=float(dis["refine_band"]) if "refine_band" in dis else None,
-        surface_smoothing=float(dis["surface_smoothing"]),
-        surface_fairing=bool(dis["surface_fairing"]),
-        loading=loading_spec(ld, spacing, image.dim, hold=any("gravity" in st or "retraction" in st for st in case.get("stage", ()))),
-        contact=case["contact"]["skull"] == "rigid",
-        removed=removed,
-        skull=skull,
-    )
+    settings = discretisation_of(case)
+    spacing = settings.node_spacing or default_node_spacing(image.dim)
+    hold = any("gravity" in st or "retraction" in st for st in case.get("stage", ()))
+    return build_model(image, mask, classification, materials_of(case), settings,
+                       loading=loading_spec(ld, spacing, image.dim, hold=hold), contact=case["contact"]["skull"] == "rigid",
+                       removed=removed, skull=skull)
 
 
 def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:

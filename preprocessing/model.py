@@ -30,6 +30,74 @@ SKULL_TOLERANCE = 0.25
 # the 6-7 mm supports span the lateral ventricles and cases 1, 2 and 4 miss the average (docs/verification.md, At the
 # default discretisation). 3D: `mtled verify --3d` at 3 mm meets the maximum and the brain's mean motion.
 NODE_SPACING = {2: 1.5, 3: 3.0}
+MATERIAL_SAMPLING = ("nearest", "cell-average")
+
+
+
+def _positive(section: str, key: str, value) -> None:
+    if value is not None and not (np.isfinite(value) and value > 0):
+        raise InputError(f"[{section}] {key} = {value}: must be > 0")
+
+
+@dataclass(frozen=True)
+class Materials:
+    """The classes' materials, mixed at the integration points by ``mixing`` (paper eq. 12: "linear"). The one place
+    their ranges are checked: construction raises InputError naming the key (``names``: the classes' names for it)."""
+
+    E: tuple  # (C,) float Pa, each class's Young's modulus
+    nu: tuple  # (C,) float, each class's Poisson's ratio, in (-1, 0.5)
+    density: float = 1000.0  # kg/m^3
+    mixing: str = "linear"  # materials.MIXING_RULES
+    names: tuple = ()  # (C,) str, the classes' names (messages); empty: class 0, 1, ...
+
+    def __post_init__(self):
+        object.__setattr__(self, "E", tuple(float(e) for e in self.E))
+        object.__setattr__(self, "nu", tuple(float(v) for v in self.nu))
+        names = self.names or tuple(f"class {k}" for k in range(len(self.E)))
+        if len(self.nu) != len(self.E) or len(names) != len(self.E):
+            raise InputError(f"[materials] {len(self.E)} moduli, {len(self.nu)} Poisson's ratios and {len(names)} names: one of each per class")
+        for n, E, nu in zip(names, self.E, self.nu):
+            if not (np.isfinite(E) and E > 0):
+                raise InputError(f"[materials] {n}.E = {E:g}: must be > 0 Pa")
+            if not -1.0 < nu < 0.5:
+                raise InputError(f"[materials] {n}.nu = {nu:g}: must lie in (-1, 0.5)")
+        if self.mixing not in materials.MIXING_RULES:
+            raise InputError(f"[materials] mixing = {self.mixing!r}: use one of {', '.join(materials.MIXING_RULES)}")
+        _positive("materials", "density", self.density)
+
+
+@dataclass(frozen=True)
+class DiscretisationSettings:
+    """How :func:`build_model` discretises a brain: the case file's ``[discretisation]`` values (docs/case-file.md).
+    The one place their ranges are checked: construction raises InputError naming the key."""
+
+    node_spacing: float | None = None  # mm; None: default_node_spacing (by dimension)
+    cell_size: float | None = None  # mm, the background cells; None: default_cell_size (follows the node spacing)
+    gauss_per_cell: int = 1  # Gauss points per cell and axis, 1..5
+    dilatation: float = 2.0  # MLS support radius over the node spacing, >= 1
+    visibility: bool = True  # supports do not reach across the surface (the visibility criterion)
+    material_sampling: str = "nearest"  # memberships at a point: its voxel's ("nearest") or its cell's mean ("cell-average")
+    refine: tuple = ()  # (k,) int, classes near which the nodes are at half the spacing (refinement_region)
+    refine_band: float | None = None  # mm, how near; None: default_refine_band
+    surface_smoothing: float = SURFACE_SIGMA  # voxels, the mask's Gaussian before its surface is taken, 0..MAX_SIGMA
+    surface_fairing: bool = True  # the surface faired to the smoothest one that keeps every voxel on its side
+    time_step_safety: float = 1.1  # the stable time step divided by this (mass.stable_time_step)
+    check_quadrature: bool = True  # refuse a quadrature too poor for the nodes (quadrature_problem)
+
+    def __post_init__(self):
+        object.__setattr__(self, "refine", tuple(int(k) for k in self.refine))
+        for key in ("node_spacing", "cell_size", "dilatation", "refine_band", "time_step_safety"):
+            _positive("discretisation", key, getattr(self, key))
+        if self.dilatation < 1.0:
+            raise InputError(f"[discretisation] dilatation = {self.dilatation}: must be >= 1 (supports would be empty)")
+        g = self.gauss_per_cell
+        if isinstance(g, bool) or not isinstance(g, (int, np.integer)) or not 1 <= g <= 5:
+            raise InputError(f"[discretisation] gauss_per_cell = {g}: must be 1..5")
+        if self.material_sampling not in MATERIAL_SAMPLING:
+            raise InputError(f"[discretisation] material_sampling = {self.material_sampling!r}: use 'nearest' or 'cell-average'")
+        s = self.surface_smoothing
+        if not (np.isfinite(s) and 0.0 <= s <= MAX_SIGMA):
+            raise InputError(f"[discretisation] surface_smoothing = {s}: must be between 0 and {MAX_SIGMA:g} voxels")
 
 
 def default_node_spacing(dim: int) -> float:
@@ -268,63 +336,46 @@ def build_model(
     image: Image,
     mask: np.ndarray,
     classification: Classification,
-    class_E,
-    class_nu,
-    density: float,
-    node_spacing: float,
-    cell_size: float | None = None,
-    gauss_per_cell: int = 1,
-    dilatation: float = 2.0,
-    visibility: bool = True,
-    material_sampling: str = "nearest",
-    mixing: str = "linear",
-    refine=(),
-    refine_band: float | None = None,
-    surface_smoothing: float = SURFACE_SIGMA,
-    surface_fairing: bool = True,
+    mats: Materials,
+    settings: DiscretisationSettings = DiscretisationSettings(),
     loading: dict | None = None,
     contact: bool = True,
-    time_step_safety: float = 1.1,
-    check_quadrature: bool = True,
     removed: np.ndarray | None = None,
     skull: Domain | None = None,
 ) -> Model:
-    """Node cloud, integration grid, materials, MLS shape functions, mass, time step and loading.
+    """Node cloud, integration grid, materials, MLS shape functions, mass, time step and loading, of the brain
+    ``mask`` (*image shape,) bool with the memberships ``classification``, its classes' materials ``mats``, discretised
+    as ``settings`` says.
 
-    ``cell_size`` [mm] defaults to :func:`default_cell_size`, smaller where that leaves fewer than MIN_POINTS_PER_NODE
+    The cell size defaults to :func:`default_cell_size`, smaller where that leaves fewer than MIN_POINTS_PER_NODE
     integration points per node (a small domain at a coarse spacing). A given cell size that leaves fewer is an
-    InputError saying what to change (``check_quadrature=False``: built anyway, for studies
-    of that defect). ``loading`` is ``{"type": "craniotomy", "centre", "radius", "depth"}``,
+    InputError saying what to change (``settings.check_quadrature=False``: built anyway, for studies of that defect).
+    ``loading`` is ``{"type": "craniotomy", "centre", "radius", "depth"}``,
     ``{"type": "surface-displacements", "points", "vectors", "match_distance", "path"}`` or a
-    :class:`boundary.Loading` of the cloud's nodes (the cloud does not depend on the loading). ``refine``: indices
-    of classes near which the nodes are at half the spacing (:func:`refinement_region`), within ``refine_band``
-    [mm] (default :func:`default_refine_band`). ``surface_smoothing`` [voxels]: the Gaussian the mask is smoothed by
-    before its surface is taken (:mod:`preprocessing.surface`), 0 to MAX_SIGMA; ``surface_fairing``: that surface faired to
-    the smoothest one that keeps every voxel on its side (:mod:`preprocessing.fairing`). ``removed`` (*mask shape,)
-    bool: voxels a resection took out (:mod:`preprocessing.stages`); the model fills the rest, the cavity wall a
-    traction-free part of its surface. ``skull``: the domain whose skull holds the model (a resected brain: the
-    intact brain's), and only the surface nodes on it are contact nodes.
+    :class:`boundary.Loading` of the cloud's nodes (the cloud does not depend on the loading); ``contact``: the skull
+    holds the rest of the outer surface. ``removed`` (*mask shape,) bool: voxels a resection took out
+    (:mod:`preprocessing.stages`); the model fills the rest, the cavity wall a traction-free part of its surface.
+    ``skull``: the domain whose skull holds the model (a resected brain: the intact brain's), and only the surface
+    nodes on it are contact nodes.
     """
+    st = settings
+    node_spacing = st.node_spacing or default_node_spacing(image.dim)
+    cell_size, gauss_per_cell, dilatation, refine = st.cell_size, st.gauss_per_cell, st.dilatation, st.refine
     d = image.dim
     follow = cell_size is None  # the default cell size follows the node spacing, and the cloud (below)
     if follow:
         cell_size = default_cell_size(d, node_spacing)
-    for key, val in (("node_spacing", node_spacing), ("cell_size", cell_size), ("dilatation", dilatation)):
-        if not val > 0:
-            raise InputError(f"[discretisation] {key} = {val}: must be > 0")
-    if not (isinstance(gauss_per_cell, int) and gauss_per_cell >= 1):
-        raise InputError(f"[discretisation] gauss_per_cell = {gauss_per_cell}: must be an integer >= 1")
-    if not 0.0 <= surface_smoothing <= MAX_SIGMA:
-        raise InputError(f"[discretisation] surface_smoothing = {surface_smoothing}: must be between 0 and {MAX_SIGMA:g} voxels")
+    if len(mats.E) != classification.memberships.shape[0]:
+        raise InputError(f"[materials] {len(mats.E)} materials for {classification.memberships.shape[0]} classes")
     if removed is not None:
         mask = np.asarray(mask, bool) & ~np.asarray(removed, bool)
-    domain = make_domain(mask, image.spacing, image.origin, smoothing=surface_smoothing, fairing=surface_fairing)
+    domain = make_domain(mask, image.spacing, image.origin, smoothing=st.surface_smoothing, fairing=st.surface_fairing)
     if skull is not None:  # the same grid (the mask's shape and PAD)
         domain = replace(domain, skull=skull.skull)
     extent = np.ptp(domain.inside_voxels(), axis=0).min() + float(np.min(image.spacing))
     if node_spacing > extent / 2:
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm is too coarse for a domain {extent:.1f} mm across")
-    band = default_refine_band(node_spacing, dilatation) if refine_band is None else refine_band
+    band = default_refine_band(node_spacing, dilatation) if st.refine_band is None else st.refine_band
     region = refinement_region(classification, refine, band, mask, image.spacing) if len(refine) else None
     if region is not None and not region.any():
         region = None
@@ -338,10 +389,10 @@ def build_model(
         # quadrature is well-posed (the points scale with cell_size^-d)
         cell_size *= 0.95 * (ratio / MIN_POINTS_PER_NODE[d]) ** (1.0 / d)
         ip = integration.build_integration(domain, cell_size, gauss_per_cell, refine=region)
-    if check_quadrature and (problem := quadrature_problem(len(ip.weights), len(cloud.positions), d, None if follow else cell_size)):
+    if st.check_quadrature and (problem := quadrature_problem(len(ip.weights), len(cloud.positions), d, None if follow else cell_size)):
         raise InputError(f"[discretisation] {problem}")
     radii = mls.support_radii(cloud.positions, dilatation)
-    vis = domain if visibility else None
+    vis = domain if st.visibility else None
     sf, kept = mls.shape_functions(ip.positions, cloud.positions, radii, domain=vis, gradients=True, drop_singular=True)
     if len(kept) < len(ip.weights):
         ip = _drop_points(ip, kept)
@@ -356,15 +407,12 @@ def build_model(
     bsf, bkept = mls.shape_functions(surf.points, cloud.positions, radii, domain=vis, gradients=False, drop_singular=True)
     # materials (eq. 12)
     u_inside = classification.memberships[:, mask].T
-    if material_sampling == "nearest":
+    if st.material_sampling == "nearest":
         u_q = materials.memberships_at_points(domain, u_inside, ip.positions)
-    elif material_sampling == "cell-average":
+    else:  # "cell-average"
         u_q = materials.memberships_at_points(domain, u_inside, ip.positions, cells=ip.cell, cell_of_voxel=ip.cell_of_voxel)
-    else:
-        raise InputError(f"[discretisation] material_sampling = {material_sampling!r}: use 'nearest' or 'cell-average'")
-    if mixing not in materials.MIXING_RULES:
-        raise InputError(f"[materials] mixing = {mixing!r}: use one of {', '.join(materials.MIXING_RULES)}")
-    E, nu = materials.mix(u_q, class_E, class_nu, mixing)
+    E, nu = materials.mix(u_q, mats.E, mats.nu, mats.mixing)
+    density = mats.density
     dt_q = mass.point_time_steps(sf, E, nu, density)
     lm = mass.lumped_mass(sf, ip.weights, density, len(cloud.positions))
     if np.any(lm <= 0):
@@ -377,7 +425,7 @@ def build_model(
         dim=d, nodes=cloud.positions, surface=cloud.surface, normals=cloud.normals, outer=outer, radii=radii,
         points=ip.positions, weights=ip.weights, sf=sf, node_sf=node_sf, boundary_points=surf.points[bkept],
         boundary_sf=bsf, boundary_weights=surf.weights[bkept], boundary_normals=surf.normals[bkept], E=E, nu=nu,
-        density=float(density), mass=lm, dt_points=dt_q, dt=mass.stable_time_step(dt_q, time_step_safety),
+        density=float(density), mass=lm, dt_points=dt_q, dt=mass.stable_time_step(dt_q, st.time_step_safety),
         domain=domain, classification=classification, point_memberships=u_q)
     return with_loading(disc, loading, contact)
 
@@ -433,8 +481,8 @@ def with_loading(disc: Discretisation, loading=None, contact: bool = True) -> Mo
         )
     elif kind == "none":
         ld = boundary.Loading(np.zeros(len(X), bool), np.zeros_like(X), outer.copy())
-    else:
-        raise InputError(f"[loading] type = {kind!r}: use 'craniotomy' or 'surface-displacements'")
+    else:  # the case file's loading is checked where it is read (app/case.py)
+        raise ValueError(f"loading type {kind!r}: use 'craniotomy', 'surface-displacements' or a boundary.Loading")
     if not contact:
         ld = replace(ld, contact=np.zeros_like(ld.contact))
     bx, bsf, ba, bn = disc.boundary_points, disc.boundary_sf, disc.boundary_weights, disc.boundary_normals

@@ -73,7 +73,7 @@ class Constraints:
 
     @ti.func
     def _contact_patch(self, g, o, scan: ti.template(), ramp):
-        """Contact patch g's projection in state slot o (see _constraints): its mean gap sum_b w_b gap_b over its
+        """Contact patch g's projection in state slot o (see the module docstring): its mean gap sum_b w_b gap_b over its
         points' approximated positions, then one projected Gauss-Seidel update of its correction,
         lam <- max(lam + gap, 0), whose change moves each point's supporting parameters along the skull normal at
         the point's position at the end of a recent step (kcoef; _contact_normals). ``scan``: the step's first

@@ -1,5 +1,5 @@
 """The physics the step kernels share, as Taichi functions: the neo-Hookean stress (paper eq. 13) and the skull's
-distance sample. The scheduling (fields, loops, launches) is taichi_kernels/solver.py; the NumPy twins the tests
+distance sample. The scheduling (fields, loops, launches) is taichi_kernels/solver.py and its rooms (layout.py, forces.py, constraints.py); the NumPy twins the tests
 compare with are taichi_kernels/neohookean.py and taichi_kernels/reference.py."""
 import taichi as ti
 

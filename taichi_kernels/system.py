@@ -6,7 +6,7 @@
   (ventricles, E = 10 Pa) do not hold back convergence.
 * **Gather lists** (node -> its pairs, ``nptr``/``npair``): the GPU's force pass writes w_q P_q per point and
   node j sums its own pairs in a fixed order, so forces are bitwise reproducible (no atomics); the CPU's
-  scatters per chunk of points instead (taichi_kernels/solver.py).
+  scatters per chunk of points instead (taichi_kernels/forces.py).
 * **Contact schedule**: the contact patches are stored in nested-dissection order (``contact_schedule``), so
   the Gauss-Seidel sweep runs two parameter-disjoint blocks at a time.
 * **Exact essential BCs**: MLS does not interpolate, so the constraint is on the *approximated*

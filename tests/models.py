@@ -1,7 +1,7 @@
 """Small models for kernel and physics tests."""
 import numpy as np
 
-from fuzzy_mtled.preprocessing import build_model, classify
+from fuzzy_mtled.preprocessing import DiscretisationSettings, Materials, build_model, classify
 from fuzzy_mtled.preprocessing.image import Image
 from tests.phantoms import brain_phantom
 
@@ -25,8 +25,9 @@ def block_model(shape=(15, 10, 0), spacing=2.0, node_spacing=2.0, cell_size=2.0,
     d = len(dims)
     im = Image(mask.astype(float), np.full(d, spacing), np.zeros(d), np.eye(d + 1), "block")
     cl = uniform_classification(mask)
-    return build_model(im, mask, cl, [E], [nu], 1000.0, node_spacing, cell_size, gauss_per_cell, dilatation, True, loading=loading, contact=contact,
-                       check_quadrature=check_quadrature, surface_fairing=surface_fairing)
+    settings = DiscretisationSettings(node_spacing=node_spacing, cell_size=cell_size, gauss_per_cell=gauss_per_cell,
+                                      dilatation=dilatation, check_quadrature=check_quadrature, surface_fairing=surface_fairing)
+    return build_model(im, mask, cl, Materials([E], [nu]), settings, loading=loading, contact=contact)
 
 
 def face_loading(model_kw, faces):
@@ -45,10 +46,10 @@ def face_loading(model_kw, faces):
 
 def phantom_model(**kw):
     """The 2D brain phantom (70 x 56 px, 1 mm, no noise) as a model: 4 mm nodes, a 3 mm craniotomy; ``kw``
-    overrides build_model's arguments."""
+    overrides the node spacing, cell size or loading."""
     img, mask, _ = brain_phantom(shape=(70, 56), noise=0.0)
     im = Image(img, np.ones(2), np.zeros(2), np.eye(3), "phantom")
     cl = classify(im, [], mask, ["parenchyma", "ventricles", "tumour"], [0.5, 0.1, 0.9])
-    args = dict(node_spacing=4.0, loading={"type": "craniotomy", "centre": [60.0, 28.0], "radius": 15.0, "depth": 3.0})
-    args.update(kw)
-    return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, **args)
+    loading = kw.pop("loading", {"type": "craniotomy", "centre": [60.0, 28.0], "radius": 15.0, "depth": 3.0})
+    settings = DiscretisationSettings(**{"node_spacing": 4.0, **kw})
+    return build_model(im, mask, cl, Materials([3000, 10, 6000], [0.49, 0.1, 0.49]), settings, loading=loading)

@@ -13,7 +13,7 @@ from fuzzy_mtled.taichi_kernels.system import build_system
 
 KEYS = {"name", "dim", "nodes", "integration_points", "support_pairs", "steps", "converged", "preprocess_s", "compile_s",
         "solve_s", "total_s", "step_s", "numpy_step_s", "bound_step_s", "bytes_per_step", "peak_rss_mb",
-        "memory_bandwidth_gb_s"}
+        "memory_bandwidth_gb_s", "ready_s", "update_s", "update_steps"}
 
 
 def test_step_bytes_count_each_input_once(tiny):
@@ -50,3 +50,7 @@ def test_bench_report_is_consistent(tiny, tmp_path, taichi_f64):
     assert on_disk["machine"]["memory_bandwidth_gb_s"] == pytest.approx(c["memory_bandwidth_gb_s"], rel=1e-12)
     assert np.isfinite([c[k] for k in KEYS - {"name", "converged"}]).all()
     assert "scaling" not in on_disk
+    # ready: the image to compiled kernels, the whole run but its solve; the warm update (a 10 % deeper craniotomy
+    # from the cold solve's equilibrium) needs fewer steps than the cold solve
+    assert c["ready_s"] == pytest.approx(c["total_s"] - c["solve_s"], rel=1e-12)
+    assert c["update"] == "craniotomy depth x 1.1" and 0 < c["update_steps"] < c["steps"], (c["update_steps"], c["steps"])

@@ -177,7 +177,7 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
     from scipy.optimize import lsq_linear
     from scipy.sparse import csr_matrix
 
-    from fuzzy_mtled.preprocessing import build_model
+    from fuzzy_mtled.preprocessing import DiscretisationSettings, Materials, build_model
     from fuzzy_mtled.preprocessing.image import Image
     from tests.models import uniform_classification
 
@@ -185,11 +185,12 @@ def test_block_pressed_onto_a_curved_wall_slides_without_friction_or_penetration
     x, y = np.meshgrid(np.arange(n) - n / 2 + 0.5, np.arange(n) - n / 2 + 0.5, indexing="ij")
     mask = (x**2 + y**2 <= 15.0**2) & (y <= 6.0)
     im = Image(mask.astype(float), np.full(2, h), np.zeros(2), np.eye(3), "segment")
-    base = build_model(im, mask, uniform_classification(mask), [3000.0], [0.45], 1000.0, 2.0, None, 1, 2.0, True)
+    mats, settings = Materials([3000.0], [0.45]), DiscretisationSettings(node_spacing=2.0)
+    base = build_model(im, mask, uniform_classification(mask), mats, settings)
     X = base.nodes[base.surface]
     top = X[:, 1] > h * np.nonzero(mask.any(axis=0))[0].max()  # the flat top face's nodes: above the last row of voxel centres inside
     load = {"type": "surface-displacements", "points": X[top], "vectors": np.tile([1.5, -1.0], (top.sum(), 1)), "match_distance": 1e-6}
-    m = build_model(im, mask, uniform_classification(mask), [3000.0], [0.45], 1000.0, 2.0, None, 1, 2.0, True, loading=load)
+    m = build_model(im, mask, uniform_classification(mask), mats, settings, loading=load)
     s = build_system(m)
     run = solve(m, SolveSettings(tolerance=1e-3, ramp_steps=100), system=s)
     assert run.converged and run.steps <= 1000, run.steps

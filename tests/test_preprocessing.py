@@ -3,7 +3,7 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from fuzzy_mtled.preprocessing import InputError, build_model, classify, load_image
+from fuzzy_mtled.preprocessing import DiscretisationSettings, InputError, Materials, build_model, classify, load_image
 from fuzzy_mtled.preprocessing.domain import boundary_integral, make_domain
 from fuzzy_mtled.preprocessing.fcm import fuzzy_c_means
 from fuzzy_mtled.preprocessing.image import Image
@@ -253,7 +253,7 @@ def _nifti_model(tmp_path, data, affine, name):
     im = load_image(str(p))
     mask = compute_mask(im.data)
     cl = classify(im, [], mask, ["parenchyma", "ventricles", "tumour"], [0.5, 0.1, 0.9])
-    return build_model(im, mask, cl, [3000, 10, 6000], [0.49, 0.1, 0.49], 1000.0, 4.0, None, 1, 2.0, True)
+    return build_model(im, mask, cl, Materials([3000, 10, 6000], [0.49, 0.1, 0.49]), DiscretisationSettings(node_spacing=4.0))
 
 
 def test_flipped_or_permuted_affine_gives_the_same_world_model(tmp_path):
@@ -395,9 +395,9 @@ def test_refined_cloud_halves_the_spacing_near_a_class_and_still_reproduces_line
     from fuzzy_mtled.taichi_kernels.system import build_system
 
     im, mask, cl = _ellipse_with_a_core("soft")
-    kw = dict(class_E=[3000.0, 10.0], class_nu=[0.49, 0.1], density=1000.0, node_spacing=4.0, cell_size=1.0)
-    plain = build_model(im, mask, cl, **kw)
-    fine = build_model(im, mask, cl, refine=[1], refine_band=5.0, **kw)
+    mats, kw = Materials([3000.0, 10.0], [0.49, 0.1]), dict(node_spacing=4.0, cell_size=1.0)
+    plain = build_model(im, mask, cl, mats, DiscretisationSettings(**kw))
+    fine = build_model(im, mask, cl, mats, DiscretisationSettings(refine=[1], refine_band=5.0, **kw))
     assert np.array_equal(fine.nodes[fine.surface], plain.nodes[plain.surface])
     gap = cKDTree(fine.nodes).query(fine.nodes, k=2)[0][:, 1]
     r = np.linalg.norm(fine.nodes - [35.0, 30.0], axis=1)
@@ -424,7 +424,7 @@ def test_refined_cloud_at_the_default_cell_size_has_no_spurious_modes():
     from fuzzy_mtled.taichi_kernels.system import build_system
 
     im, mask, cl = _ellipse_with_a_core("marked")
-    kw = dict(class_E=[3000.0, 3000.0], class_nu=[0.3, 0.3], density=1000.0, node_spacing=4.0, contact=False)
+    mats = Materials([3000.0, 3000.0], [0.3, 0.3])
 
     def lowest_eigenvalues(m, k=4):
         """The k lowest eigenvalues [1/s^2] of M^-1 K_sym, K by central differences of the internal forces."""
@@ -436,8 +436,8 @@ def test_refined_cloud_at_the_default_cell_size_has_no_spurious_modes():
             K[:, i] = -(reference.internal_forces(sys, du.reshape(-1, 2))[0] - reference.internal_forces(sys, -du.reshape(-1, 2))[0]).ravel() / (2 * eps)
         return eigh(0.5 * (K + K.T), np.diag(np.repeat(m.mass, 2)), eigvals_only=True)[:k]
 
-    plain = build_model(im, mask, cl, **kw)
-    fine = build_model(im, mask, cl, refine=[1], refine_band=5.0, **kw)
+    plain = build_model(im, mask, cl, mats, DiscretisationSettings(node_spacing=4.0), contact=False)
+    fine = build_model(im, mask, cl, mats, DiscretisationSettings(node_spacing=4.0, refine=[1], refine_band=5.0), contact=False)
     assert len(fine.nodes) >= len(plain.nodes) + 50
     np.testing.assert_allclose(fine.weights.sum(), plain.weights.sum(), rtol=1e-12)
     lam_plain, lam_fine = lowest_eigenvalues(plain), lowest_eigenvalues(fine)
@@ -459,9 +459,9 @@ def test_refined_3d_cloud_keeps_the_points_per_node_and_the_volume():
     u1 = ((np.linalg.norm(x - c, axis=-1) <= 6.0) & mask).astype(float)
     cl = Classification(names=("tissue", "marked"), memberships=np.stack([mask - u1, u1]), centroids=np.zeros((2, 1)), iterations=0)
     im = Image(mask.astype(float), np.full(3, 2.0), np.zeros(3), np.diag([2.0, 2.0, 2.0, 1.0]), "ellipsoid")
-    kw = dict(class_E=[3000.0, 3000.0], class_nu=[0.3, 0.3], density=1000.0, node_spacing=4.0, contact=False)
-    plain = build_model(im, mask, cl, **kw)
-    fine = build_model(im, mask, cl, refine=[1], refine_band=4.0, **kw)
+    mats = Materials([3000.0, 3000.0], [0.3, 0.3])
+    plain = build_model(im, mask, cl, mats, DiscretisationSettings(node_spacing=4.0), contact=False)
+    fine = build_model(im, mask, cl, mats, DiscretisationSettings(node_spacing=4.0, refine=[1], refine_band=4.0), contact=False)
     np.testing.assert_allclose(fine.weights.sum(), plain.weights.sum(), rtol=1e-12)
     r_nodes, r_points = np.linalg.norm(fine.nodes - c, axis=1), np.linalg.norm(fine.points - c, axis=1)
     core = (r_nodes <= 8.0).sum(), (r_points <= 8.0).sum()

@@ -135,7 +135,7 @@ def test_check_removal_counts_only_the_brain():
 def _holed_block(taichi=True):
     """A 40 x 30 mm block (1 mm voxels) with a disc of radius 6 mm resected from its middle, no skull; every remaining
     surface node (the cavity wall's too) loaded with an affine field. Returns (model, field)."""
-    from fuzzy_mtled.preprocessing import build_model
+    from fuzzy_mtled.preprocessing import DiscretisationSettings, Materials, build_model
 
     mask = np.pad(np.ones((40, 30), bool), 3)
     im = Image(mask.astype(float), np.ones(2), np.zeros(2), np.eye(3), "block")
@@ -145,11 +145,12 @@ def _holed_block(taichi=True):
     def field(x):
         return x @ A.T
 
-    kw = dict(loading=None, contact=False, removed=hole, surface_fairing=False)
-    base = build_model(im, mask, uniform_classification(mask), [3000.0], [0.49], 1000.0, 1.5, **kw)
+    kw = dict(loading=None, contact=False, removed=hole)
+    mats, settings = Materials([3000.0], [0.49]), DiscretisationSettings(node_spacing=1.5, surface_fairing=False)
+    base = build_model(im, mask, uniform_classification(mask), mats, settings, **kw)
     X = base.nodes[base.surface]
     kw["loading"] = {"type": "surface-displacements", "points": X, "vectors": field(X), "match_distance": 1e-6}
-    return build_model(im, mask, uniform_classification(mask), [3000.0], [0.49], 1000.0, 1.5, **kw), field, hole
+    return build_model(im, mask, uniform_classification(mask), mats, settings, **kw), field, hole
 
 
 def test_a_resected_block_reproduces_a_linear_field_imposed_on_all_its_surface(taichi_f64):
