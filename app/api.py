@@ -17,7 +17,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from fuzzy_mtled.preprocessing import Image, InputError, Model
-from fuzzy_mtled.preprocessing.fields import approximated_at_nodes, displacement_field, pullback_field, warp_image
+from fuzzy_mtled.preprocessing.fields import (VoxelInterpolant, approximated_at_nodes, displacement_field, pullback_field,
+                                              voxel_interpolant, warp_image)
 from fuzzy_mtled.preprocessing.model import default_node_spacing, with_loading
 
 from fuzzy_mtled.taichi_kernels.relax import Solution, SolveFailed, solve
@@ -130,6 +131,7 @@ class OpenCase:
         self.prepared = prepared
         self.stages = stages  # the later stages' (name, Model, removed), pipeline.prepare_stages
         self.last: Result | None = None
+        self._voxel_cache = {}  # id(discretisation) -> (discretisation, its VoxelInterpolant): _voxels
 
     @property
     def image(self) -> Image:
@@ -210,8 +212,16 @@ class OpenCase:
             model = replace(model, loading=replace(model.loading, body=base.loading.body))
         return _replace_loading(self.case, ld), model, table
 
+    def _voxels(self, model: Model) -> VoxelInterpolant:
+        """The voxel interpolant of ``model``'s discretisation, computed once per discretisation (a new loading on the
+        same brain keeps it: the operating-room loop's updates map to the voxels by one sparse product)."""
+        owner = model.discretisation if model.discretisation is not None else model
+        if id(owner) not in self._voxel_cache:  # the cache holds the owner: its id is not reused meanwhile
+            self._voxel_cache[id(owner)] = (owner, voxel_interpolant(model))
+        return self._voxel_cache[id(owner)][1]
+
     def _result(self, name, model, run, removed) -> StageResult:
-        field = displacement_field(model, run.nodal)
+        field = displacement_field(model, run.nodal, self._voxels(model))
         sp = self.image.spacing
         back = pullback_field(sp, field)
         warped = warp_image(self.image.data, sp, field, pullback=back, removed=removed)

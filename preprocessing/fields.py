@@ -1,10 +1,13 @@
 """Output fields from a solution: MLS displacement at voxel centres and the warped image."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
-from .mls import shape_functions
+from .mls import ShapeFunctions, shape_functions
 
 
 def approximated_at_nodes(model, nodal: np.ndarray) -> np.ndarray:
@@ -12,26 +15,45 @@ def approximated_at_nodes(model, nodal: np.ndarray) -> np.ndarray:
     return model.node_sf.interpolate(nodal)
 
 
-def displacement_field(model, nodal: np.ndarray) -> np.ndarray:
-    """(*image shape, d) mm: u^h at every voxel centre inside the mask, NaN outside."""
+@dataclass(frozen=True)
+class VoxelInterpolant:
+    """The MLS approximation at a model's voxel centres inside its mask (:func:`voxel_interpolant`): it depends on the
+    nodes, their supports and the surface only, so every solution on one discretisation (an operating-room loop's
+    updates) maps to the voxels by one sparse product."""
+
+    sf: ShapeFunctions  # at the evaluated voxel centres (values only)
+    kept: np.ndarray  # (k,) int64, the mask's voxels (in mask order) evaluated
+    lost: np.ndarray  # (m,) int64, the mask's voxels with too few visible nodes (a voxel in a corner)
+    near: np.ndarray  # (m,) int64, each lost voxel's nearest evaluated voxel (an index into kept)
+    n_voxels: int  # voxels inside the mask
+
+
+def voxel_interpolant(model) -> VoxelInterpolant:
+    """The shape functions of ``model`` at every voxel centre inside its mask. A mask voxel whose centre lies outside
+    the smooth surface (at a convex corner the surface cuts the staircase by up to a voxel) is evaluated at the
+    surface point nearest it; one with too few visible nodes takes its nearest evaluated voxel's value."""
     dom = model.domain
     pts = dom.inside_voxels()
-    # a mask voxel whose centre lies outside the smooth surface (at a convex corner the surface cuts the staircase
-    # by up to a voxel) takes the displacement of the surface point nearest it
     gap = dom.signed_distance(pts)
     out = gap > 0.0
     if out.any():
         pts = pts.copy()
         pts[out] -= (gap[out] + 1e-3 * float(np.min(dom.spacing)))[:, None] * dom.outward_normal(pts[out])
     sf, kept = shape_functions(pts, model.nodes, model.radii, domain=dom, gradients=False, drop_singular=True)
-    values = np.empty((len(pts), model.dim))
-    values[kept] = sf.interpolate(nodal)
-    if len(kept) < len(pts):  # too few visible nodes (a voxel in a corner): its nearest evaluated voxel's value
-        from scipy.spatial import cKDTree
+    kept = np.asarray(kept, np.int64)
+    lost = np.setdiff1d(np.arange(len(pts)), kept)
+    near = cKDTree(pts[kept]).query(pts[lost])[1].astype(np.int64) if len(lost) else np.zeros(0, np.int64)
+    return VoxelInterpolant(sf=sf, kept=kept, lost=lost, near=near, n_voxels=len(pts))
 
-        lost = np.setdiff1d(np.arange(len(pts)), kept)
-        _, near = cKDTree(pts[kept]).query(pts[lost])
-        values[lost] = values[kept][near]
+
+def displacement_field(model, nodal: np.ndarray, voxels: VoxelInterpolant | None = None) -> np.ndarray:
+    """(*image shape, d) mm: u^h at every voxel centre inside the mask, NaN outside. ``voxels``: the model's
+    :func:`voxel_interpolant`, when already computed."""
+    vi = voxel_interpolant(model) if voxels is None else voxels
+    values = np.empty((vi.n_voxels, model.dim))
+    values[vi.kept] = vi.sf.interpolate(nodal)
+    values[vi.lost] = values[vi.kept][vi.near]
+    dom = model.domain
     field = np.full(dom.mask.shape + (model.dim,), np.nan)
     field[dom.mask] = values
     return field
