@@ -410,13 +410,27 @@ def solve(model, settings: SolveSettings, u0: np.ndarray | None = None, progress
         system = build_system(model, colour_contact=settings.colour_contact)
     solver = solver_for(system, settings.max_steps, settings.precision)
     report = None if progress is None else (lambda *a: progress(solver, *a))
-    run = relax(solver, settings.tolerance, settings.consecutive, settings.max_steps, settings.ramp_steps,
+    run = relax(solver, settings.tolerance, settings.consecutive, settings.max_steps, ramp_length(system, settings.ramp_steps),
                 progress=report, points=model.points, estimate_lambda_max=settings.estimate_lambda_max, u0=u0)
     if settings.strain_check:
         check_strain_sampling(run, model)
     if system.blade is not None:
         run.blade_force = blade_force(solver, system)
     return run
+
+
+def ramp_length(system, ramp_steps: int) -> int:
+    """The steps of the load ramp (dr.load_ramp) for ``system``: ``ramp_steps`` for a load from rest; from a
+    displacement in force (a later stage, a warm update: System.ubar0), ``ramp_steps`` times the largest change of
+    the enforced displacement over the largest enforced displacement, so that the load moves at most as fast per step
+    as a load from rest does (a craniotomy 10 % deeper ramps over a tenth of the steps; a stage that keeps its
+    loading, none). A blade's path is ramped in full: it starts from rest."""
+    ubar, ubar0 = np.asarray(system.ubar), np.asarray(system.ubar0)
+    if system.blade is not None or not ubar0.any():
+        return int(ramp_steps)
+    peak = max(float(np.abs(ubar).max(initial=0.0)), float(np.abs(ubar0).max(initial=0.0)))
+    change = float(np.abs(ubar - ubar0).max(initial=0.0))
+    return int(math.ceil(ramp_steps * min(change / peak, 1.0))) if peak > 0 else 0
 
 
 def blade_force(solver, system) -> np.ndarray:
