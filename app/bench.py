@@ -33,6 +33,10 @@ CASES = (
     ("2d-demo", ("app", "data/demo.toml")),
     ("3d-mni", ("app", "data/demo3d.toml")),
 )
+STAGE_CASES = (  # --stages: the demos in stages (craniotomy, resection, retraction)
+    ("2d-stages", ("app", "data/demo_stages.toml")),
+    ("3d-stages", ("app", "data/demo3d_stages.toml")),
+)
 SCALING_SPACINGS = (10.0, 8.0, 6.0, 5.0, 4.0)  # mm, 3D MNI node spacing (cell size in the case's ratio): ~13x in integration points
 
 
@@ -204,6 +208,38 @@ def warm_update(case: dict, case_text: str, prepared, run) -> dict | None:
     return {"seconds": time.perf_counter() - t, "steps": res.steps, "what": f"craniotomy depth x {UPDATE_DEPTH}"}
 
 
+def bench_stages(name: str, case: dict, case_text: str) -> dict:
+    """A case in stages through the API's path (``OpenCase.solve``, as ``mtled run``): the first stage's model and its
+    solve, the later stages' models (built once, before the first solve: pipeline.prepare_stages) and each stage's
+    solve from the equilibrium before. ``cost_ratio`` per later stage: its model's build (the stages' build shared by
+    them, a resection's dominating it) plus its solve, over the first stage's solve."""
+    from .api import OpenCase
+    from .pipeline import prepare_stages
+
+    t0 = time.perf_counter()
+    prepared = prepare(case)
+    first_build_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    later = prepare_stages(case, prepared)
+    stages_build_s = time.perf_counter() - t1
+    opened = OpenCase(case, case_text, prepared, later)
+    res = opened.solve()
+    first = res.stages[0].run.seconds
+    rows = [{"name": st.name, "nodes": st.model.n_nodes, "steps": st.run.steps, "solve_s": st.run.seconds,
+             "converged": bool(st.run.converged)} for st in res.stages]
+    for r in rows[1:]:
+        r["cost_ratio"] = (stages_build_s + r["solve_s"]) / first
+    return {"name": name, "dim": prepared.model.dim, "first_build_s": first_build_s, "stages_build_s": stages_build_s,
+            "total_s": time.perf_counter() - t0, "stages": rows, "peak_rss_mb": _peak_rss_mb()}
+
+
+def _stages_line(c: dict) -> str:
+    parts = [f"{s['name']} {s['steps']} steps {s['solve_s']:.2f} s"
+             + (f" (build + solve {s['cost_ratio']:.2f} x the first's solve)" if "cost_ratio" in s else "") for s in c["stages"]]
+    return (f"{c['name']}: first model {c['first_build_s']:.2f} s, later models {c['stages_build_s']:.2f} s; "
+            + "; ".join(parts) + f"; total {c['total_s']:.2f} s")
+
+
 def with_bound(record: dict, samples) -> dict:
     """``record`` with ``memory_bandwidth_gb_s`` (the highest of the copy bandwidths ``samples`` [bytes/s]
     measured just before and after the case: the smallest bound, the hardest to reach) and ``bound_step_s``
@@ -253,7 +289,9 @@ def machine(arch_used: str, bandwidth: float) -> dict:
     return info
 
 
-def run_bench(out_dir: str, arch: str = "cpu", precision: str = "f64", scaling_spacings=SCALING_SPACINGS, cases=CASES) -> dict:
+def run_bench(out_dir: str, arch: str = "cpu", precision: str = "f64", scaling_spacings=SCALING_SPACINGS, cases=CASES,
+              stage_cases=()) -> dict:
+    """Bench ``cases`` (name, case file) and, after them, ``stage_cases`` (:func:`bench_stages`); write DIR/bench.json."""
     import taichi as ti
 
     used = init_taichi(arch, precision)
@@ -273,6 +311,12 @@ def run_bench(out_dir: str, arch: str = "cpu", precision: str = "f64", scaling_s
     bandwidth = max(c["memory_bandwidth_gb_s"] for c in results) * 1e9 if results else before
     report = {"cases": results, "machine": machine(used, bandwidth), "taichi": ".".join(map(str, ti.__version__)),
               "precision": precision}
+    if stage_cases:
+        report["stages"] = []
+        for name, where in stage_cases:
+            case, text = load_case(_case_path(where), [f'solver.arch="{arch}"', f'solver.precision="{precision}"'])
+            report["stages"].append(bench_stages(name, case, text))
+            print(_stages_line(report["stages"][-1]), flush=True)
     if mni is not None and scaling_spacings:
         rows = scaling(mni, scaling_spacings)
         q = np.log([r["integration_points"] for r in rows])
@@ -309,6 +353,7 @@ def summary(r: dict) -> str:
             f"{c['memory_bandwidth_gb_s']:5.1f} {c['bound_step_s'] / c['step_s']:10.0%} {c['peak_rss_mb']:7.0f} "
             f"{c['ready_s']:7.2f} {c['update_s']:8.2f}"
         )
+    lines += [_stages_line(c) for c in r.get("stages", ())]
     if "scaling" in r:
         pts = ", ".join(f"{s['integration_points']}: {1e3 * s['step_s']:.2f} ms" for s in r["scaling"])
         lines.append(f"scaling (points: step): {pts}; exponent {r['scaling_exponent']:.2f}")

@@ -335,6 +335,7 @@ def build_parser():
     b.add_argument("--arch", choices=["cpu", "gpu"], default="cpu")
     b.add_argument("--precision", choices=["f32", "f64"], default="f64")
     b.add_argument("--no-scaling", action="store_true", help="skip the step-time scaling study")
+    b.add_argument("--stages", action="store_true", help="also the demos in stages: each stage's build and solve")
     wp = sub.add_parser("warp", help="apply a run's predicted deformation to an image or to points",
                         description="Carry preoperative data into the predicted intraoperative configuration: an image "
                                     "(NIfTI, any grid in the preoperative space) or points (CSV x,y[,z] in mm).")
@@ -387,9 +388,10 @@ def main(argv=None) -> int:
         if args.command == "warp":
             return cmd_warp(args)
         if args.command == "bench":
-            from .bench import SCALING_SPACINGS, run_bench
+            from .bench import SCALING_SPACINGS, STAGE_CASES, run_bench
 
-            run_bench(args.out or os.path.join("out", "bench"), args.arch, args.precision, () if args.no_scaling else SCALING_SPACINGS)
+            run_bench(args.out or os.path.join("out", "bench"), args.arch, args.precision, () if args.no_scaling else SCALING_SPACINGS,
+                      stage_cases=STAGE_CASES if args.stages else ())
             return 0
         if args.command == "verify":
             return cmd_verify(args)
