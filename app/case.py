@@ -319,11 +319,11 @@ def materials_of(case: dict) -> Materials:
 def discretisation_of(case: dict) -> DiscretisationSettings:
     """A resolved case's ``[discretisation]`` as build_model takes it (absent sizes: the model's defaults)."""
     dis, names = case["discretisation"], case["classes"]["names"]
-    opt = {k: float(dis[k]) for k in ("node_spacing", "cell_size", "refine_band") if k in dis}
+    opt = {k: dis[k] for k in ("node_spacing", "cell_size", "refine_band") if k in dis}
     return DiscretisationSettings(
-        **opt, gauss_per_cell=dis["gauss_per_cell"], dilatation=float(dis["dilatation"]), visibility=bool(dis["visibility"]),
+        **opt, gauss_per_cell=dis["gauss_per_cell"], dilatation=dis["dilatation"], visibility=bool(dis["visibility"]),
         material_sampling=dis["material_sampling"], refine=tuple(names.index(c) for c in dis["refine_classes"]),
-        surface_smoothing=float(dis["surface_smoothing"]), surface_fairing=bool(dis["surface_fairing"]))
+        surface_smoothing=dis["surface_smoothing"], surface_fairing=bool(dis["surface_fairing"]))
 
 
 def _filled(given: dict, keys: dict, prefix: str, label) -> dict:

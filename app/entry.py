@@ -19,6 +19,8 @@ def main() -> int:
     try:
         from .cli import main as cli_main
 
+        if _INTERRUPTED:  # a Ctrl-C inside a callback during the imports (importlib's) is printed and ignored there
+            raise KeyboardInterrupt
         code = cli_main()
         recording = sys.modules.get("fuzzy_mtled.app.recording")
         if recording is not None and recording.UNRELEASABLE:  # see app/recording.py: end without releasing them

@@ -34,9 +34,9 @@ MATERIAL_SAMPLING = ("nearest", "cell-average")
 
 
 
-def _positive(section: str, key: str, value) -> None:
+def _positive(section: str, key: str, value, unit: str = "") -> None:
     if value is not None and not (np.isfinite(value) and value > 0):
-        raise InputError(f"[{section}] {key} = {value}: must be > 0")
+        raise InputError(f"[{section}] {key} = {value}: must be > 0{unit}")
 
 
 @dataclass(frozen=True)
@@ -58,9 +58,9 @@ class Materials:
             raise InputError(f"[materials] {len(self.E)} moduli, {len(self.nu)} Poisson's ratios and {len(names)} names: one of each per class")
         for n, E, nu in zip(names, self.E, self.nu):
             if not (np.isfinite(E) and E > 0):
-                raise InputError(f"[materials] {n}.E = {E:g}: must be > 0 Pa")
+                raise InputError(f"[materials] {n}.E = {E}: must be > 0 Pa")
             if not -1.0 < nu < 0.5:
-                raise InputError(f"[materials] {n}.nu = {nu:g}: must lie in (-1, 0.5)")
+                raise InputError(f"[materials] {n}.nu = {nu}: must lie in (-1, 0.5)")
         if self.mixing not in materials.MIXING_RULES:
             raise InputError(f"[materials] mixing = {self.mixing!r}: use one of {', '.join(materials.MIXING_RULES)}")
         _positive("materials", "density", self.density)
@@ -86,8 +86,9 @@ class DiscretisationSettings:
 
     def __post_init__(self):
         object.__setattr__(self, "refine", tuple(int(k) for k in self.refine))
-        for key in ("node_spacing", "cell_size", "dilatation", "refine_band", "time_step_safety"):
-            _positive("discretisation", key, getattr(self, key))
+        for key, unit in (("node_spacing", ""), ("cell_size", ""), ("dilatation", ""), ("refine_band", " mm"),
+                          ("time_step_safety", "")):
+            _positive("discretisation", key, getattr(self, key), unit)
         if self.dilatation < 1.0:
             raise InputError(f"[discretisation] dilatation = {self.dilatation}: must be >= 1 (supports would be empty)")
         g = self.gauss_per_cell
@@ -98,6 +99,9 @@ class DiscretisationSettings:
         s = self.surface_smoothing
         if not (np.isfinite(s) and 0.0 <= s <= MAX_SIGMA):
             raise InputError(f"[discretisation] surface_smoothing = {s}: must be between 0 and {MAX_SIGMA:g} voxels")
+        for key in ("node_spacing", "cell_size", "dilatation", "refine_band", "surface_smoothing", "time_step_safety"):
+            if getattr(self, key) is not None:  # the messages above show the values as given
+                object.__setattr__(self, key, float(getattr(self, key)))
 
 
 def default_node_spacing(dim: int) -> float:
