@@ -48,7 +48,10 @@ def test_serve_answers_updates_warm_and_survives_errors_and_disconnects(tmp_path
     env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="0")
     proc = subprocess.Popen([sys.executable, "-m", "fuzzy_mtled.app", "serve", demo_case(), "--port", str(port),
                              "--record", str(tmp_path / "serve.rrd")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env)
+                            text=True, env=env,
+                            # Ctrl-C's default action, whatever this process inherited (a background job starts with
+                            # SIGINT ignored, and so would the server)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert proc.stdout.readline().startswith("ready"), proc.stderr.read()
         client = pyigtl.OpenIGTLinkClient("127.0.0.1", port)
