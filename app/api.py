@@ -20,7 +20,6 @@ from fuzzy_mtled.preprocessing import Image, InputError, Model
 from fuzzy_mtled.preprocessing.fields import (VoxelInterpolant, approximated_at_nodes, displacement_field, pullback_field,
                                               voxel_interpolant, warp_image)
 from fuzzy_mtled.preprocessing.model import default_node_spacing, with_loading
-
 from fuzzy_mtled.taichi_kernels.relax import Solution, SolveFailed, solve
 
 from .case import dumps, load_case, resolve_loading

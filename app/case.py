@@ -13,7 +13,7 @@ import tomllib
 
 from fuzzy_mtled.preprocessing import InputError
 from fuzzy_mtled.preprocessing.model import DiscretisationSettings, Materials
-from fuzzy_mtled.preprocessing.surface import SURFACE_SIGMA
+from fuzzy_mtled.taichi_kernels.relax import SolveSettings
 
 PAPER_MATERIALS = {
     "parenchyma": {"E": 3000.0, "nu": 0.49},
@@ -43,18 +43,18 @@ SCHEMA = {
         "fixed": (list, []),  # classes held at their init (semi-supervised FCM)
         "seeds": (dict, {}),  # class -> { centre = [...], radius = ... } (mm) or { mask = "roi.nii.gz" }: its centroid, held
     },
-    "materials": {"density": ((int, float), 1000.0), "mixing": (str, "linear")},  # plus one table per class name
-    "discretisation": {
+    "materials": {"density": ((int, float), Materials.density), "mixing": (str, Materials.mixing)},  # plus one table per class name
+    "discretisation": {  # defaults: preprocessing.model.DiscretisationSettings
         "node_spacing": ((int, float), None),  # absent: preprocessing.model.default_node_spacing (by dimension)
         "cell_size": ((int, float), None),  # absent: preprocessing.model.default_cell_size (follows node_spacing)
-        "gauss_per_cell": (int, 1),
-        "dilatation": ((int, float), 2.0),
-        "visibility": (bool, True),
-        "material_sampling": (str, "nearest"),
+        "gauss_per_cell": (int, DiscretisationSettings.gauss_per_cell),
+        "dilatation": ((int, float), DiscretisationSettings.dilatation),
+        "visibility": (bool, DiscretisationSettings.visibility),
+        "material_sampling": (str, DiscretisationSettings.material_sampling),
         "refine_classes": (list, []),  # classes whose neighbourhood gets nodes at half the spacing (off: empty)
         "refine_band": ((int, float), None),  # mm around them; absent: preprocessing.model.default_refine_band
-        "surface_smoothing": ((int, float), SURFACE_SIGMA),  # voxels, the mask's Gaussian before its surface is taken
-        "surface_fairing": (bool, True),  # the surface faired within the voxels' corridor (preprocessing/fairing.py)
+        "surface_smoothing": ((int, float), DiscretisationSettings.surface_smoothing),  # voxels, the mask's Gaussian before its surface is taken
+        "surface_fairing": (bool, DiscretisationSettings.surface_fairing),  # the surface faired within the voxels' corridor (preprocessing/fairing.py)
     },
     "loading": {
         "type": (str, REQUIRED),
@@ -65,13 +65,13 @@ SCHEMA = {
         "match_distance": ((int, float), None),
     },
     "contact": {"skull": (str, "rigid")},
-    "solver": {
+    "solver": {  # defaults: taichi_kernels.relax.SolveSettings (arch and log_every: the app's)
         "arch": (str, "cpu"),
-        "precision": (str, "f64"),
-        "tolerance": ((int, float), 0.01),
-        "consecutive": (int, 50),
-        "max_steps": (int, 20000),
-        "ramp_steps": (int, 200),
+        "precision": (str, SolveSettings.precision),
+        "tolerance": ((int, float), SolveSettings.tolerance),
+        "consecutive": (int, SolveSettings.consecutive),
+        "max_steps": (int, SolveSettings.max_steps),
+        "ramp_steps": (int, SolveSettings.ramp_steps),
         "log_every": (int, 50),
     },
 }

@@ -47,7 +47,7 @@ def blade_size(blade) -> np.ndarray:
 
 
 def write_results(path: str, case_text: str, model, run, node_displacement, field, warped, image=None, stages=None) -> None:
-    """Write result.h5; ``run`` is an taichi_kernels.relax.Solution; ``field``, ``warped`` and the memberships on the
+    """Write result.h5; ``run`` is a taichi_kernels.relax.Solution; ``field``, ``warped`` and the memberships on the
     canonical grid, written in the voxel order of ``image`` (a preprocessing Image: its ``to_input``), whose
     affine and axes ``/field`` carries. ``stages``: per stage a dict of ``name``, ``model``, ``run``, ``removed``
     (*image shape,) bool (the voxels resected up to it), ``node_displacement`` and ``field``, written to

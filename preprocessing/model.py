@@ -33,7 +33,6 @@ NODE_SPACING = {2: 1.5, 3: 3.0}
 MATERIAL_SAMPLING = ("nearest", "cell-average")
 
 
-
 def _positive(section: str, key: str, value, unit: str = "") -> None:
     if value is not None and not (np.isfinite(value) and value > 0):
         raise InputError(f"[{section}] {key} = {value}: must be > 0{unit}")

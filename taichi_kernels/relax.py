@@ -373,7 +373,6 @@ def check_strain_sampling(run: Solution, model) -> Solution:
     return run
 
 
-
 @dataclass(frozen=True)
 class SolveSettings:
     """How :func:`solve` runs a model: the case file's ``[solver]`` values (docs/case-file.md; app/case.py checks
@@ -386,7 +385,6 @@ class SolveSettings:
     precision: str = "f64"  # "f64" or "f32": as ti.init(default_fp=...)
     estimate_lambda_max: bool = True  # the time step from Lanczos' lambda_max (relax), else the System's bound alone
     colour_contact: bool = False  # build the contact colours (a GPU's colour sweep, system.contact_colours)
-    strain_check: bool = True  # fail a converged state whose strain sampled at the nodes is too high (check_strain_sampling)
 
 
 def new_solver(system, max_steps: int, precision: str):
@@ -412,8 +410,7 @@ def solve(model, settings: SolveSettings, u0: np.ndarray | None = None, progress
     report = None if progress is None else (lambda *a: progress(solver, *a))
     run = relax(solver, settings.tolerance, settings.consecutive, settings.max_steps, ramp_length(system, settings.ramp_steps),
                 progress=report, points=model.points, estimate_lambda_max=settings.estimate_lambda_max, u0=u0)
-    if settings.strain_check:
-        check_strain_sampling(run, model)
+    check_strain_sampling(run, model)
     if system.blade is not None:
         run.blade_force = blade_force(solver, system)
     return run
