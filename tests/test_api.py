@@ -63,3 +63,22 @@ def test_a_bad_loading_raises_one_line_naming_it(kwargs, message, taichi_f64):
     with pytest.raises(InputError) as err:
         m.solve(**kwargs)
     assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+def test_a_warm_start_ramps_its_load_at_the_rate_of_a_load_from_rest():
+    """relax.ramp_length: from rest the whole ramp; from a displacement in force, the ramp times the largest change
+    over the largest enforced displacement (a 10 % deeper craniotomy: a tenth; the same loading: none); a blade's
+    path always the whole ramp."""
+    from types import SimpleNamespace
+
+    from fuzzy_mtled.taichi_kernels.relax import ramp_length
+
+    ubar = np.array([[0.0, -5.0], [1.0, -4.0]])
+
+    def system(ubar0, blade=None):
+        return SimpleNamespace(ubar=1.1 * ubar, ubar0=ubar0, blade=blade)
+
+    assert ramp_length(system(np.zeros_like(ubar)), 200) == 200
+    assert ramp_length(system(ubar), 200) == int(np.ceil(200 * 0.5 / 5.5))  # |change| 0.5 of the largest 5.5 mm
+    assert ramp_length(SimpleNamespace(ubar=ubar, ubar0=ubar, blade=None), 200) == 0
+    assert ramp_length(system(ubar, blade=object()), 200) == 200
