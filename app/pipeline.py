@@ -127,15 +127,15 @@ def loading_spec(ld: dict, node_spacing: float, d: int, hold: bool = False) -> d
     return dict(ld)
 
 
-def _build(case: dict, image: Image, mask: np.ndarray, classification, ld: dict, removed=None, skull=None) -> Model:
+def _build(case: dict, image: Image, mask: np.ndarray, classification, ld: dict, removed=None, intact=None) -> Model:
     """build_model with the case's materials and discretisation, the loading table ``ld``, and for a resected brain
-    ``removed`` voxels and the intact brain's ``skull`` (a Domain)."""
+    ``removed`` voxels and the ``intact`` brain's Discretisation."""
     settings = discretisation_of(case)
     spacing = settings.node_spacing or default_node_spacing(image.dim)
     hold = any("gravity" in st or "retraction" in st for st in case.get("stage", ()))
     return build_model(image, mask, classification, materials_of(case), settings,
                        loading=loading_spec(ld, spacing, image.dim, hold=hold), contact=case["contact"]["skull"] == "rigid",
-                       removed=removed, skull=skull)
+                       removed=removed, intact=intact)
 
 
 def prepare(case: dict, memberships: np.ndarray | None = None) -> Prepared:
@@ -250,7 +250,7 @@ def prepare_stages(case: dict, prepared: Prepared) -> list:
             model = with_loading(last.discretisation, held)
         else:
             model = with_gravity(_build(case, prepared.image, prepared.mask, base.classification, ld,
-                                        removed=rem if rem.any() else None, skull=base.domain if rem.any() else None), grav)
+                                        removed=rem if rem.any() else None, intact=base.discretisation if rem.any() else None), grav)
         out.append((name, model, rem))
         last = model
     return out

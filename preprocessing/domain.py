@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from .surface import SURFACE_SIGMA, Surface, build_surface, signed_distance_grid
+from .surface import SURFACE_SIGMA, Surface, build_surface, distance_to_surface, signed_distance_grid, smoothed_mask
 
 PAD = 3  # voxels of outside margin kept around the mask's bounding box in the distance grid
 
@@ -88,6 +88,50 @@ def make_domain(mask: np.ndarray, spacing, origin, smoothing: float = SURFACE_SI
     # the skull is the initial surface itself: its distance is smooth near it (no staircase to smooth away)
     return Domain(mask=mask, spacing=spacing, origin=origin, sdf=sdf, sdf_origin=origin - PAD * spacing, skull=sdf,
                   surface=surface)
+
+
+# voxels: a cavity whose voxels all lie at least this far (Euclidean, voxel centre to the nearest voxel outside the
+# brain) inside the brain gets its own surface beside the intact one (resected_domain). Fairing constrains a surface
+# by the voxel centres within fairing.BAND voxels of its other side, so two surfaces this far apart share none, and
+# the smoothing's 0.5 level moves by under 0.02 voxel at that distance (erfc(gap / sigma) for sigma 1.5)
+INTERIOR_GAP = 5.0
+
+
+def resected_domain(intact: Domain, removed: np.ndarray, smoothing: float = SURFACE_SIGMA, fairing: bool = True) -> Domain | None:
+    """The domain of ``intact`` without the voxels ``removed`` (*mask shape,) bool, when they lie INTERIOR_GAP voxels
+    or more inside it: the intact surface and the cavity's own smooth surface (its normals into the cavity, out of
+    the tissue), the signed distance the larger of the intact one and the cavity's negated, the skull the intact
+    one's. Only the cavity's surface and distance are computed. None when the cavity comes nearer the brain's
+    outside (it opens the brain's surface: build the domain whole, :func:`make_domain`)."""
+    cavity = np.asarray(removed, bool) & intact.mask
+    if not cavity.any():
+        return None
+    # voxels to the nearest voxel outside the brain (the grid's border counts as outside)
+    depth = ndimage.distance_transform_edt(np.pad(intact.mask, 1))[(slice(1, -1),) * intact.dim]
+    if depth[cavity].min() < INTERIOR_GAP:
+        return None
+    sp = intact.spacing
+    idx = np.argwhere(cavity)
+    lo, hi = idx.min(axis=0) - 1, idx.max(axis=0) + 2  # within the mask's grid: the cavity is deep inside it
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    cs = build_surface(cavity[box], sp, intact.origin + lo * sp, sigma=smoothing, fair=fairing)
+    s = intact.surface
+    surface = Surface(vertices=np.concatenate([s.vertices, cs.vertices]),
+                      elements=np.concatenate([s.elements, cs.elements[:, ::-1] + len(s.vertices)]),
+                      points=np.concatenate([s.points, cs.points]), normals=np.concatenate([s.normals, -cs.normals]),
+                      weights=np.concatenate([s.weights, cs.weights]), volume=s.volume - cs.volume)
+    # the cavity's signed distance (< 0 in the cavity) where it can decide: inside the intact brain
+    inside = intact.sdf < 0.0
+    grid = np.argwhere(inside) * sp + intact.sdf_origin
+    if fairing:  # the fairing keeps every voxel on its side: the sign is the cavity's mask
+        in_cavity = np.pad(cavity, PAD)[inside]
+    else:
+        in_cavity = smoothed_mask(cavity, PAD, smoothing)[inside] > 0.5
+    dist = distance_to_surface(cs, grid, sp)
+    sdf = intact.sdf.copy()
+    sdf[inside] = np.maximum(sdf[inside], np.where(in_cavity, dist, -dist))
+    return Domain(mask=intact.mask & ~cavity, spacing=sp, origin=intact.origin, sdf=sdf, sdf_origin=intact.sdf_origin,
+                  skull=intact.skull, surface=surface)
 
 
 def boundary_points(domain: Domain) -> tuple[np.ndarray, np.ndarray]:

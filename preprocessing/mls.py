@@ -236,3 +236,76 @@ def shape_functions(
     grad = np.concatenate([p[3] for p in parts]) if gradients else None
     sf = ShapeFunctions(indptr=indptr, indices=indices, phi=phi, grad=grad)
     return (sf, kept) if drop_singular else sf
+
+
+def update_shape_functions(
+    previous: ShapeFunctions,
+    previous_points: np.ndarray,
+    renumber: np.ndarray,
+    changed: np.ndarray,
+    points: np.ndarray,
+    nodes: np.ndarray,
+    radii: np.ndarray,
+    domain=None,
+    gradients: bool = True,
+    reach: float = 0.0,
+    drop_singular: bool = True,
+):
+    """:func:`shape_functions` with ``drop_singular`` of ``nodes`` (N, d) and ``radii`` (N,) at ``points`` (P, d), all
+    mm, taken from ``previous`` (the shape functions at ``previous_points`` of an earlier cloud) wherever nothing
+    they depend on changed, computed afresh elsewhere. ``renumber`` (N_old,) int64: each earlier node's index in
+    ``nodes`` (-1: gone); ``changed`` (m, d) mm: where the cloud or the domain changed (the nodes gone, added or
+    with a new radius, the removed voxels); ``reach`` mm: how far a change reaches, at least the largest radius of the
+    earlier cloud (the new cloud's is taken here). A point's shape
+    functions depend on the nodes within their radii of it and on the domain along the segments to them, so a point
+    farther than the largest radius (earlier or now) from every changed place keeps its row, its nodes renumbered
+    (in the same order: ``renumber`` is increasing on the nodes kept). Returns (ShapeFunctions, kept) as
+    :func:`shape_functions` does with ``drop_singular``; without, a point it cannot support is its InputError."""
+    points = np.atleast_2d(np.asarray(points, np.float64))
+    if np.any(np.diff(renumber[renumber >= 0]) <= 0):
+        raise ValueError("renumber must keep the earlier nodes' order")
+    reach = max(float(reach), float(np.max(radii)))
+    # the earlier row of each point at the same position, if any
+    d0, j = cKDTree(previous_points).query(points)
+    same = d0 <= 1e-9 * reach
+    if len(changed):
+        near, _ = cKDTree(np.atleast_2d(changed)).query(points, distance_upper_bound=reach * (1.0 + 1e-9))
+        same &= ~np.isfinite(near)
+    counts = previous.counts()
+    old = j[same]
+    # the reused rows must not name a node that is gone (their nodes lie within reach, where nothing changed)
+    starts = previous.indptr[old]
+    take = np.repeat(starts - np.concatenate([[0], np.cumsum(counts[old])[:-1]]), counts[old]) + np.arange(counts[old].sum())
+    ids = renumber[previous.indices[take]]
+    if (ids < 0).any():
+        raise ValueError("a reused shape function names a node that is gone: 'changed' misses it")
+    fresh = np.flatnonzero(~same)
+    if drop_singular:
+        sf_new, kept_new = shape_functions(points[fresh], nodes, radii, domain=domain, gradients=gradients, drop_singular=True)
+    else:
+        sf_new = shape_functions(points[fresh], nodes, radii, domain=domain, gradients=gradients)
+        kept_new = np.arange(len(fresh))
+    # interleave: the reused rows and the fresh ones, in the points' order
+    keep = same.copy()
+    keep[fresh[kept_new]] = True
+    kept = np.flatnonzero(keep)
+    n_row = np.zeros(len(points), np.int64)
+    n_row[same] = counts[old]
+    n_row[fresh[kept_new]] = sf_new.counts()
+    indptr = np.concatenate([[0], np.cumsum(n_row[kept])])
+    nnz = int(indptr[-1])
+    indices = np.empty(nnz, np.int64)
+    phi = np.empty(nnz)
+    grad = np.empty((nnz, nodes.shape[1])) if gradients else None
+    pos_of = np.full(len(points), -1, np.int64)
+    pos_of[kept] = np.arange(len(kept))
+    dst_old = np.repeat(indptr[pos_of[np.flatnonzero(same)]], counts[old]) + (np.arange(len(take)) - np.repeat(
+        np.concatenate([[0], np.cumsum(counts[old])[:-1]]), counts[old]))
+    indices[dst_old], phi[dst_old] = ids, previous.phi[take]
+    fc = sf_new.counts()
+    dst_new = np.repeat(indptr[pos_of[fresh[kept_new]]], fc) + (np.arange(int(fc.sum())) - np.repeat(sf_new.indptr[:-1], fc))
+    indices[dst_new], phi[dst_new] = sf_new.indices, sf_new.phi
+    if gradients:
+        grad[dst_old] = previous.grad[take]
+        grad[dst_new] = sf_new.grad
+    return ShapeFunctions(indptr=indptr, indices=indices, phi=phi, grad=grad), kept

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import boundary, consistency, fcm, integration, mass, materials, mls, nodes
-from .domain import Domain, boundary_points, make_domain
+from .domain import Domain, boundary_points, make_domain, resected_domain
 from .errors import InputError
 from .image import Image
 from .surface import MAX_SIGMA, SURFACE_SIGMA
@@ -344,7 +344,7 @@ def build_model(
     loading: dict | None = None,
     contact: bool = True,
     removed: np.ndarray | None = None,
-    skull: Domain | None = None,
+    intact: Discretisation | None = None,
 ) -> Model:
     """Node cloud, integration grid, materials, MLS shape functions, mass, time step and loading, of the brain
     ``mask`` (*image shape,) bool with the memberships ``classification``, its classes' materials ``mats``, discretised
@@ -358,8 +358,11 @@ def build_model(
     :class:`boundary.Loading` of the cloud's nodes (the cloud does not depend on the loading); ``contact``: the skull
     holds the rest of the outer surface. ``removed`` (*mask shape,) bool: voxels a resection took out
     (:mod:`preprocessing.stages`); the model fills the rest, the cavity wall a traction-free part of its surface.
-    ``skull``: the domain whose skull holds the model (a resected brain: the intact brain's), and only the surface
-    nodes on it are contact nodes.
+    ``intact``: the discretisation of the brain before the resection, whose skull holds the model (only the surface
+    nodes on it are contact nodes) and whose parts the resection leaves as they were are taken from it: the surface
+    and the signed distance away from a cavity deep inside the brain (:func:`domain.resected_domain`), and the
+    shape functions of the points that no changed node or removed voxel can reach
+    (:func:`mls.update_shape_functions`).
     """
     st = settings
     node_spacing = st.node_spacing or default_node_spacing(image.dim)
@@ -372,9 +375,13 @@ def build_model(
         raise InputError(f"[materials] {len(mats.E)} materials for {classification.memberships.shape[0]} classes")
     if removed is not None:
         mask = np.asarray(mask, bool) & ~np.asarray(removed, bool)
-    domain = make_domain(mask, image.spacing, image.origin, smoothing=st.surface_smoothing, fairing=st.surface_fairing)
-    if skull is not None:  # the same grid (the mask's shape and PAD)
-        domain = replace(domain, skull=skull.skull)
+    domain = None
+    if intact is not None and removed is not None:
+        domain = resected_domain(intact.domain, removed, st.surface_smoothing, st.surface_fairing)
+    if domain is None:
+        domain = make_domain(mask, image.spacing, image.origin, smoothing=st.surface_smoothing, fairing=st.surface_fairing)
+    if intact is not None:  # the same grid (the mask's shape and PAD)
+        domain = replace(domain, skull=intact.domain.skull)
     extent = np.ptp(domain.inside_voxels(), axis=0).min() + float(np.min(image.spacing))
     if node_spacing > extent / 2:
         raise InputError(f"[discretisation] node_spacing = {node_spacing} mm is too coarse for a domain {extent:.1f} mm across")
@@ -396,18 +403,19 @@ def build_model(
         raise InputError(f"[discretisation] {problem}")
     radii = mls.support_radii(cloud.positions, dilatation)
     vis = domain if st.visibility else None
-    sf, kept = mls.shape_functions(ip.positions, cloud.positions, radii, domain=vis, gradients=True, drop_singular=True)
+    surf = domain.surface
+    shape_functions = _shape_functions(cloud.positions, radii, vis, intact, removed)
+    sf, kept = shape_functions(ip.positions, intact and (intact.points, intact.sf), True)
     if len(kept) < len(ip.weights):
         ip = _drop_points(ip, kept)
-    node_sf = mls.shape_functions(cloud.positions, cloud.positions, radii, domain=vis, gradients=True)
-    # the surface the loading and the skull act on: a cavity's wall (a resected brain) is traction free
-    outer = cloud.surface
-    if skull is not None:
-        outer = cloud.surface & (domain.skull_distance(cloud.positions) >= -SKULL_TOLERANCE * float(np.min(image.spacing)))
+    node_sf = shape_functions(cloud.positions, intact and (intact.nodes, intact.node_sf), True, strict=True)[0]
     # the surface's quadrature points: the boundary integrals of the consistent integration, and the contact
     # points. At a convex corner too few nodes may be visible: such a point is left to its neighbours
-    surf = domain.surface
-    bsf, bkept = mls.shape_functions(surf.points, cloud.positions, radii, domain=vis, gradients=False, drop_singular=True)
+    bsf, bkept = shape_functions(surf.points, intact and (intact.boundary_points, intact.boundary_sf), False)
+    # the surface the loading and the skull act on: a cavity's wall (a resected brain) is traction free
+    outer = cloud.surface
+    if intact is not None:
+        outer = cloud.surface & (domain.skull_distance(cloud.positions) >= -SKULL_TOLERANCE * float(np.min(image.spacing)))
     # materials (eq. 12)
     u_inside = classification.memberships[:, mask].T
     if st.material_sampling == "nearest":
@@ -431,6 +439,38 @@ def build_model(
         density=float(density), mass=lm, dt_points=dt_q, dt=mass.stable_time_step(dt_q, st.time_step_safety),
         domain=domain, classification=classification, point_memberships=u_q)
     return with_loading(disc, loading, contact)
+
+
+def _shape_functions(X: np.ndarray, radii: np.ndarray, vis: Domain | None, intact: Discretisation | None, removed):
+    """The MLS shape functions of the nodes X (N, d) mm with ``radii`` (N,) mm (visibility in ``vis``) as a function
+    of (points (P, d) mm, earlier (points, ShapeFunctions) or None, gradients, strict) -> (ShapeFunctions, kept):
+    computed afresh, or for a resected brain (``intact`` and ``removed``) taken from the intact brain's where no node
+    changed and no removed voxel lies within reach (:func:`mls.update_shape_functions`)."""
+    if intact is None or removed is None:
+        def fresh(points, earlier, gradients, strict=False):
+            if strict:
+                sf = mls.shape_functions(points, X, radii, domain=vis, gradients=gradients)
+                return sf, np.arange(len(points))
+            return mls.shape_functions(points, X, radii, domain=vis, gradients=gradients, drop_singular=True)
+        return fresh
+    from scipy.spatial import cKDTree
+
+    X0, r0, dom = intact.nodes, intact.radii, intact.domain
+    dist, j = cKDTree(X).query(X0)
+    renumber = np.where(dist <= 1e-9 * float(r0.max()), j, -1)
+    found = np.zeros(len(X), bool)
+    found[renumber[renumber >= 0]] = True
+    moved = np.zeros(len(X), bool)  # kept nodes whose radius changed (their neighbours did)
+    moved[renumber[renumber >= 0]] = np.abs(radii[renumber[renumber >= 0]] - r0[renumber >= 0]) > 1e-12 * float(r0.max())
+    cavity = dom.origin + np.argwhere(np.asarray(removed, bool) & dom.mask) * dom.spacing
+    changed = np.concatenate([X0[renumber < 0], X[~found | moved], cavity])
+    # a segment to a node passes through the cavity only within a voxel's diagonal of a removed voxel's centre
+    reach = max(float(r0.max()), float(radii.max())) + float(np.linalg.norm(dom.spacing))
+
+    def reuse(points, earlier, gradients, strict=False):
+        return mls.update_shape_functions(earlier[1], earlier[0], renumber, changed, points, X, radii, domain=vis,
+                                          gradients=gradients, reach=reach, drop_singular=not strict)
+    return reuse
 
 
 @dataclass(frozen=True)

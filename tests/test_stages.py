@@ -132,6 +132,100 @@ def test_check_removal_counts_only_the_brain():
     assert cut.sum() == 9 and not (cut & ~mask).any()
 
 
+def _ellipse_with_a_hole(dim: int, offset: float):
+    """(brain, cavity) masks: an ellipse / ellipsoid (1 mm voxels) and a disc / ball of radius 0.12 n inside it,
+    ``offset`` voxels off its centre along the diagonal."""
+    n = 90 if dim == 2 else 40
+    g = np.stack(np.meshgrid(*[np.arange(n)] * dim, indexing="ij"), -1).astype(float)
+    c = np.full(dim, n / 2 - 0.3)
+    brain = np.sum(((g - c) / (np.array([0.42, 0.36, 0.33][:dim]) * n)) ** 2, -1) <= 1
+    return brain, np.sum((g - c - offset) ** 2, -1) <= (0.12 * n) ** 2
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_a_deep_cavity_gets_its_own_surface_beside_the_intact_one(dim):
+    """A resection deep inside the brain (INTERIOR_GAP voxels or more from its outside) keeps the intact surface and
+    skull and adds the cavity's own faired surface: the outer part is the intact surface to the bit, every voxel
+    centre lies on its own side (the distance's sign is the mask without the cavity), the cavity's wall lies on the
+    zero level of the interpolated distance, and in 2D the area is the full rebuild's within 0.05 voxel along the wall (the corridor lets a faired
+    outline lie anywhere between the voxel centres; measured 0.016). A cavity nearer the outside opens the brain's
+    surface: None (the caller builds the domain whole)."""
+    from fuzzy_mtled.preprocessing.domain import PAD, make_domain, resected_domain
+
+    brain, cavity = _ellipse_with_a_hole(dim, 1.1)
+    intact = make_domain(brain, np.ones(dim), np.zeros(dim))
+    loc = resected_domain(intact, cavity)
+    s, k = intact.surface, len(intact.surface.elements)
+    np.testing.assert_array_equal(loc.surface.vertices[: len(s.vertices)], s.vertices)
+    np.testing.assert_array_equal(loc.surface.elements[:k], s.elements)
+    assert loc.skull is intact.skull
+    np.testing.assert_array_equal(loc.sdf[(slice(PAD, -PAD),) * dim] < 0, brain & ~cavity)
+    wall = loc.surface.points[k:]
+    # to the interpolation's error across a curved wall (a sphere of 5 voxels: 0.06 voxel)
+    np.testing.assert_allclose(loc.signed_distance(wall), 0.0, atol=0.02 if dim == 2 else 0.1)
+    # the cavity's normals point into it (out of the tissue)
+    centre = np.argwhere(cavity).mean(axis=0)
+    assert np.all(np.einsum("sd,sd->s", loc.surface.normals[k:], centre - wall) > 0)
+    if dim == 2:
+        full = make_domain(brain & ~cavity, np.ones(dim), np.zeros(dim))
+        assert abs(loc.volume - full.volume) <= 0.05 * loc.surface.weights[k:].sum(), (loc.volume, full.volume)
+    near_brain, near_cavity = _ellipse_with_a_hole(dim, 14.0 if dim == 2 else 6.0)
+    assert resected_domain(make_domain(near_brain, np.ones(dim), np.zeros(dim)), near_cavity) is None
+
+
+def test_a_resected_brain_takes_the_intact_brains_shape_functions_where_nothing_changed(tmp_path):
+    """The 2D demo's resection stage: its shape functions at the integration points, the nodes and the boundary
+    points, taken from the intact brain's where no node changed within reach, are those computed afresh on its
+    cloud, to the bit."""
+    from fuzzy_mtled.app import pipeline
+    from fuzzy_mtled.preprocessing import mls
+
+    case = load_case(_demo_case(str(tmp_path)))[0]
+    prepared = pipeline.prepare(case)
+    (_, model, removed), = pipeline.prepare_stages(case, prepared)
+    d = model.discretisation
+    assert removed.sum() > 100 and len(d.domain.surface.points) > len(prepared.model.domain.surface.points)
+    for points, sf, grads in ((d.points, d.sf, True), (d.nodes, d.node_sf, True), (d.boundary_points, d.boundary_sf, False)):
+        ref, kept = mls.shape_functions(points, d.nodes, d.radii, domain=d.domain, gradients=grads, drop_singular=True)
+        assert len(kept) == len(points)
+        np.testing.assert_array_equal(sf.indptr, ref.indptr)
+        np.testing.assert_array_equal(sf.indices, ref.indices)
+        np.testing.assert_array_equal(sf.phi, ref.phi)
+        if grads:
+            np.testing.assert_array_equal(sf.grad, ref.grad)
+
+
+def test_update_shape_functions_keeps_the_rows_out_of_reach_of_every_change():
+    """Nodes removed from the middle of a lattice: the points farther than the largest radius from every node gone
+    or changed keep their earlier rows (here marked by adding 1 to them), the others are computed afresh; both equal
+    the shape functions of the new cloud computed afresh (less the mark)."""
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    from fuzzy_mtled.preprocessing import mls
+
+    X0 = np.stack(np.meshgrid(np.arange(20.0), np.arange(20.0), indexing="ij"), -1).reshape(-1, 2)
+    r0 = mls.support_radii(X0, 2.0)
+    points = np.random.default_rng(0).uniform(0.5, 18.5, (400, 2))
+    before = mls.shape_functions(points, X0, r0)
+    gone = np.linalg.norm(X0 - [9.3, 9.6], axis=1) < 2.5
+    X = X0[~gone]
+    r = mls.support_radii(X, 2.0)
+    renumber = np.where(gone, -1, np.cumsum(~gone) - 1)
+    changed = np.concatenate([X0[gone], X[np.abs(r - r0[~gone]) > 0]])
+    marked = replace(before, phi=before.phi + 1.0)
+    sf, kept = mls.update_shape_functions(marked, points, renumber, changed, points, X, r, reach=float(r0.max()))
+    ref, kref = mls.shape_functions(points, X, r, drop_singular=True)
+    np.testing.assert_array_equal(kept, kref)
+    np.testing.assert_array_equal(sf.indices, ref.indices)
+    far = np.repeat(cKDTree(changed).query(points[kept])[0] > max(r0.max(), r.max()), ref.counts())
+    assert 0 < far.sum() < len(far)
+    np.testing.assert_allclose(sf.phi[far], ref.phi[far] + 1.0, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(sf.phi[~far], ref.phi[~far])
+    np.testing.assert_allclose(sf.grad, ref.grad, rtol=0, atol=1e-12)
+
+
 def _holed_block(taichi=True):
     """A 40 x 30 mm block (1 mm voxels) with a disc of radius 6 mm resected from its middle, no skull; every remaining
     surface node (the cavity wall's too) loaded with an affine field. Returns (model, field)."""
