@@ -142,25 +142,33 @@ class OpenCase:
         return [(names[0], self.prepared.model, np.zeros(self.prepared.mask.shape, bool))] + list(self.stages)
 
     def solve(self, surface_displacements=None, loading: dict | None = None, from_rest: bool = False,
-              report=None, on_stage=None) -> Result:
+              report=None, on_stage=None, stage: str | None = None) -> Result:
         """Solve, and keep the equilibrium for the next solve.
 
         With neither ``surface_displacements`` nor ``loading``: the case's own loading (a staged case: all its
         stages, in order). ``surface_displacements`` = (points (n, d) mm, vectors (n, d) mm), or ``loading`` (a
         ``[loading]`` table: a craniotomy's keys, or a surface-displacement CSV ``path``): that loading on the brain
-        of the last stage (after a resection, the resected brain), in place of the case's. The solve starts from the
-        last solve's equilibrium on the same brain, or from rest (``from_rest``, or the first solve; a staged case's
-        first stage always from rest). ``report(solver, first, mc, est, window)``: the relaxation's progress;
+        of the stage named ``stage`` (default the last; after a resection, the resected brain), in place of the
+        case's. The solve starts from the last solve's equilibrium on the same brain (that stage's, when the last
+        solve ran the stages), or from rest (``from_rest``, or the first solve; a staged case's first stage always
+        from rest). ``report(solver, first, mc, est, window)``: the relaxation's progress;
         ``on_stage(index, name, model, steps_before)``: a stage begins. Raises InputError (bad loading) or SolveFailed (a stage did
         not converge, named)."""
         t0 = time.perf_counter()
+        target = self._stage(stage)
         if surface_displacements is not None or loading is not None:
-            case, model, table = self._loaded(surface_displacements, loading)
-            plan = [(self.plan()[-1][0], model, self.plan()[-1][2])]
+            case, model, table = self._loaded(surface_displacements, loading, target[1])
+            plan = [(target[0], model, target[2])]
+        elif stage is not None:
+            raise InputError("stage: names the brain a new loading (surface_displacements or loading) acts on")
         else:
             case, table = self.case, None
             plan = self.plan()
-        prev = self.last.last if (self.last is not None and not from_rest) else None
+        prev = None
+        if self.last is not None and not from_rest:  # the last solve's equilibrium (a new loading: on its brain)
+            prev = self.last.last
+            if table is not None or case is not self.case:
+                prev = next((st for st in reversed(self.last.stages) if st.model.nodes is plan[0][1].nodes), prev)
         staged = len(plan) > 1
         done = []
         for k, (name, m, removed) in enumerate(plan):
@@ -181,11 +189,22 @@ class OpenCase:
         self.last = sol
         return sol
 
-    def _loaded(self, surface_displacements, loading):
-        """(case, model, table) for a new loading on the last stage's brain."""
+    def _stage(self, name: str | None) -> tuple:
+        """The plan's entry (name, Model, removed) of the stage ``name`` (None: the last)."""
+        plan = self.plan()
+        if name is None:
+            return plan[-1]
+        names = [n for n, _, _ in plan if n is not None]
+        for entry in plan:
+            if entry[0] == name:
+                return entry
+        raise InputError(f"stage = {name!r}: the case's stages are {names}" if names else
+                         f"stage = {name!r}: the case has no [[stage]]")
+
+    def _loaded(self, surface_displacements, loading, base: Model):
+        """(case, model, table) for a new loading on the brain of the stage model ``base``."""
         if surface_displacements is not None and loading is not None:
             raise InputError("give surface_displacements or loading, not both")
-        base = self.plan()[-1][1]
         if base.discretisation is None:
             raise InputError("this model was built without its discretisation: it cannot take a new loading")
         d = base.dim

@@ -49,6 +49,32 @@ def test_a_warm_solve_equals_a_solve_from_rest_and_takes_fewer_steps(taichi_f64)
     assert np.linalg.norm(warm.node_displacement, axis=1).max() > 1.05 * np.linalg.norm(first.node_displacement, axis=1).max()
 
 
+def test_a_new_loading_goes_on_the_brain_of_the_stage_it_names(tmp_path, taichi_f64):
+    """A staged case (the 2D demo: craniotomy, then the tumour resected): ``stage="craniotomy"`` puts a deeper
+    craniotomy on the intact brain, from that stage's equilibrium (fewer steps than from rest, the same answer
+    within the tolerance); without ``stage``, on the last stage's, the resected brain. An unknown stage, or a stage
+    without a new loading, is one line naming it."""
+    from fuzzy_mtled.app.api import open_case
+    from tests.test_stages import _demo_case
+
+    m = open_case(_demo_case(str(tmp_path)))
+    staged = m.solve()
+    intact, resected = staged.stages[0].model, staged.stages[1].model
+    deeper = dict(m.case["stage"][0]["loading"], depth=1.1 * m.case["stage"][0]["loading"]["depth"])
+    warm = m.solve(loading=deeper, stage="craniotomy")
+    assert warm.model.nodes is intact.nodes and not warm.last.removed.any()
+    cold = m.solve(loading=deeper, stage="craniotomy", from_rest=True)
+    assert warm.converged and cold.converged and warm.steps < cold.steps
+    assert np.abs(warm.node_displacement - cold.node_displacement).max() <= 0.02
+    last = m.solve(loading=deeper)
+    assert last.model.nodes is resected.nodes and last.last.removed.sum() == staged.last.removed.sum() > 0
+    for kwargs, message in ((dict(loading=deeper, stage="closure"), "stage = 'closure': the case's stages are ['craniotomy', 'resection']"),
+                            (dict(stage="craniotomy"), "stage: names the brain a new loading")):
+        with pytest.raises(InputError) as err:
+            m.solve(**kwargs)
+        assert message in str(err.value), str(err.value)
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(surface_displacements=(np.zeros((3, 3)), np.zeros((3, 3)))), "expected two (n, 2) arrays"),
     (dict(surface_displacements=(np.zeros((3, 2)), np.full((3, 2), np.nan))), "non-finite value"),
