@@ -378,6 +378,9 @@ def build_model(
     domain = None
     if intact is not None and removed is not None:
         domain = resected_domain(intact.domain, removed, st.surface_smoothing, st.surface_fairing)
+    # the intact brain's shape functions hold where the domain is the intact one's: not after a whole rebuild, whose
+    # surface (faired again) may move anywhere within its voxels
+    earlier = intact if domain is not None else None
     if domain is None:
         domain = make_domain(mask, image.spacing, image.origin, smoothing=st.surface_smoothing, fairing=st.surface_fairing)
     if intact is not None:  # the same grid (the mask's shape and PAD)
@@ -404,14 +407,14 @@ def build_model(
     radii = mls.support_radii(cloud.positions, dilatation)
     vis = domain if st.visibility else None
     surf = domain.surface
-    shape_functions = _shape_functions(cloud.positions, radii, vis, intact, removed)
-    sf, kept = shape_functions(ip.positions, intact and (intact.points, intact.sf), True)
+    shape_functions = _shape_functions(cloud.positions, radii, vis, earlier, removed)
+    sf, kept = shape_functions(ip.positions, earlier and (earlier.points, earlier.sf), True)
     if len(kept) < len(ip.weights):
         ip = _drop_points(ip, kept)
-    node_sf = shape_functions(cloud.positions, intact and (intact.nodes, intact.node_sf), True, strict=True)[0]
+    node_sf = shape_functions(cloud.positions, earlier and (earlier.nodes, earlier.node_sf), True, strict=True)[0]
     # the surface's quadrature points: the boundary integrals of the consistent integration, and the contact
     # points. At a convex corner too few nodes may be visible: such a point is left to its neighbours
-    bsf, bkept = shape_functions(surf.points, intact and (intact.boundary_points, intact.boundary_sf), False)
+    bsf, bkept = shape_functions(surf.points, earlier and (earlier.boundary_points, earlier.boundary_sf), False)
     # the surface the loading and the skull act on: a cavity's wall (a resected brain) is traction free
     outer = cloud.surface
     if intact is not None:
@@ -444,8 +447,10 @@ def build_model(
 def _shape_functions(X: np.ndarray, radii: np.ndarray, vis: Domain | None, intact: Discretisation | None, removed):
     """The MLS shape functions of the nodes X (N, d) mm with ``radii`` (N,) mm (visibility in ``vis``) as a function
     of (points (P, d) mm, earlier (points, ShapeFunctions) or None, gradients, strict) -> (ShapeFunctions, kept):
-    computed afresh, or for a resected brain (``intact`` and ``removed``) taken from the intact brain's where no node
-    changed and no removed voxel lies within reach (:func:`mls.update_shape_functions`)."""
+    computed afresh, or for a resected brain on the intact brain's domain with a cavity (``intact`` and ``removed``)
+    taken from the intact brain's where no node changed and no removed voxel lies within reach
+    (:func:`mls.update_shape_functions`). Outside the cavity the domain is the intact one, so a segment's visibility
+    changes only where it passes through the cavity."""
     if intact is None or removed is None:
         def fresh(points, earlier, gradients, strict=False):
             if strict:

@@ -148,12 +148,26 @@ class Truth3D:
         return self.labels > 0
 
 
-def render(phantom: Phantom, noise: float = 0.03, seed: int = 0) -> Truth3D:
-    """The phantom's labels at the voxel centres and its image: partial volumes (geometry.PARTIAL_VOLUME_SAMPLES^3
-    samples per voxel), blurred inside the brain by a Gaussian PSF of PSF_SIGMA_MM, Rician noise of ``noise`` x the
-    parenchyma intensity (cases.make_truth in 3D)."""
+def label_samples(phantom: Phantom, X: np.ndarray) -> np.ndarray:
+    """(4, n) float64: how many of the geometry.PARTIAL_VOLUME_SAMPLES^3 samples of the voxel (VOXEL_MM) centred at
+    each of X (n, 3) mm carry each label (0 outside, vc.PARENCHYMA, vc.VENTRICLES, vc.TUMOUR)."""
     from .geometry import PARTIAL_VOLUME_SAMPLES as S
 
+    offsets = ((np.arange(S) + 0.5) / S - 0.5) * VOXEL_MM
+    count = np.zeros((4, len(X)))
+    for dx in offsets:
+        for dy in offsets:
+            for dz in offsets:
+                lab = phantom.labels_at(X + np.array([dx, dy, dz]))
+                for k in range(4):
+                    count[k] += lab == k
+    return count
+
+
+def render(phantom: Phantom, noise: float = 0.03, seed: int = 0) -> Truth3D:
+    """The phantom's labels at the voxel centres and its image: partial volumes (:func:`label_samples`), blurred
+    inside the brain by a Gaussian PSF of PSF_SIGMA_MM, Rician noise of ``noise`` x the parenchyma intensity
+    (cases.make_truth in 3D)."""
     lo = np.asarray(phantom.brain.centre) - np.asarray(phantom.brain.axes) - MARGIN_MM
     shape = tuple(int(k) for k in np.ceil(2 * (np.asarray(phantom.brain.axes) + MARGIN_MM) / VOXEL_MM) + 1)
     affine = np.diag([VOXEL_MM] * 3 + [1.0])
@@ -161,15 +175,9 @@ def render(phantom: Phantom, noise: float = 0.03, seed: int = 0) -> Truth3D:
     X = lo + np.indices(shape).reshape(3, -1).T * VOXEL_MM
     labels = phantom.labels_at(X).reshape(shape)
     mask = labels > 0
-    offsets = ((np.arange(S) + 0.5) / S - 0.5) * VOXEL_MM
-    total, count = np.zeros(len(X)), np.zeros(len(X))
-    for dx in offsets:
-        for dy in offsets:
-            for dz in offsets:
-                lab = phantom.labels_at(X + np.array([dx, dy, dz]))
-                for k, v in vc.INTENSITY.items():
-                    total += np.where(lab == k, v, 0.0)
-                count += lab > 0
+    n = label_samples(phantom, X)
+    total = sum(n[k] * v for k, v in vc.INTENSITY.items())
+    count = n[1:].sum(axis=0)
     clean = np.where(count > 0, total / np.maximum(count, 1), vc.INTENSITY[vc.PARENCHYMA]).reshape(shape)
     clean[~mask] = 0.0
     s = PSF_SIGMA_MM / VOXEL_MM
@@ -463,6 +471,18 @@ def compare(name: str, run, fem: TetModel, sol, phantom: Phantom) -> Row:
                ventricles_dv_fe=float(fem.volume_change(sol)[vc.VENTRICLES]))
 
 
+def partial_volume_memberships(truth: Truth3D) -> np.ndarray:
+    """(3, *shape) the share of each tissue in each voxel's samples inside the brain (:func:`label_samples`), in the
+    case's class order (ventricles, parenchyma, tumour): the memberships a perfect fuzzy classification of the
+    rendered image would give (no PSF, no noise); 0 / 1 / 0 where no sample is inside."""
+    shape = truth.labels.shape
+    n = label_samples(truth.phantom, truth.affine[:3, 3] + np.indices(shape).reshape(3, -1).T * VOXEL_MM)
+    count = n[[vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR]]
+    total = count.sum(axis=0)
+    frac = np.where(total > 0, count / np.maximum(total, 1.0), np.array([0.0, 1.0, 0.0])[:, None])
+    return frac.reshape((3,) + shape)
+
+
 def true_memberships(truth: Truth3D) -> np.ndarray:
     """(3, *shape) one-hot memberships of the true labels in the case's class order (ventricles, parenchyma,
     tumour): the mesh-free model with a perfect classification."""
@@ -470,9 +490,11 @@ def true_memberships(truth: Truth3D) -> np.ndarray:
 
 
 def run_verify_3d(out: str, log=print, overrides=(), breakdown: bool = True) -> tuple[list, dict]:
-    """Table II in 3D: the mesh-free model at the defaults (and, with ``breakdown``, given the true labels, and at
-    FINER_NODE_SPACING_MM) against the FE model of the true surfaces. Writes DIR/verify3d.md and DIR/table2_3d.csv;
-    the mesh-free runs' result.h5 and recording.rrd in DIR/phantom3d/, .../true-labels/, .../finer-nodes/."""
+    """Table II in 3D: the mesh-free model at the defaults (and, with ``breakdown``, given the true labels, at
+    FINER_NODE_SPACING_MM, given the true partial volumes as memberships, with the nodes refined near the ventricles,
+    and both of these at FINER_NODE_SPACING_MM) against the FE model of the true surfaces. Writes DIR/verify3d.md and
+    DIR/table2_3d.csv; each mesh-free run's result.h5 and recording.rrd in its folder of DIR (phantom3d/,
+    true-labels/, finer-nodes/, partial-volumes/, refined/, partial-volumes-refined-finer/)."""
     from . import run_meshfree
 
     cdir = os.path.join(out, "phantom3d")
@@ -491,8 +513,15 @@ def run_verify_3d(out: str, log=print, overrides=(), breakdown: bool = True) -> 
         f"strain energy {fe['strain_energy_J']:.6f} J, {fe['seconds']:.0f} s")
     rows = [compare("defaults", run, fem, sol, truth.phantom)]
     if breakdown:
+        finer = f"discretisation.node_spacing={FINER_NODE_SPACING_MM}"
+        refined = 'discretisation.refine_classes=["ventricles"]'
+        pv = partial_volume_memberships(truth)
         variants = (("true labels", "true-labels", (), true_memberships(truth)),
-                    (f"{FINER_NODE_SPACING_MM:g} mm nodes", "finer-nodes", (f"discretisation.node_spacing={FINER_NODE_SPACING_MM}",), None))
+                    (f"{FINER_NODE_SPACING_MM:g} mm nodes", "finer-nodes", (finer,), None),
+                    ("true partial volumes", "partial-volumes", (), pv),
+                    ("refined near the ventricles", "refined", (refined,), None),
+                    (f"true partial volumes, refined, {FINER_NODE_SPACING_MM:g} mm nodes", "partial-volumes-refined-finer",
+                     (refined, finer), pv))
         for name, sub, extra, memb in variants:
             r = run_meshfree(path, os.path.join(out, sub), list(overrides) + list(extra), memberships=memb)
             rows.append(compare(name, r, fem, sol, truth.phantom))
