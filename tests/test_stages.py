@@ -501,6 +501,49 @@ def test_a_blade_pushed_into_a_block_agrees_with_fe_with_a_rigid_indenter(tmp_pa
 
 
 @pytest.mark.slow
+def test_a_block_compressed_then_resected_agrees_with_fe_of_the_block_with_its_hole(tmp_path, taichi_f64):
+    """A 40 x 30 mm block (1 mm voxels, unfaired) compressed by 1.2 mm between clamped top and bottom faces (no
+    skull), then a disc of radius 6 mm resected from it, against FE of the block with the hole (quadratic
+    triangles on the model's outline, 0.5 mm chords, the circle's triangles left out), loaded alike: an elastic
+    body's equilibrium does not depend on the order. Within the paper's bar (measured 0.016 mm on average, 0.18 at
+    most); the resected model's cavity is its own surface beside the intact one."""
+    from fuzzy_mtled.app.case import load_case as load
+    from fuzzy_mtled.app.run import run_case
+    from fuzzy_mtled.app.verification import meshfree_at, without_label
+    from fuzzy_mtled.app.verification.cases import TUMOUR
+    from fuzzy_mtled.app.verification.fe import FEModel, SplineField
+    from fuzzy_mtled.app.verification.geometry import Anatomy, curve_mesh
+    from tests.blocks import Block, outline, write_block_case
+
+    centre, radius, squeeze = (3.2, -1.7), 6.0, 1.2
+    path = write_block_case(str(tmp_path), Block((40.0, 30.0), np.eye(2), 0.0), 1.0, match_distance=0.25)
+    text = open(path).read()
+    text = text.replace('[loading]\ntype = "surface-displacements"\npath = "top.csv"\nmatch_distance = 0.25\n', "")
+    text = text.replace("[discretisation]", '[contact]\nskull = "none"\n\n[discretisation]')
+    text += ('\n[[stage]]\nname = "compression"\nloading = { type = "surface-displacements", path = "faces.csv", match_distance = 0.25 }\n'
+             f'\n[[stage]]\nname = "resection"\nresection = {{ sphere = {{ centre = [{centre[0]}, {centre[1]}], radius = {radius} }} }}\n')
+    open(path, "w").write(text)
+    xs = np.arange(-20.0, 20.01, 0.5)
+    faces = np.concatenate([np.c_[xs, np.full_like(xs, 15.0), 0 * xs, np.full_like(xs, -squeeze)],
+                            np.c_[xs, np.full_like(xs, -15.0), 0 * xs, 0 * xs]])
+    np.savetxt(tmp_path / "faces.csv", faces, delimiter=",", header="x,y,ux,uy", comments="")
+    case, case_text = load(path)
+    run = run_case(case, case_text, str(tmp_path / "out"), progress=False)
+    with h5py.File(tmp_path / "out" / "result.h5") as f:
+        assert all(f[f"stages/{k}"].attrs["converged"] and f[f"stages/{k}"].attrs["steps"] <= 2000 for k in (0, 1))
+    dom = run.model.domain
+    assert len(dom.surface.elements) > len(outline(dom.surface))  # two loops: the outline and the cavity's wall
+    mesh = without_label(curve_mesh(Anatomy(brain=outline(dom.surface), ventricles=(), tumour_centre=np.array(centre),
+                                            tumour_radius=radius), 4.0, 0.5), TUMOUR)
+    fem = FEModel(mesh, [0.0] + [3000.0] * 3, [0.3] + [0.49] * 3, SplineField(np.full_like(dom.skull, -1e3), dom.sdf_origin,
+                  dom.spacing), lambda x: np.abs(np.abs(x[:, 1]) - 15.0) < 0.25,
+                  lambda x: np.where(x[:, 1:2] > 0, [[0.0, -squeeze]], 0.0), order=2)
+    sol = fem.solve(load_steps=4)
+    d = np.linalg.norm(meshfree_at(run, sol.nodes) - sol.displacement, axis=1)
+    assert d.mean() <= 0.05 and d.max() <= 0.6, (d.mean(), d.max())
+
+
+@pytest.mark.slow
 def test_the_stage_demo_retracts_the_cavity_wall_after_the_resection(tmp_path, taichi_f64):
     """`mtled demo --stages`: craniotomy, the tumour resected, then a blade moved 15 mm across the cavity into its
     medial wall. Every stage converges within the paper's 2000 steps; the wall moves away from the blade (measured
