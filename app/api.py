@@ -131,6 +131,7 @@ class OpenCase:
         self.stages = stages  # the later stages' (name, Model, removed), pipeline.prepare_stages
         self.last: Result | None = None
         self._voxel_cache = {}  # id(discretisation) -> (discretisation, its VoxelInterpolant): _voxels
+        self._equilibria = {}  # stage name -> its StageResult in the last solve of the case's own stages
 
     @property
     def image(self) -> Image:
@@ -142,7 +143,7 @@ class OpenCase:
         return [(names[0], self.prepared.model, np.zeros(self.prepared.mask.shape, bool))] + list(self.stages)
 
     def solve(self, surface_displacements=None, loading: dict | None = None, from_rest: bool = False,
-              report=None, on_stage=None, stage: str | None = None) -> Result:
+              report=None, on_stage=None, stage: str | None = None, blade=None) -> Result:
         """Solve, and keep the equilibrium for the next solve.
 
         With neither ``surface_displacements`` nor ``loading``: the case's own loading (a staged case: all its
@@ -151,12 +152,20 @@ class OpenCase:
         of the stage named ``stage`` (default the last; after a resection, the resected brain), in place of the
         case's. The solve starts from the last solve's equilibrium on the same brain (that stage's, when the last
         solve ran the stages), or from rest (``from_rest``, or the first solve; a staged case's first stage always
-        from rest). ``report(solver, first, mc, est, window)``: the relaxation's progress;
+        from rest). ``blade``: a rigid transform ((d+1, d+1), world mm) of the last retraction stage's blade from
+        its start: that stage again with the blade moved there along a straight path (a translation; a transform that
+        turns the blade is refused), from the equilibrium of the stage before it. ``report(solver, first, mc, est, window)``: the relaxation's progress;
         ``on_stage(index, name, model, steps_before)``: a stage begins. Raises InputError (bad loading) or SolveFailed (a stage did
         not converge, named)."""
         t0 = time.perf_counter()
         target = self._stage(stage)
-        if surface_displacements is not None or loading is not None:
+        before_stage = None
+        if blade is not None:
+            if surface_displacements is not None or loading is not None or stage is not None:
+                raise InputError("blade: moves the retraction stage's blade; give it alone")
+            case, plan, before_stage = self._moved_blade(blade)
+            table = None
+        elif surface_displacements is not None or loading is not None:
             case, model, table = self._loaded(surface_displacements, loading, target[1])
             plan = [(target[0], model, target[2])]
         elif stage is not None:
@@ -165,7 +174,9 @@ class OpenCase:
             case, table = self.case, None
             plan = self.plan()
         prev = None
-        if self.last is not None and not from_rest:  # the last solve's equilibrium (a new loading: on its brain)
+        if before_stage is not None:  # a moved blade: from the stage before the retraction, as the case runs it
+            prev = None if from_rest else self._equilibria.get(before_stage)
+        elif self.last is not None and not from_rest:  # the last solve's equilibrium (a new loading: on its brain)
             prev = self.last.last
             if table is not None or case is not self.case:
                 prev = next((st for st in reversed(self.last.stages) if st.model.nodes is plan[0][1].nodes), prev)
@@ -183,11 +194,39 @@ class OpenCase:
                 on_stage(k, name, m, sum(st.run.steps for st in done))
             run = relax_model(m, case["solver"], report, u0, name if staged else None)
             done.append(self._result(name, m, run, removed))
+            if table is None and case is self.case:  # the case's own stages: their equilibria, for a moved blade
+                self._equilibria[name] = done[-1]
         text = self.case_text if case is self.case else dumps(case)
         sol = Result(case=case, case_text=text, image=self.image, stages=done, seconds=time.perf_counter() - t0,
                        loading_table=table)
         self.last = sol
         return sol
+
+    def _moved_blade(self, transform) -> tuple:
+        """(case, plan, name of the stage before) for the last retraction stage with its blade moved by
+        ``transform`` from its start."""
+        plan = self.plan()
+        k = next((i for i in range(len(plan) - 1, 0, -1) if plan[i][1].loading.blade is not None), None)
+        if k is None:
+            raise InputError("blade: this case has no retraction stage")
+        name, m, removed = plan[k]
+        bl = m.loading.blade
+        d = bl.dim
+        T = np.asarray(transform, np.float64)
+        if T.shape == (4, 4) and d == 2:  # an OpenIGTLink TRANSFORM is 3D: a 2D case reads its x-y part
+            T = T[np.ix_([0, 1, 3], [0, 1, 3])]
+        if T.shape != (d + 1, d + 1) or not np.isfinite(T).all():
+            raise InputError(f"blade: expected a ({d + 1}, {d + 1}) rigid transform in mm")
+        if np.abs(T[:d, :d] - np.eye(d)).max() > 1e-6:
+            raise InputError("blade: the transform turns the blade; a retraction moves it along a straight path (a translation)")
+        motion = T[:d, d].copy()
+        if np.linalg.norm(motion) == 0.0:
+            raise InputError("blade: the transform does not move the blade")
+        model = replace(m, loading=replace(m.loading, blade=replace(bl, motion=motion)))
+        stages = [dict(st) for st in self.case["stage"]]
+        st = next(st for st in stages if st["name"] == name)
+        st["retraction"] = dict(st["retraction"], path=(motion / np.linalg.norm(motion)).tolist(), depth=float(np.linalg.norm(motion)))
+        return dict(self.case, stage=stages), [(name, model, removed)], plan[k - 1][0]
 
     def _stage(self, name: str | None) -> tuple:
         """The plan's entry (name, Model, removed) of the stage ``name`` (None: the last)."""

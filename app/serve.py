@@ -4,7 +4,9 @@ image as IMAGE messages and a STRING status. One client at a time, on 127.0.0.1;
 the socket loop is this module's (a client that disconnects mid-solve leaves the server ready for the next).
 
 Messages in: POINT or POLYDATA named ``preop`` (surface points of the preoperative image, world mm) and, with the
-same number of points, ``intraop`` (where they are now); each ``intraop`` is an update. Out: IMAGE ``displacement``
+same number of points, ``intraop`` (where they are now); each ``intraop`` is an update. A TRANSFORM named ``blade``
+(the retractor's pose from its start in the case, a translation) is an update of the case's retraction stage
+(api.OpenCase.solve's ``blade``). Out: IMAGE ``displacement``
 (components x, y, z in world mm, on the input's grid and affine), IMAGE ``warped`` and STRING ``status``:
 ``converged steps=N seconds=S`` or ``error: ...``.
 """
@@ -103,9 +105,10 @@ class Server:
             return []
         if kind in ("POINT", "POLYDATA") and name == "intraop":
             return self.update(points_of(msg))
-        if kind == "TRANSFORM":
-            return [self.status("error: this case has no retraction stage a blade TRANSFORM could move")]
-        return [self.status(f"error: {kind} {name!r}: send POINT or POLYDATA messages named preop and intraop")]
+        if kind == "TRANSFORM" and name == "blade":
+            return self.solved(lambda: self.opened.solve(blade=np.asarray(msg.matrix, np.float64)))
+        return [self.status(f"error: {kind} {name!r}: send POINT or POLYDATA messages named preop and intraop, "
+                            "or a TRANSFORM named blade")]
 
     def status(self, text: str):
         import pyigtl
@@ -118,9 +121,14 @@ class Server:
             return [self.status("error: intraop points before any preop points")]
         if len(now) != len(self.preop):
             return [self.status(f"error: intraop has {len(now)} points, preop {len(self.preop)}: they must pair up")]
+        return self.solved(lambda: self.opened.solve(surface_displacements=(self.preop[:, :d], (now - self.preop)[:, :d])))
+
+    def solved(self, solve) -> list:
+        """The answer to an update: ``solve()``'s displacement, warped image and status, or its error."""
+        d = self.opened.image.dim
         t0 = time.perf_counter()
         try:
-            sol = self.opened.solve(surface_displacements=(self.preop[:, :d], (now - self.preop)[:, :d]))
+            sol = solve()
         except (InputError, SolveFailed) as exc:
             return [self.status(f"error: {exc}")]
         seconds = time.perf_counter() - t0

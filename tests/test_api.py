@@ -75,6 +75,35 @@ def test_a_new_loading_goes_on_the_brain_of_the_stage_it_names(tmp_path, taichi_
         assert message in str(err.value), str(err.value)
 
 
+def test_a_moved_blade_solves_the_retraction_stage_again_from_the_stage_before(taichi_f64):
+    """The 2D stage demo (craniotomy, resection, a blade moved 15 mm into the cavity's wall): ``blade`` = the
+    retraction's own motion as a transform gives the staged run's answer (from the resection's equilibrium, the same
+    blade path); 2 mm further pushes the wall further and the blade harder. A transform that turns the blade, or a
+    case without a retraction, is one line naming it."""
+    from fuzzy_mtled.app.api import demo_case, open_case
+
+    m = open_case(demo_case(stages=True))
+    staged = m.solve()
+    motion = staged.last.model.loading.blade.motion
+    T = np.eye(3)
+    T[:2, 2] = motion
+    again = m.solve(blade=T)
+    assert again.converged and again.model.loading.blade is not None
+    np.testing.assert_allclose(again.node_displacement, staged.node_displacement, rtol=0, atol=0.01)
+    T[:2, 2] = motion * (17.0 / 15.0)
+    further = m.solve(blade=T)
+    assert further.converged
+    assert np.linalg.norm(further.last.run.blade_force) > 1.1 * np.linalg.norm(staged.last.run.blade_force)
+    assert further.case["stage"][2]["retraction"]["depth"] == pytest.approx(17.0)
+    turned = np.eye(3)
+    turned[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+    for path, kwargs, message in ((None, dict(blade=turned), "the transform turns the blade"),
+                                  (demo_case(), dict(blade=np.eye(3)), "this case has no retraction stage")):
+        with pytest.raises(InputError) as err:
+            (m if path is None else open_case(path)).solve(**kwargs)
+        assert message in str(err.value), str(err.value)
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(surface_displacements=(np.zeros((3, 3)), np.zeros((3, 3)))), "expected two (n, 2) arrays"),
     (dict(surface_displacements=(np.zeros((3, 2)), np.full((3, 2), np.nan))), "non-finite value"),

@@ -70,6 +70,9 @@ def test_serve_answers_updates_warm_and_survives_errors_and_disconnects(tmp_path
         # an update that does not pair up: an error, and the server still answers
         client.send_message(pyigtl.PointMessage(_points(now[:3]), device_name="intraop"))
         assert _status(client).startswith("error: intraop has 3 points")
+        # a blade's TRANSFORM, and this case has no retraction stage
+        client.send_message(pyigtl.TransformMessage(np.eye(4), device_name="blade"))
+        assert _status(client) == "error: blade: this case has no retraction stage"
         # a client that leaves mid-solve
         client.send_message(pyigtl.PointMessage(_points(now + [0.5, 0.0]), device_name="intraop"))
         time.sleep(0.5)
