@@ -238,6 +238,13 @@ def shape_functions(
     return (sf, kept) if drop_singular else sf
 
 
+def _spans(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(sum(counts),) int64: starts[i], starts[i] + 1, .., starts[i] + counts[i] - 1, for each i in turn (the entries
+    of CSR rows that start at ``starts``)."""
+    before = np.cumsum(counts) - counts
+    return np.repeat(np.asarray(starts, np.int64) - before, counts) + np.arange(int(np.sum(counts)))
+
+
 def update_shape_functions(
     previous: ShapeFunctions,
     previous_points: np.ndarray,
@@ -256,10 +263,9 @@ def update_shape_functions(
     they depend on changed, computed afresh elsewhere. ``renumber`` (N_old,) int64: each earlier node's index in
     ``nodes`` (-1: gone); ``changed`` (m, d) mm: where the cloud or the domain changed (the nodes gone, added or
     with a new radius, the removed voxels); ``reach`` mm: how far a change reaches, at least the largest radius of the
-    earlier cloud (the new cloud's is taken here). A point's shape
-    functions depend on the nodes within their radii of it and on the domain along the segments to them, so a point
-    farther than the largest radius (earlier or now) from every changed place keeps its row, its nodes renumbered
-    (in the same order: ``renumber`` is increasing on the nodes kept). Returns (ShapeFunctions, kept) as
+    earlier cloud (the new cloud's is taken here). A point's shape functions depend on the nodes within their radii
+    of it and on the domain along the segments to them, so a point farther than ``reach`` from every changed place
+    keeps its row, its nodes renumbered (in the same order: ``renumber`` is increasing on the nodes kept). Returns (ShapeFunctions, kept) as
     :func:`shape_functions` does with ``drop_singular``; without, a point it cannot support is its InputError."""
     points = np.atleast_2d(np.asarray(points, np.float64))
     if np.any(np.diff(renumber[renumber >= 0]) <= 0):
@@ -274,8 +280,7 @@ def update_shape_functions(
     counts = previous.counts()
     old = j[same]
     # the reused rows must not name a node that is gone (their nodes lie within reach, where nothing changed)
-    starts = previous.indptr[old]
-    take = np.repeat(starts - np.concatenate([[0], np.cumsum(counts[old])[:-1]]), counts[old]) + np.arange(counts[old].sum())
+    take = _spans(previous.indptr[old], counts[old])
     ids = renumber[previous.indices[take]]
     if (ids < 0).any():
         raise ValueError("a reused shape function names a node that is gone: 'changed' misses it")
@@ -299,11 +304,9 @@ def update_shape_functions(
     grad = np.empty((nnz, nodes.shape[1])) if gradients else None
     pos_of = np.full(len(points), -1, np.int64)
     pos_of[kept] = np.arange(len(kept))
-    dst_old = np.repeat(indptr[pos_of[np.flatnonzero(same)]], counts[old]) + (np.arange(len(take)) - np.repeat(
-        np.concatenate([[0], np.cumsum(counts[old])[:-1]]), counts[old]))
+    dst_old = _spans(indptr[pos_of[same]], counts[old])
     indices[dst_old], phi[dst_old] = ids, previous.phi[take]
-    fc = sf_new.counts()
-    dst_new = np.repeat(indptr[pos_of[fresh[kept_new]]], fc) + (np.arange(int(fc.sum())) - np.repeat(sf_new.indptr[:-1], fc))
+    dst_new = _spans(indptr[pos_of[fresh[kept_new]]], sf_new.counts())
     indices[dst_new], phi[dst_new] = sf_new.indices, sf_new.phi
     if gradients:
         grad[dst_old] = previous.grad[take]
