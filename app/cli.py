@@ -167,6 +167,8 @@ def cmd_verify(args):
             raise InputError(f"mtled verify needs the 'verify' extra ({module} is missing): pip install 'fuzzy-mtled[verify]'")
     if args.three_d:
         return _verify_3d(args)
+    if args.resection:
+        raise InputError("--resection is a --3d option (the 2D resection against FE is tests/test_stages.py)")
     from .verification import run_verify
     from .verification.cases import CASES
 
@@ -217,7 +219,7 @@ def _verify_3d(args):
     with outputs.OutputFolder(out, ()).claim():
         from .verification.volume import run_verify_3d
 
-        run_verify_3d(out, overrides=overrides, breakdown=not args.no_studies)
+        run_verify_3d(out, overrides=overrides, breakdown=not args.no_studies, resection=args.resection)
     print(f"wrote {os.path.join(out, 'verify3d.md')} and table2_3d.csv")
     return 0
 
@@ -324,6 +326,8 @@ def build_parser():
     v.add_argument("--out", help="output directory (default out/verify; out/verify3d with --3d)")
     v.add_argument("--3d", dest="three_d", action="store_true",
                    help="a 3D phantom against quadratic tetrahedra of its true surfaces (--no-studies: no breakdown)")
+    v.add_argument("--resection", action="store_true",
+                   help="with --3d: also the phantom with its tumour resected, against FE without it (about 45 min more)")
     v.add_argument("--case", action="append", help="run only this case (case1 ... case4); repeatable")
     v.add_argument("--h-max", type=float, default=16.0, help="largest interior FE edge of the coarsest mesh [mm] (default 16)")
     v.add_argument("--fe-levels", type=int, default=3, help="most FE meshes, halving h each time (default 3)")

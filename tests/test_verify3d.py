@@ -82,3 +82,32 @@ def test_verify_3d_refuses_bad_arguments_before_writing(tmp_path, args, message)
     err = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(err) == 1 and err[0].startswith("error:") and message in err[0], p.stderr
     assert not out.exists()
+
+
+def test_verify_resection_is_a_3d_option(tmp_path):
+    from tests.runner import mtled
+
+    out = tmp_path / "out"
+    p = mtled("verify", "--resection", "--out", str(out))
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and "--resection is a --3d option" in err[0], p.stderr
+    assert not out.exists()
+
+
+def test_the_3d_resection_case_removes_the_true_tumour_from_the_craniotomys_equilibrium(tmp_path):
+    """verify --3d --resection's case: the craniotomy, then a sphere stage of the true tumour's centre and radius,
+    which removes exactly the voxels labelled tumour (those whose centres lie in it)."""
+    from fuzzy_mtled.app.case import load_case
+    from fuzzy_mtled.app.verification import cases as vc
+    from fuzzy_mtled.app.verification.volume import prepare, resection_case_toml
+    from fuzzy_mtled.preprocessing.stages import region_in_ellipsoid
+
+    truth, _ = prepare(str(tmp_path))
+    path = tmp_path / "resection.toml"
+    path.write_text(resection_case_toml(truth))
+    case = load_case(str(path))[0]
+    assert [st["name"] for st in case["stage"]] == ["craniotomy", "resection"]
+    sphere = case["stage"][1]["resection"]["sphere"]
+    spacing = np.diag(truth.affine)[:3]
+    region = region_in_ellipsoid(truth.labels.shape, spacing, truth.affine[:3, 3], sphere["centre"], [sphere["radius"]] * 3)
+    np.testing.assert_array_equal(region, truth.labels == vc.TUMOUR)

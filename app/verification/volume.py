@@ -208,6 +208,24 @@ depth = {truth.phantom.depth}
 """
 
 
+def resection_case_toml(truth: Truth3D) -> str:
+    """:func:`case_toml` in two stages: the craniotomy, then the tumour's true sphere resected (its voxels leave the
+    brain, from the craniotomy's equilibrium)."""
+    text = case_toml(truth)
+    ph = truth.phantom
+    c, t = ph.craniotomy_centre, ph.tumour
+    if len(set(t.axes)) != 1:
+        raise ValueError("the resection stage removes a sphere: the phantom's tumour must be one")
+    return text[:text.index("[loading]")] + f"""[[stage]]
+name = "craniotomy"
+loading = {{ type = "craniotomy", centre = [{c[0]:.3f}, {c[1]:.3f}, {c[2]:.3f}], radius = {ph.radius}, depth = {ph.depth} }}
+
+[[stage]]
+name = "resection"
+resection = {{ sphere = {{ centre = [{t.centre[0]}, {t.centre[1]}, {t.centre[2]}], radius = {t.axes[0]} }} }}
+"""
+
+
 @dataclass(frozen=True)
 class TetMesh:
     points: np.ndarray  # (n, 3) float64 mm, vertices
@@ -411,16 +429,28 @@ def prepare(case_dir: str, phantom: Phantom = PHANTOM) -> tuple[Truth3D, str]:
     return truth, path
 
 
-def fe_model(mesh: TetMesh, run, phantom: Phantom) -> TetModel:
+def without_label(mesh: TetMesh, label: int) -> TetMesh:
+    """``mesh`` without its tetrahedra of ``label`` (a resected tissue: the cavity's wall becomes boundary), its
+    vertices renumbered."""
+    keep = mesh.label != label
+    T = mesh.tets[keep]
+    used = np.unique(T)
+    inv = np.full(len(mesh.points), -1, np.int64)
+    inv[used] = np.arange(len(used))
+    return TetMesh(points=mesh.points[used], tets=inv[T], label=mesh.label[keep])
+
+
+def fe_model(mesh: TetMesh, run, phantom: Phantom, outer_only: bool = False) -> TetModel:
     """The FE model on ``mesh`` with the true ellipsoid as the skull, loaded as in 2D (verification.fe_model): the
     mesh-free model's craniotomy field (its centre, profile and normal directions) at the FE boundary nodes within
-    the radius."""
+    the radius (``outer_only``: only those on the brain's ellipsoid, not a cavity's wall)."""
     from fuzzy_mtled.preprocessing.boundary import craniotomy_profile, loading_normals
 
     dom, c0 = run.model.domain, run.model.loading.centre
 
     def loaded(x):
-        return np.linalg.norm(x - c0, axis=1) < phantom.radius
+        near = np.linalg.norm(x - c0, axis=1) < phantom.radius
+        return near & (np.abs(phantom.brain.radius_ratio(x) - 1.0) < 1e-3) if outer_only else near
 
     def prescribe(x):
         return -loading_normals(dom, x) * craniotomy_profile(np.linalg.norm(x - c0, axis=1), phantom.radius, phantom.depth)[:, None]
@@ -489,12 +519,36 @@ def true_memberships(truth: Truth3D) -> np.ndarray:
     return np.stack([(truth.labels == k).astype(np.float64) for k in (vc.VENTRICLES, vc.PARENCHYMA, vc.TUMOUR)])
 
 
-def run_verify_3d(out: str, log=print, overrides=(), breakdown: bool = True) -> tuple[list, dict]:
+def verify_resection_3d(out: str, truth: Truth3D, case_dir: str, log=print, overrides=()) -> Row:
+    """The phantom in two stages (:func:`resection_case_toml`) against the FE model of its true surfaces without the
+    tumour's tetrahedra, its cavity's wall free and only the ellipsoid's nodes loaded: an elastic body with
+    frictionless contact ends where the resected geometry under the same loading does. The mesh-free run's outputs
+    in DIR/resection/."""
+    from . import run_meshfree
+
+    path = os.path.join(case_dir, "resection.toml")
+    with open(path, "w") as f:
+        f.write(resection_case_toml(truth))
+    t0 = time.perf_counter()
+    run = run_meshfree(path, os.path.join(out, "resection"), overrides)
+    log(f"resection: mesh-free {run.nodes} nodes, {run.steps} steps over both stages, converged {run.converged}, "
+        f"{time.perf_counter() - t0:.1f} s")
+    t0 = time.perf_counter()
+    mesh = without_label(tet_mesh(truth.phantom), vc.TUMOUR)
+    fem = fe_model(mesh, run, truth.phantom, outer_only=True)
+    sol = fem.solve()
+    log(f"  FE: {len(mesh.tets)} quadratic tetrahedra without the tumour, {sol.newton_iterations} Newton iterations, "
+        f"largest penetration {sol.max_penetration:.4f} mm, {time.perf_counter() - t0:.0f} s")
+    return compare("resection (the tumour removed)", run, fem, sol, truth.phantom)
+
+
+def run_verify_3d(out: str, log=print, overrides=(), breakdown: bool = True, resection: bool = False) -> tuple[list, dict]:
     """Table II in 3D: the mesh-free model at the defaults (and, with ``breakdown``, given the true labels, at
     FINER_NODE_SPACING_MM, given the true partial volumes as memberships, with the nodes refined near the ventricles,
     and both of these at FINER_NODE_SPACING_MM) against the FE model of the true surfaces. Writes DIR/verify3d.md and
     DIR/table2_3d.csv; each mesh-free run's result.h5 and recording.rrd in its folder of DIR (phantom3d/,
-    true-labels/, finer-nodes/, partial-volumes/, refined/, partial-volumes-refined-finer/)."""
+    true-labels/, finer-nodes/, partial-volumes/, refined/, partial-volumes-refined-finer/). With ``resection``,
+    also the phantom with its tumour resected (:func:`verify_resection_3d`), in DIR/resection/."""
     from . import run_meshfree
 
     cdir = os.path.join(out, "phantom3d")
@@ -525,6 +579,8 @@ def run_verify_3d(out: str, log=print, overrides=(), breakdown: bool = True) -> 
         for name, sub, extra, memb in variants:
             r = run_meshfree(path, os.path.join(out, sub), list(overrides) + list(extra), memberships=memb)
             rows.append(compare(name, r, fem, sol, truth.phantom))
+    if resection:
+        rows.append(verify_resection_3d(out, truth, cdir, log, overrides))
     for r in rows:
         log(f"  {r.model}: {r.nodes} nodes, {r.steps} steps; difference average {r.mean:.4f} mm, maximum {r.max:.4f} mm; "
             f"mean |u| {r.mean_u_meshfree:.3f} / {r.mean_u_fe:.3f} mm ({r.mean_u_meshfree / r.mean_u_fe:.2f} x); "
