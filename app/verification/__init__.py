@@ -124,15 +124,21 @@ def true_fe_model(mesh: TriMesh, truth: vc.Truth, run, spec: vc.CaseSpec, order:
     return fe_model(mesh, run, spec, order=order, E=E, nu=nu, skull=true_skull(truth), outer_only=outer_only)
 
 
-def without_label(mesh: TriMesh, label: int) -> TriMesh:
-    """``mesh`` without its triangles of ``label`` (a resected tissue: the cavity's wall becomes boundary), its
-    vertices renumbered."""
-    keep = mesh.label != label
-    tri = mesh.triangles[keep]
-    used = np.unique(tri)
-    inv = np.full(len(mesh.points), -1, np.int64)
+def drop_label(points: np.ndarray, cells: np.ndarray, labels: np.ndarray, label: int) -> tuple:
+    """(points, cells, labels) of a mesh (vertices (n, d), cells (m, k) int, labels (m,)) without its cells of
+    ``label`` (a resected tissue: the cavity's wall becomes boundary), its vertices renumbered."""
+    keep = labels != label
+    kept = cells[keep]
+    used = np.unique(kept)
+    inv = np.full(len(points), -1, np.int64)
     inv[used] = np.arange(len(used))
-    return TriMesh(points=mesh.points[used], triangles=inv[tri], label=mesh.label[keep])
+    return points[used], inv[kept], labels[keep]
+
+
+def without_label(mesh: TriMesh, label: int) -> TriMesh:
+    """``mesh`` without its triangles of ``label`` (:func:`drop_label`)."""
+    points, triangles, labels = drop_label(mesh.points, mesh.triangles, mesh.label, label)
+    return TriMesh(points=points, triangles=triangles, label=labels)
 
 
 def solve_fe(res: CaseResult, h_max: float, max_levels: int, energy_tol: float = 0.01, min_levels: int = 2, log=print):

@@ -430,14 +430,11 @@ def prepare(case_dir: str, phantom: Phantom = PHANTOM) -> tuple[Truth3D, str]:
 
 
 def without_label(mesh: TetMesh, label: int) -> TetMesh:
-    """``mesh`` without its tetrahedra of ``label`` (a resected tissue: the cavity's wall becomes boundary), its
-    vertices renumbered."""
-    keep = mesh.label != label
-    T = mesh.tets[keep]
-    used = np.unique(T)
-    inv = np.full(len(mesh.points), -1, np.int64)
-    inv[used] = np.arange(len(used))
-    return TetMesh(points=mesh.points[used], tets=inv[T], label=mesh.label[keep])
+    """``mesh`` without its tetrahedra of ``label`` (verification.drop_label)."""
+    from . import drop_label
+
+    points, tets, labels = drop_label(mesh.points, mesh.tets, mesh.label, label)
+    return TetMesh(points=points, tets=tets, label=labels)
 
 
 def fe_model(mesh: TetMesh, run, phantom: Phantom, outer_only: bool = False) -> TetModel:
