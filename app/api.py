@@ -154,11 +154,10 @@ class OpenCase:
         solve ran the stages), or from rest (``from_rest``, or the first solve; a staged case's first stage always
         from rest). ``blade``: a rigid transform ((d+1, d+1), world mm) of the last retraction stage's blade from
         its start: that stage again with the blade moved there along a straight path (a translation; a transform that
-        turns the blade is refused), from the equilibrium of the stage before it. ``report(solver, first, mc, est, window)``: the relaxation's progress;
-        ``on_stage(index, name, model, steps_before)``: a stage begins. Raises InputError (bad loading) or SolveFailed (a stage did
-        not converge, named)."""
+        turns the blade is refused), from the equilibrium of the stage before it. ``report(solver, first, mc, est,
+        window)``: the relaxation's progress; ``on_stage(index, name, model, steps_before)``: a stage begins. Raises
+        InputError (bad loading) or SolveFailed (a stage did not converge, named)."""
         t0 = time.perf_counter()
-        target = self._stage(stage)
         before_stage = None
         if blade is not None:
             if surface_displacements is not None or loading is not None or stage is not None:
@@ -166,6 +165,7 @@ class OpenCase:
             case, plan, before_stage = self._moved_blade(blade)
             table = None
         elif surface_displacements is not None or loading is not None:
+            target = self._stage(stage)
             case, model, table = self._loaded(surface_displacements, loading, target[1])
             plan = [(target[0], model, target[2])]
         elif stage is not None:

@@ -265,8 +265,9 @@ def update_shape_functions(
     with a new radius, the removed voxels); ``reach`` mm: how far a change reaches, at least the largest radius of the
     earlier cloud (the new cloud's is taken here). A point's shape functions depend on the nodes within their radii
     of it and on the domain along the segments to them, so a point farther than ``reach`` from every changed place
-    keeps its row, its nodes renumbered (in the same order: ``renumber`` is increasing on the nodes kept). Returns (ShapeFunctions, kept) as
-    :func:`shape_functions` does with ``drop_singular``; without, a point it cannot support is its InputError."""
+    keeps its row, its nodes renumbered (in the same order: ``renumber`` is increasing on the nodes kept). Returns
+    (ShapeFunctions, kept) as :func:`shape_functions` does with ``drop_singular``; without, a point it cannot
+    support is its InputError."""
     points = np.atleast_2d(np.asarray(points, np.float64))
     if np.any(np.diff(renumber[renumber >= 0]) <= 0):
         raise ValueError("renumber must keep the earlier nodes' order")

@@ -408,13 +408,13 @@ def build_model(
     vis = domain if st.visibility else None
     surf = domain.surface
     shape_functions = _shape_functions(cloud.positions, radii, vis, earlier, removed)
-    sf, kept = shape_functions(ip.positions, earlier and (earlier.points, earlier.sf), True)
+    sf, kept = shape_functions(ip.positions, "sf", gradients=True)
     if len(kept) < len(ip.weights):
         ip = _drop_points(ip, kept)
-    node_sf = shape_functions(cloud.positions, earlier and (earlier.nodes, earlier.node_sf), True, strict=True)[0]
+    node_sf = shape_functions(cloud.positions, "node_sf", gradients=True, strict=True)[0]
     # the surface's quadrature points: the boundary integrals of the consistent integration, and the contact
     # points. At a convex corner too few nodes may be visible: such a point is left to its neighbours
-    bsf, bkept = shape_functions(surf.points, earlier and (earlier.boundary_points, earlier.boundary_sf), False)
+    bsf, bkept = shape_functions(surf.points, "boundary_sf", gradients=False)
     # the surface the loading and the skull act on: a cavity's wall (a resected brain) is traction free
     outer = cloud.surface
     if intact is not None:
@@ -444,18 +444,22 @@ def build_model(
     return with_loading(disc, loading, contact)
 
 
+# where a Discretisation's shape functions were taken: the points of each
+_EVALUATED_AT = {"sf": "points", "node_sf": "nodes", "boundary_sf": "boundary_points"}
+
+
 def _shape_functions(X: np.ndarray, radii: np.ndarray, vis: Domain | None, intact: Discretisation | None, removed):
     """The MLS shape functions of the nodes X (N, d) mm with ``radii`` (N,) mm (visibility in ``vis``) as a function
-    of (points (P, d) mm, earlier (points, ShapeFunctions) or None, gradients, strict) -> (ShapeFunctions, kept):
-    computed afresh, or for a resected brain on the intact brain's domain with a cavity (``intact`` and ``removed``)
-    taken from the intact brain's where no node changed and no removed voxel lies within reach
-    (:func:`mls.update_shape_functions`). Outside the cavity the domain is the intact one, so a segment's visibility
-    changes only where it passes through the cavity."""
+    ``(points (P, d) mm, rows, gradients, strict=False) -> (ShapeFunctions, kept)``: computed afresh, or for a
+    resected brain on the intact brain's domain with a cavity (``intact`` and ``removed``) taken from the intact
+    brain's shape functions ``rows`` (a Discretisation field: "sf", "node_sf" or "boundary_sf") where no node changed
+    and no removed voxel lies within reach (:func:`mls.update_shape_functions`). Outside the cavity the domain is the
+    intact one, so a segment's visibility changes only where it passes through the cavity. ``strict``: a point that
+    cannot be supported is an InputError instead of being left out."""
     if intact is None or removed is None:
-        def fresh(points, earlier, gradients, strict=False):
+        def fresh(points, rows, gradients, strict=False):
             if strict:
-                sf = mls.shape_functions(points, X, radii, domain=vis, gradients=gradients)
-                return sf, np.arange(len(points))
+                return mls.shape_functions(points, X, radii, domain=vis, gradients=gradients), np.arange(len(points))
             return mls.shape_functions(points, X, radii, domain=vis, gradients=gradients, drop_singular=True)
         return fresh
     from scipy.spatial import cKDTree
@@ -472,9 +476,10 @@ def _shape_functions(X: np.ndarray, radii: np.ndarray, vis: Domain | None, intac
     # a segment to a node passes through the cavity only within a voxel's diagonal of a removed voxel's centre
     reach = max(float(r0.max()), float(radii.max())) + float(np.linalg.norm(dom.spacing))
 
-    def reuse(points, earlier, gradients, strict=False):
-        return mls.update_shape_functions(earlier[1], earlier[0], renumber, changed, points, X, radii, domain=vis,
-                                          gradients=gradients, reach=reach, drop_singular=not strict)
+    def reuse(points, rows, gradients, strict=False):
+        return mls.update_shape_functions(getattr(intact, rows), getattr(intact, _EVALUATED_AT[rows]), renumber, changed,
+                                          points, X, radii, domain=vis, gradients=gradients, reach=reach,
+                                          drop_singular=not strict)
     return reuse
 
 
