@@ -94,7 +94,7 @@ def test_verify_resection_is_a_3d_option(tmp_path):
     assert not out.exists()
 
 
-def test_the_3d_resection_case_removes_the_true_tumour_from_the_craniotomys_equilibrium(tmp_path):
+def test_the_3d_resection_case_removes_exactly_the_true_tumour(tmp_path):
     """verify --3d --resection's case: the craniotomy, then a sphere stage of the true tumour's centre and radius,
     which removes exactly the voxels labelled tumour (those whose centres lie in it)."""
     from fuzzy_mtled.app.case import load_case
