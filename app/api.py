@@ -302,10 +302,11 @@ def _replace_loading(case: dict, ld: dict) -> dict:
 
 def _check_blade_start(model: Model, u0, name) -> None:
     """InputError when a retraction's blade starts inside the brain as the stages before left it (prepare_stages
-    checks the preoperative brain; the stages before move it)."""
+    checks the preoperative brain; the stages before move it). A blade in a cut meets each side's face on the cut's
+    plane (Blade.distance's side): the tissue may not have crossed it."""
     pts = model.contact_points
     x = pts if u0 is None else pts + model.contact_sf.interpolate(u0)
-    s, _, _ = model.loading.blade.distance(x, 0.0)
+    s, _, _ = model.loading.blade.distance(x, 0.0, model.contact_side)
     tol = 0.5 * float(np.min(model.domain.spacing))
     if (s < -tol).any():
         raise InputError(f"[[stage]] {name!r}: retraction: the blade starts inside the brain as the stages before leave it "

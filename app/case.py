@@ -435,7 +435,8 @@ RETRACTION_KEYS = {"centre": True, "normal": True, "height": True, "thickness": 
 
 def _retraction(body: dict, where: str) -> dict:
     """A retraction's blade, validated in form (its geometry against the image: pipeline.prepare_stages): centre,
-    normal, path, axis (2 or 3 numbers), height, thickness, depth, width (numbers > 0, mm)."""
+    normal, path, axis (2 or 3 numbers), height, thickness, depth, width (numbers > 0, mm), cut (a bool: the blade
+    starts in a cut along its mid-plane)."""
     for key in body:
         if key not in RETRACTION_KEYS:
             raise InputError(f"{where}: retraction: unknown key {_name(key)}")
@@ -455,8 +456,11 @@ def _retraction(body: dict, where: str) -> dict:
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise InputError(f"{where}: retraction: {key} = {v!r}: must be a number > 0 (mm)")
             out[key] = float(v)
-    if body.get("cut", False) is not False:
-        raise InputError(f"{where}: retraction: cut: opening a cut along the blade is not available in this version")
+    if "cut" in body:
+        if not isinstance(body["cut"], bool):
+            raise InputError(f"{where}: retraction: cut = {body['cut']!r}: expected true or false")
+        if body["cut"]:
+            out["cut"] = True
     return out
 
 

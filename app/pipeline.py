@@ -188,7 +188,7 @@ def with_gravity(model: Model, gravity: dict | None) -> Model:
 
 def retraction_blade(spec: dict, prepared: Prepared, brain: np.ndarray, where: str):
     """The Blade of a resolved ``retraction`` table, checked against the brain as it is (``brain``: its voxels): it
-    may not start inside the brain, and its path must reach it."""
+    may not start inside the brain, and its path must reach it; a blade in a cut (``cut = true``) must start in it."""
     from fuzzy_mtled.preprocessing.blade import make_blade
 
     image = prepared.image
@@ -198,10 +198,15 @@ def retraction_blade(spec: dict, prepared: Prepared, brain: np.ndarray, where: s
             raise InputError(f"{where}: retraction: {key} = {spec[key]}: needs {d} values for this {d}D image")
     blade = make_blade(spec["centre"], spec["normal"], spec["height"], spec["thickness"], spec["depth"],
                        path=spec.get("path"), width=spec.get("width"), axis=spec.get("axis"),
-                       where=f"{where}: retraction")
+                       where=f"{where}: retraction", cut=spec.get("cut", False))
     x = image.origin + np.argwhere(brain) * image.spacing
     tol = 0.5 * float(np.min(image.spacing))
     inside = blade.distance(x, 0.0)[0] < -tol
+    if blade.cut:
+        if not (blade.distance(x, 0.0)[0] < 0.0).any():
+            raise InputError(f"{where}: retraction: cut = true, but the blade does not start in the brain: move its centre "
+                             "into the brain, or leave the cut out")
+        return blade
     if inside.any():
         raise InputError(f"{where}: retraction: the blade starts inside the brain ({int(inside.sum())} voxels, e.g. at "
                          f"{np.round(x[np.flatnonzero(inside)[0]], 2).tolist()} mm): start it in a cavity or outside the brain")
@@ -220,15 +225,19 @@ def prepare_stages(case: dict, prepared: Prepared) -> list:
 
     stages = case.get("stage", [])[1:]
     removed = np.zeros(prepared.mask.shape, bool)
-    plans, ld, gravity = [], case["loading"], None
+    plans, ld, gravity, cut_by = [], case["loading"], None, None
     for st in stages:  # regions first: bad input is refused before the work
         where = f"[[stage]] {st['name']!r}"
         blade = None
+        if "resection" in st and cut_by is not None:
+            raise InputError(f"{where}: resection: the brain is cut by the retraction {cut_by!r} before it; resect before "
+                             "the cut")
         if "resection" in st:
             cut = check_removal(resection_region(case, prepared, st["resection"], where), prepared.mask & ~removed, where)
             removed = removed | cut
         elif "retraction" in st:
             blade = retraction_blade(st["retraction"], prepared, prepared.mask & ~removed, where)
+            cut_by = st["name"] if blade.cut else cut_by
         elif "gravity" in st:
             gravity = st["gravity"]
             if len(gravity["direction"]) != prepared.image.dim:
@@ -237,17 +246,31 @@ def prepare_stages(case: dict, prepared: Prepared) -> list:
         else:
             ld = st["loading"]
         plans.append((st["name"], removed.copy(), ld, gravity, "gravity" in st, blade))
+    from fuzzy_mtled.preprocessing.model import cut_discretisation, loading_on, with_loading
+
     out = []
     base = last = prepared.model
+    cut = False  # an earlier retraction cut the brain: later stages keep its discretisation
     for name, rem, ld, grav, same_brain, blade in plans:
         if same_brain:  # the brain and its loading as they are: the model of the stage before, now under its weight
             model = with_gravity(last, grav)
         elif blade is not None:  # the brain as it is, every surface node not loaded held off the blade
-            from fuzzy_mtled.preprocessing.model import with_loading
-
-            held = replace(last.loading, contact=last.surface & ~last.loading.loaded, blade=blade, initial=None,
+            disc, ld_now = last.discretisation, last.loading
+            if blade.cut:  # the brain divided along the blade's outline, where the blade starts
+                settings = discretisation_of(case)
+                try:
+                    disc, old = cut_discretisation(disc, blade.slit(), settings.dilatation, settings.time_step_safety)
+                except InputError as e:
+                    raise InputError(f"[[stage]] {name!r}: {e}") from None
+                ld_now = loading_on(ld_now, old, disc, last.discretisation)
+                cut = True
+            held = replace(ld_now, contact=disc.surface & ~ld_now.loaded, blade=blade, initial=None,
                            skull=case["contact"]["skull"] == "rigid")
-            model = with_loading(last.discretisation, held)
+            model = with_loading(disc, held)
+        elif cut:  # a new loading on the brain as the cut left it
+            spacing = discretisation_of(case).node_spacing or default_node_spacing(prepared.image.dim)
+            model = with_gravity(with_loading(last.discretisation, loading_spec(ld, spacing, prepared.image.dim, hold=True),
+                                              case["contact"]["skull"] == "rigid"), grav)
         else:
             model = with_gravity(_build(case, prepared.image, prepared.mask, base.classification, ld,
                                         removed=rem if rem.any() else None, intact=base.discretisation if rem.any() else None), grav)

@@ -4,6 +4,11 @@ The plate is the set of points within ``radius`` (half its thickness) of its cor
 (3D) in the plate's mid-plane: the blade of ``height`` (and in 3D ``width``) mm has a core shorter by the thickness,
 so its outline is smooth (C1) and its faces are flat. Its signed distance is the distance to the core minus the
 radius, which the solver's contact and the FE reference's penalty both use. Units: mm.
+
+A blade may start in a cut (``Blade.cut``): the brain is divided along the plate's outline in its mid-plane (a
+:class:`Cut`, opaque to the visibility criterion), and the blade's thickness is taken up by the cut: the tissue on
+each side of the mid-plane meets the blade's face on its own side, which starts on the mid-plane (``side`` in
+:meth:`Blade.distance`). The blade then opens the cut as it moves; the tissue is not pushed apart by inserting it.
 """
 from __future__ import annotations
 
@@ -23,6 +28,16 @@ class Blade:
     half: np.ndarray  # (d - 1,) float64 mm, the core's half-extents along the height (and width) axes
     radius: float  # mm, half the plate's thickness
     motion: np.ndarray  # (d,) float64 mm, the displacement along the path over the stage
+    cut: bool = False  # the blade starts in a cut along its outline in its mid-plane (slit)
+
+    def slit(self) -> "Cut":
+        """The cut a blade that starts in one opens: its outline in its mid-plane at the start of its path."""
+        return Cut(centre=self.centre.copy(), frame=self.frame.copy(), half=self.half + self.radius)
+
+    def side(self, x: np.ndarray) -> np.ndarray:
+        """(n,) float64: the side of the blade's mid-plane at the start each point x (n, d) mm lies on: +1 along
+        the normal, -1 on the plane or behind it (the cut's convention, :meth:`Cut.side`)."""
+        return self.slit().side(x)
 
     @property
     def dim(self) -> int:
@@ -42,12 +57,16 @@ class Blade:
         edges = [(i, j) for i in range(len(signs)) for j in range(i + 1, len(signs)) if np.sum(signs[i] != signs[j]) == 1]
         return np.stack([corners[[i, j]] for i, j in edges])
 
-    def distance(self, x: np.ndarray, ramp: float = 1.0):
+    def distance(self, x: np.ndarray, ramp: float = 1.0, side: np.ndarray | None = None):
         """(s, grad s, Hess s) of the signed distance s (n,) mm to the blade's surface at ``ramp`` (< 0 inside), with
         its gradient (n, d) and Hessian (n, d, d) [1/mm] (the core's clamped directions and the normal curve; zero
-        Hessian on a flat face)."""
+        Hessian on a flat face). ``side`` (n,) in {-1, 0, 1}: for a blade in a cut, the side of the cut each point
+        lies on (:meth:`side`); the point meets the blade moved back by its radius along ``side`` x normal, whose
+        face on that side starts on the mid-plane (0: the blade as it is)."""
         x = np.atleast_2d(np.asarray(x, np.float64))
         p = (x - self.centre_at(ramp)) @ self.frame.T  # local: normal, height, width
+        if side is not None:
+            p[:, 0] += np.asarray(side, np.float64) * self.radius
         lim = np.concatenate([[0.0], self.half])
         c = np.clip(p, -lim, lim)  # the nearest point of the core
         r = p - c
@@ -61,8 +80,48 @@ class Blade:
         return dist - self.radius, g, Hw
 
 
+@dataclass(frozen=True)
+class Cut:
+    """A flat cut through the brain: the rectangle (3D; a segment in 2D) of half-extents ``half`` about ``centre``
+    in the plane normal to ``frame[0]``. Tissue on its two sides is separated where it lies: no segment through it
+    is visible (the visibility criterion, mls.visible), so no support reaches across it. Units: mm."""
+
+    centre: np.ndarray  # (d,) float64 mm
+    frame: np.ndarray  # (d, d) float64, rows: the plane's normal, then its in-plane axes; orthonormal
+    half: np.ndarray  # (d - 1,) float64 mm, half-extents along the in-plane axes
+
+    def side(self, x: np.ndarray) -> np.ndarray:
+        """(n,) float64: +1 for points x (n, d) mm in front of the plane (along the normal), -1 on it or behind: a
+        point on the plane belongs to the back, so every point is on exactly one side."""
+        t = (np.atleast_2d(np.asarray(x, np.float64)) - self.centre) @ self.frame[0]
+        return np.where(t > 0.0, 1.0, -1.0)
+
+    def crosses(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(n,) bool: the segments a -> b (n, d) mm pass through the cut: their ends lie on different sides
+        (:meth:`side`) and they meet the plane inside the rectangle (its edge included)."""
+        a, b = np.atleast_2d(a), np.atleast_2d(b)
+        ta, tb = (a - self.centre) @ self.frame[0], (b - self.centre) @ self.frame[0]
+        out = (ta > 0.0) != (tb > 0.0)
+        if not out.any():
+            return out
+        i = np.flatnonzero(out)
+        s = ta[i] / (ta[i] - tb[i])  # where the segment meets the plane (the sides differ: ta != tb)
+        hit = a[i] + s[:, None] * (b[i] - a[i])
+        inplane = (hit - self.centre) @ self.frame[1:].T
+        out[i] = np.all(np.abs(inplane) <= self.half * (1.0 + 1e-12), axis=1)
+        return out
+
+    def faces(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """(x (m, d) mm, area (m,) mm^(d-1)): the midpoints of a lattice of cells about ``h`` mm across covering the
+        rectangle, on the plane, and each cell's length (2D) or area (3D)."""
+        n = np.maximum(np.ceil(2.0 * self.half / h).astype(np.int64), 1)
+        axes = [(np.arange(k) + 0.5) / k * 2.0 * e - e for k, e in zip(n, self.half)]
+        uv = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(self.half))
+        return self.centre + uv @ self.frame[1:], np.full(len(uv), float(np.prod(2.0 * self.half / n)))
+
+
 def make_blade(centre, normal, height: float, thickness: float, depth: float, path=None, width: float | None = None,
-               axis=None, where: str = "retraction") -> Blade:
+               axis=None, where: str = "retraction", cut: bool = False) -> Blade:
     """The blade of a retraction stage: a plate centred at ``centre`` (d,) mm, its faces normal to ``normal``,
     ``height`` mm along ``axis`` (made perpendicular to the normal; default: in 2D the in-plane perpendicular of the
     normal, in 3D the image axis most perpendicular to it), ``width`` mm along normal x axis (3D; a 2D blade spans
@@ -98,4 +157,4 @@ def make_blade(centre, normal, height: float, thickness: float, depth: float, pa
     if way.shape != (d,) or not np.linalg.norm(way) > 0:
         raise InputError(f"{where}: path: needs {d} values, not all zero, for this {d}D image")
     return Blade(centre=centre, frame=np.array(rows), half=half, radius=0.5 * float(thickness),
-                 motion=float(depth) * way / np.linalg.norm(way))
+                 motion=float(depth) * way / np.linalg.norm(way), cut=bool(cut))

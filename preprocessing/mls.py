@@ -93,7 +93,8 @@ def support_radii(nodes: np.ndarray, dilatation: float) -> np.ndarray:
 
 
 def visible(domain, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(n,) bool: the segments a -> b (n, d) mm stay inside the domain (visibility criterion).
+    """(n,) bool: the segments a -> b (n, d) mm stay inside the domain and pass through none of its cuts
+    (visibility criterion).
 
     Only segments that could leave are sampled: when |sdf(a)| exceeds the segment length the whole
     segment lies in a ball inside the domain.
@@ -101,8 +102,10 @@ def visible(domain, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = np.ones(len(a), bool)
     if len(a) == 0:
         return out
+    for cut in domain.cuts:
+        out &= ~cut.crosses(a, b)
     length = np.linalg.norm(b - a, axis=1)
-    test = domain.signed_distance(a) > -length
+    test = (domain.signed_distance(a) > -length) & out
     if not test.any():
         return out
     ia = np.flatnonzero(test)

@@ -196,6 +196,9 @@ class Model:
     contact_normals: np.ndarray | None = field(default=None)  # (K,) float64, outward unit normal of each contact point's element
     # (K,) int64, each contact point's patch: the contact node nearest it (a model with a blade: the point itself)
     contact_node: np.ndarray | None = field(default=None)
+    # (K,) float64: for a blade in a cut, the side of the cut each contact point lies on (+1, -1: Blade.side), whose
+    # face of the blade it meets (Blade.distance); None: the blade as it is, or no blade
+    contact_side: np.ndarray | None = field(default=None)
     point_memberships: np.ndarray | None = field(default=None)  # (Q, C) float64, memberships at the integration points (eq. 12)
     # the loading-independent part it was built from (with_loading puts a new loading on it); None: built by hand
     discretisation: "Discretisation | None" = field(default=None, repr=False)
@@ -512,6 +515,120 @@ class Discretisation:
     domain: Domain
     classification: Classification | None
     point_memberships: np.ndarray  # (Q, C) float64
+    # (K,) float64: 0 for the points of the smooth surface, +1 / -1 for those on the front / back face of a cut
+    # (cut_discretisation; the front faces the cut's normal); None: no cut
+    boundary_side: np.ndarray | None = None
+
+
+# the face points and face nodes of a cut lie this far [mm, times the smallest voxel spacing] off its plane, on their
+# own side, so each sees the nodes on its side only (Cut.side puts a point on the plane behind it)
+CUT_FACE_OFFSET = 1e-6
+# the cut's faces are integrated on cells of this size [times the smallest voxel spacing]
+CUT_FACE_CELL = 0.5
+
+
+def cut_discretisation(disc: Discretisation, cut, dilatation: float, time_step_safety: float) -> tuple:
+    """``disc`` with the brain divided along ``cut`` (preprocessing.blade.Cut), and (N',) int64: each node's index
+    in ``disc`` (-1: a new node).
+
+    No support reaches across the cut (the domain's visibility criterion). Each face gets a row (a lattice in 3D)
+    of nodes at the local node spacing h, just off the plane on its side, with radius ``dilatation`` x h, in place
+    of the interior nodes within h / 2 of the plane: the MLS of a point beside the cut then has nodes on the cut's
+    face, as a point beside the outer surface has the surface nodes (with one-sided supports of the interior
+    nodes alone, a point on the plane has a singular moment matrix). The faces are traction-free parts of the
+    surface (surface nodes, not outer ones), integrated on points just off the plane (CUT_FACE_CELL voxels apart, an
+    area weight each, the outward normal -normal on the front face, +normal on the back), so the consistent
+    integration sees the new boundary. The integration points stay; the shape functions are recomputed only within
+    reach of the changes (mls.update_shape_functions), and the mass and time step follow them. A point the cut leaves
+    with too few visible nodes is dropped (its weight with it); a node left so is an InputError."""
+    from scipy.spatial import cKDTree
+
+    dom = replace(disc.domain, cuts=disc.domain.cuts + (cut,))
+    h = float(np.min(dom.spacing))
+    fx, fa = cut.faces(CUT_FACE_CELL * h)
+    sd = dom.signed_distance(fx)
+    if not (sd < 0.0).any():
+        raise InputError("retraction: cut: the cut does not pass through the brain")
+    X0, r0, n = disc.nodes, disc.radii, cut.frame[0]
+    # the node spacing where the cut is: the nodes within a support radius of it
+    near = np.unique(np.concatenate(cKDTree(X0).query_ball_point(fx[sd < 0.0], float(r0.max())))).astype(np.int64)
+    hn = float(np.median(r0[near])) / dilatation
+    # the faces' nodes, half a spacing inside the brain or more (the outer surface's nodes are there beyond)
+    fn, _ = cut.faces(hn)
+    fn = fn[dom.signed_distance(fn) < -0.5 * hn]
+    t = (X0 - cut.centre) @ n
+    inplane = np.all(np.abs((X0 - cut.centre) @ cut.frame[1:].T) <= cut.half, axis=1)
+    drop = (np.abs(t) < 0.5 * hn) & inplane & ~disc.surface
+    off = CUT_FACE_OFFSET * h * n
+    m = len(fn)
+    X = np.concatenate([X0[~drop], fn + off, fn - off])
+    radii = np.concatenate([r0[~drop], np.full(2 * m, dilatation * hn)])
+    old = np.concatenate([np.flatnonzero(~drop), np.full(2 * m, -1)]).astype(np.int64)
+    renumber = np.full(len(X0), -1, np.int64)
+    renumber[old[old >= 0]] = np.flatnonzero(old >= 0)
+    # every place whose segments may now be blocked (the cut inside the brain, and a sampling tolerance beyond) and
+    # every node gone or added
+    changed = np.concatenate([fx[sd < h], X0[drop], X[old < 0]])
+    reach = max(float(r0.max()), float(radii.max())) + CUT_FACE_CELL * h * np.sqrt(dom.dim)
+
+    def update(rows, points, gradients, strict=False):
+        return mls.update_shape_functions(getattr(disc, rows), getattr(disc, _EVALUATED_AT[rows]), renumber, changed,
+                                          points, X, radii, domain=dom, gradients=gradients, reach=reach,
+                                          drop_singular=not strict)
+
+    sf, kept = update("sf", disc.points, True)
+    node_sf = update("node_sf", X, True, strict=True)[0]
+    bsf_old, bkept = update("boundary_sf", disc.boundary_points, False)
+    # the faces: the cells' midpoints within half a cell of the brain, weighted by the part of the cell inside (the
+    # signed distance across the cell, linear), each twice, a hair off the plane on either side
+    part = sd < 0.5 * CUT_FACE_CELL * h
+    fx, fa = fx[part], fa[part] * np.clip(0.5 - sd[part] / (CUT_FACE_CELL * h), 0.0, 1.0)
+    face_x = np.concatenate([fx + off, fx - off])
+    face_n = np.concatenate([np.tile(-n, (len(fx), 1)), np.tile(n, (len(fx), 1))])
+    face_side = np.repeat([1.0, -1.0], len(fx))
+    fsf, fkept = mls.shape_functions(face_x, X, radii, domain=dom, gradients=False, drop_singular=True)
+    side0 = np.zeros(len(disc.boundary_points)) if disc.boundary_side is None else disc.boundary_side
+    bsf = mls.ShapeFunctions(indptr=np.concatenate([bsf_old.indptr, bsf_old.indptr[-1] + fsf.indptr[1:]]),
+                             indices=np.concatenate([bsf_old.indices, fsf.indices]), phi=np.concatenate([bsf_old.phi, fsf.phi]),
+                             grad=None)
+    w, E, nu, u_q = disc.weights[kept], disc.E[kept], disc.nu[kept], disc.point_memberships[kept]
+    dt_q = mass.point_time_steps(sf, E, nu, disc.density)
+    lm = mass.lumped_mass(sf, w, disc.density, len(X))
+    if np.any(lm <= 0):
+        j = int(np.flatnonzero(lm <= 0)[0])
+        raise InputError(f"retraction: cut: the node at {np.round(X[j], 3).tolist()} mm supports no integration point "
+                         "beside the cut: decrease cell_size")
+    keep = old[old >= 0]
+    cut_disc = replace(
+        disc, nodes=X, radii=radii, surface=np.concatenate([disc.surface[keep], np.ones(2 * m, bool)]),
+        normals=np.concatenate([disc.normals[keep], np.tile(-n, (m, 1)), np.tile(n, (m, 1))]),
+        outer=np.concatenate([disc.outer[keep], np.zeros(2 * m, bool)]),
+        points=disc.points[kept], weights=w, sf=sf, node_sf=node_sf, E=E, nu=nu, point_memberships=u_q,
+        boundary_points=np.concatenate([disc.boundary_points[bkept], face_x[fkept]]), boundary_sf=bsf,
+        boundary_weights=np.concatenate([disc.boundary_weights[bkept], np.concatenate([fa, fa])[fkept]]),
+        boundary_normals=np.concatenate([disc.boundary_normals[bkept], face_n[fkept]]),
+        boundary_side=np.concatenate([side0[bkept], face_side[fkept]]), mass=lm, dt_points=dt_q,
+        dt=mass.stable_time_step(dt_q, time_step_safety), domain=dom)
+    return cut_disc, old
+
+
+def loading_on(ld: boundary.Loading, old: np.ndarray, disc: Discretisation, before: Discretisation) -> boundary.Loading:
+    """``ld`` (a loading of ``before``'s nodes) on ``disc``'s nodes, ``old`` (N',) their indices in ``before`` (-1:
+    a new node, neither loaded nor in contact): a cut's (cut_discretisation). A body force is that of the same
+    acceleration on the new quadrature."""
+    def take(a, fill=0):
+        if a is None:
+            return None
+        out = np.full((len(old),) + a.shape[1:], fill, dtype=a.dtype)
+        out[old >= 0] = a[old[old >= 0]]
+        return out
+
+    body = ld.body
+    if body is not None:  # b_j = int phi_j rho a dV: the acceleration back from the total, then the new nodes' shares
+        acc = body.sum(axis=0) / (before.density * 1e-3 * before.weights.sum())
+        body = boundary.body_force(disc.sf, disc.weights, disc.density, acc, len(old))
+    return replace(ld, loaded=take(ld.loaded, False), prescribed=take(ld.prescribed), contact=take(ld.contact, False),
+                   initial=take(ld.initial), body=body)
 
 
 def with_loading(disc: Discretisation, loading=None, contact: bool = True) -> Model:
@@ -544,6 +661,10 @@ def with_loading(disc: Discretisation, loading=None, contact: bool = True) -> Mo
     # the rest on the surface's own points (the contact points among them)
     on_loaded = boundary.nearest_in(bx, X, disc.surface, ld.loaded)
     held = boundary.nearest_in(bx, X, disc.surface, ld.contact)
+    if disc.boundary_side is not None:  # a cut's faces: never loaded; a blade holds them, the skull never reaches them
+        faces = disc.boundary_side != 0
+        on_loaded &= ~faces
+        held = np.where(faces, ld.blade is not None, held)
     parts = [(_rows(bsf, ~on_loaded), bva[~on_loaded])]
     if on_loaded.any():
         lnodes = np.flatnonzero(ld.loaded)
@@ -578,6 +699,8 @@ def with_loading(disc: Discretisation, loading=None, contact: bool = True) -> Mo
         # one patch per contact node; with a blade, whose edge may fall anywhere, one per contact point
         contact_node=(np.arange(len(kx)) if ld.blade is not None else boundary.nearest_surface_node(kx, X, disc.surface))
         if held.any() else None,
+        # a blade in a cut: each contact point meets the blade's face on its own side of the cut
+        contact_side=ld.blade.side(kx) if held.any() and ld.blade is not None and ld.blade.cut else None,
         point_memberships=disc.point_memberships,
         discretisation=disc,
     )

@@ -8,6 +8,8 @@ the cavity. The skull stays the intact brain's. The stage starts from the last o
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
@@ -52,7 +54,9 @@ def transfer_state(old, old_nodal: np.ndarray, new) -> np.ndarray:
     displacement of model ``old`` (nodal parameters ``old_nodal`` (N_old, d)) there: ``old``'s MLS approximation,
     evaluated at ``new``'s nodes (with ``new``'s visibility, so nothing is read across a cavity), then the new nodal
     shape functions solved for the parameters (MLS does not interpolate)."""
-    vis = new.domain
+    # the old displacement is read with the new visibility (nothing across a cavity), but across a cut the new model
+    # makes (the old field is continuous there)
+    vis = replace(new.domain, cuts=old.domain.cuts)
     sf, kept = mls.shape_functions(new.nodes, old.nodes, old.radii, domain=vis, gradients=False, drop_singular=True)
     u = np.zeros((new.n_nodes, new.dim))
     u[kept] = sf.interpolate(old_nodal)

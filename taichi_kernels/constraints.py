@@ -110,7 +110,7 @@ class Constraints:
                 for a in ti.static(range(d)):
                     e += self.sdf_slope[a] * ti.abs(x[a] - self.kxlook[b][a])
                 if ti.static(self.has_blade):
-                    pen, _out = self._blade_gap(x, ramp)
+                    pen, _out = self._blade_gap(x, ramp, self.kside[b])
                     deepest = ti.max(deepest, pen)
                 bound += self.kw[b] * e
             if ti.static(self.has_blade):
@@ -164,7 +164,7 @@ class Constraints:
                         x = self._contact_position(b, o)
                         val, _n = sdf_sample(d, x, self.sdfg, self.sdf_shape, self.sdf_origin, self.sdf_spacing)
                         mean += self.kw[b] * ti.cast(val - self.koff[b], ti.f64)
-                        pen, out = self._blade_gap(x, ramp)
+                        pen, out = self._blade_gap(x, ramp, self.kside[b])
                         if pen > deepest:
                             deepest, away = pen, out
                     blade = deepest > mean
@@ -238,13 +238,17 @@ class Constraints:
                 self._contact_patch(g, o, scan, ramp)
 
     @ti.func
-    def _blade_gap(self, x, ramp):
+    def _blade_gap(self, x, ramp, side):
         """(p, out): how far x [mm] lies inside the blade at load factor ``ramp``, p = r - |x - core(x)| (> 0
-        inside; preprocessing/blade.py), and the unit direction out of it there (world axes)."""
+        inside; preprocessing/blade.py), and the unit direction out of it there (world axes). ``side`` (+1, -1; 0:
+        none): the side of the blade's cut x is on, whose face it meets: the blade moved back by r along side x
+        normal (Blade.distance)."""
         d = ti.static(self.d)
         q = ti.Vector([0.0] * d, dt=ti.f64)  # x's offset from its nearest core point, in the blade's frame
         for a in ti.static(range(d)):
             t = ti.cast(0.0, ti.f64)
+            if ti.static(a == 0):
+                t = side * self.bl_r[0]
             for c in ti.static(range(d)):
                 t += self.bl_R[a, c] * (x[c] - self.bl_c0[c] - ti.cast(ramp, ti.f64) * self.bl_mv[c])
             q[a] = t - ti.min(ti.max(t, -self.bl_half[a]), self.bl_half[a])

@@ -169,6 +169,7 @@ class Storage:
         self.beta = np.nan  # the last step's beta (advance): no step, no reaction
         self.bl_c0, self.bl_mv, self.bl_half = field(ti.f64, d), field(ti.f64, d), field(ti.f64, d)
         self.bl_R, self.bl_r = field(ti.f64, (d, d)), field(ti.f64, 1)
+        self.kside = field(ti.f64, self.n_k)  # each contact point's side of the blade's cut (System.kside)
         # the distance grid cell each contact point was in at the last scan, and a sink for the loads that bring
         # those cells back into the cache before the scan (_prefetch_cells)
         self.kcell = field(i32, self.n_k)
@@ -242,6 +243,7 @@ class Storage:
             for f, a in ((self.bl_c0, b.centre), (self.bl_mv, b.motion), (self.bl_half, np.concatenate([[0.0], b.half])),
                          (self.bl_R, b.frame), (self.bl_r, [b.radius])):
                 f.from_numpy(np.asarray(a, np.float64))
+            self._load(self.kside, s.kside)
         self._ramps_loaded = None
         self.reset()
 

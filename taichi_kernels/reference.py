@@ -47,12 +47,13 @@ def impose_essential(sys: System, u: np.ndarray, ramp: float) -> np.ndarray:
     return u + corr / sys.mass[:, None]
 
 
-def blade_gaps(sys: System, x: np.ndarray, ramp: float) -> tuple[np.ndarray, np.ndarray]:
+def blade_gaps(sys: System, x: np.ndarray, ramp: float, side=None) -> tuple[np.ndarray, np.ndarray]:
     """(p (K,) mm, out (K, d)): how far points x (K, d) lie inside the blade at load factor ``ramp`` (> 0 inside;
-    -inf without a blade) and the unit direction out of it."""
+    -inf without a blade) and the unit direction out of it; ``side`` (K,): each point's side of the blade's cut
+    (System.kside; default: all the contact points')."""
     if sys.blade is None:
         return np.full(len(x), -np.inf), np.zeros_like(x)
-    s, n, _ = sys.blade.distance(x, ramp)
+    s, n, _ = sys.blade.distance(x, ramp, sys.kside if side is None else side)
     return -s, n
 
 
@@ -83,7 +84,7 @@ def project_contact(sys: System, u: np.ndarray, near: np.ndarray | None = None, 
             x = sys.kx[b] + sys.kphi[sl] @ u[sys.kidx[sl]]
             c = ((x - sys.sdf_origin) / sys.sdf_spacing)[:, None]
             gap += sys.kw[b] * (ndimage.map_coordinates(grid, c, order=1, mode="nearest")[0] - sys.koff[b])
-            deepest = max(deepest, blade_gaps(sys, x[None], ramp)[0][0])
+            deepest = max(deepest, blade_gaps(sys, x[None], ramp, sys.kside[b:b + 1])[0][0])
             moves.append((sl, normals[b]))
         gap = max(gap, deepest)  # the skull's mean gap, or the blade's deepest point
         if flag is not None:

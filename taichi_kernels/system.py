@@ -112,6 +112,9 @@ class System:
     sdf_spacing: np.ndarray  # (d,) mm
     # a retraction's rigid blade (preprocessing/blade.py: Blade), held off every contact point like the skull; None
     blade: object | None
+    # (Kc,) float64: the side of the blade's cut each contact point lies on (+1, -1), whose face of the blade it meets
+    # (preprocessing/blade.py: Blade.distance's side); 0: the blade as it is (no cut)
+    kside: np.ndarray
     kD: np.ndarray  # (G,) each patch's D_g (contact_groups): its correction of dl [mm] is a force dl / (beta D_g)
     # the time step, and the nodal shape functions
     dt: float  # s
@@ -330,7 +333,8 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
     rank = np.empty(G, np.int64)
     rank[perm] = np.arange(G)
     order = np.argsort(rank[group], kind="stable")  # the points patch by patch, in the schedule's order
-    kx, PhiK, kw, gsorted = kx[order], PhiK[order], kw[order], rank[group[order]]
+    side = np.zeros(K) if getattr(model, "contact_side", None) is None else np.asarray(model.contact_side, np.float64)
+    kx, PhiK, kw, gsorted, side = kx[order], PhiK[order], kw[order], rank[group[order]], side[order]
     kn0 = knormal[order]
     gptr = np.concatenate([[0], np.cumsum(np.bincount(gsorted, minlength=G))]).astype(np.int32)
     rows = np.repeat(np.arange(K), np.diff(PhiK.indptr))
@@ -383,6 +387,7 @@ def build_system(model, mass_scaling: bool = True, safety: float = 1.1, componen
         sdf_origin=model.domain.sdf_origin,
         sdf_spacing=model.domain.spacing,
         blade=model.loading.blade,
+        kside=side,
         kD=np.asarray(D, np.float64)[perm] if G else np.zeros(0),
         dt=dt,
         lam_max=(2.0 / (dt * safety)) ** 2,

@@ -63,7 +63,7 @@ def test_stages_resolve_and_survive_the_trip_through_their_own_toml(tmp_path):
     (STAGES + '[[stage]]\nname = "x"\nretraction = { centre = [0.0, 0.0], normal = [1.0, 0.0], height = 9.0, thickness = 0.0, '
      'depth = 3.0 }\n', "thickness = 0.0: must be a number > 0"),
     (STAGES + '[[stage]]\nname = "x"\nretraction = { centre = [0.0, 0.0], normal = [1.0, 0.0], height = 9.0, thickness = 2.0, '
-     'depth = 3.0, cut = true }\n', "opening a cut along the blade is not available"),
+     'depth = 3.0, cut = 1 }\n', "cut = 1: expected true or false"),
     (STAGES + '[[stage]]\nname = "x"\ngravity = { g = 9.81 }\n', "gravity: direction: required"),
     (STAGES + '[[stage]]\nname = "x"\ngravity = { direction = [0.0, 0.0] }\n', "direction = [0.0, 0.0]: must not be zero"),
     (STAGES + '[[stage]]\nname = "x"\ngravity = { direction = [0.0, -1.0], g = 0.0 }\n', "g = 0.0: must be a number > 0"),

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -58,14 +58,17 @@ class CaseResult:
 def meshfree_at(run, x: np.ndarray) -> np.ndarray:
     """(n, 2) mm: the mesh-free displacement at points x (n, 2), from its MLS approximation (paper §2.3).
 
-    Points within half a voxel of the boundary are evaluated without the visibility criterion: from a
-    convex staircase corner a segment to most nodes leaves the voxel union, so too few nodes stay visible
-    for a regular moment matrix; so close to the boundary no concave feature lies between point and node."""
+    Points within half a voxel of the boundary are evaluated without the visibility criterion but for the
+    domain's cuts: from a convex staircase corner a segment to most nodes leaves the voxel union, so too few nodes
+    stay visible for a regular moment matrix; so close to the boundary no concave feature lies between point and
+    node. A point on a cut's plane is on its back (Cut.side)."""
     m = run.model
     x = np.asarray(x, dtype=np.float64)
     edge = m.domain.signed_distance(x) > -0.5 * float(np.min(m.domain.spacing))
     u = np.zeros((len(x), m.dim))
-    for sel, dom in ((~edge, m.domain), (edge, None)):
+    # the cuts alone: a distance field that puts every segment inside
+    cuts_only = replace(m.domain, sdf=np.full_like(m.domain.sdf, -1e30)) if m.domain.cuts else None
+    for sel, dom in ((~edge, m.domain), (edge, cuts_only)):
         if sel.any():
             u[sel] = shape_functions(x[sel], m.nodes, m.radii, domain=dom, gradients=False).interpolate(run.nodal)
     return u

@@ -227,6 +227,19 @@ class FEModel:
         # same penalty as off the skull
         self.blade = blade
         self.fraction = 1.0  # the load fraction the blade is at
+        # a blade in a cut (a slit in the mesh, geometry.slit_mesh): each contact node meets the blade's face on its
+        # side (Blade.distance), a node on the plane the side of its elements
+        self.blade_side = self.sides(blade)[self.contact] if blade is not None and blade.cut else None
+
+    def sides(self, blade) -> np.ndarray:
+        """(n_dofnodes,) float64: the side of ``blade``'s cut (Blade.side, +1 or -1) each node lies on; a node on the
+        plane (a slit's, geometry.slit_mesh) the side of its elements."""
+        cen = self.mesh.p[:, self.mesh.t].mean(axis=1).T  # (elements, d)
+        dofs = self.scalar_basis.element_dofs  # (local, elements): node k is scalar dof k
+        of_elements = np.zeros(len(self.X))
+        of_elements[dofs.ravel()] = np.repeat(blade.side(cen)[None, :], dofs.shape[0], axis=0).ravel()
+        on_plane = np.abs((self.X - blade.centre) @ blade.frame[0]) <= 1e-9 * float(np.ptp(self.X))
+        return np.where(on_plane, of_elements, blade.side(self.X))
 
     def _boundary_conditions(self, E, skull, loaded, prescribe, penalty_factor, eps):
         """Split self.boundary into loaded and contact nodes; the contact's penalty parameters."""
@@ -242,6 +255,7 @@ class FEModel:
 
     dim = 2
     blade = None  # a rigid indenter (preprocessing.blade.Blade), as __init__ sets it; the 3D model has none
+    blade_side = None  # (contact,) each contact node's side of the blade's cut (None: no cut)
     fraction = 1.0  # the load fraction the blade is at
 
     def _F(self, u):
@@ -290,7 +304,7 @@ class FEModel:
         if self.blade is None or not len(self.contact):
             return None
         x = self.X[self.contact] + u[self.node_dofs[self.contact]]
-        s, n, H = self.blade.distance(x, self.fraction)
+        s, n, H = self.blade.distance(x, self.fraction, self.blade_side)
         return -s, -n, -H
 
     def blade_force(self, sol: FESolution) -> np.ndarray:

@@ -244,3 +244,71 @@ def curve_mesh(anatomy: Anatomy, h_max: float, h_curve: float = SEGMENT_MM):
         raise RuntimeError("curve_mesh: triangles do not cover the brain outline")
     used, inv = np.unique(tri, return_inverse=True)
     return TriMesh(points=pts[used], triangles=inv.reshape(-1, 3).astype(np.int64), label=lab.astype(np.int64))
+
+
+def slit_mesh(polygon: np.ndarray, tip, end, normal, h_near: float, h_far: float, label: int = 1):
+    """A triangle mesh of the closed polygon (n, 2) mm (counter-clockwise) cut along the straight slit from ``tip``
+    (inside) towards ``end``, up to where it meets the polygon: the slit's vertices but the tip are doubled, the
+    triangles on the side ``normal`` points to (Cut.side's front) taking the copies, so the slit's two faces are
+    boundary edges of their own. Edges about ``h_near`` mm near the slit,
+    growing to ``h_far`` away from it (Triangle, through meshpy, a quality constrained Delaunay triangulation with the
+    polygon and the slit as segments). Returns a fe.TriMesh, every triangle ``label``."""
+    from meshpy.triangle import MeshInfo, build
+
+    from .fe import TriMesh
+
+    poly = np.asarray(polygon, float)
+    tip, end = np.asarray(tip, float), np.asarray(end, float)
+    # where the slit meets the outline: the crossing with a polygon edge nearest the tip, put into the polygon
+    a, b = poly, np.roll(poly, -1, axis=0)
+    d, e = end - tip, b - a
+    den = d[0] * e[:, 1] - d[1] * e[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = ((a[:, 0] - tip[0]) * e[:, 1] - (a[:, 1] - tip[1]) * e[:, 0]) / den
+        t = ((a[:, 0] - tip[0]) * d[1] - (a[:, 1] - tip[1]) * d[0]) / den
+    hit = np.flatnonzero((np.abs(den) > 1e-12) & (s > 0) & (s <= 1) & (t >= 0) & (t < 1))
+    if not len(hit):
+        raise ValueError("slit_mesh: the slit does not reach the polygon")
+    k = hit[np.argmin(s[hit])]
+    mouth = tip + s[k] * d
+    poly = np.insert(poly, k + 1, mouth, axis=0)
+    m = k + 1  # the mouth's index in the polygon
+    n_seg = max(int(np.ceil(np.linalg.norm(mouth - tip) / h_near)), 1)
+    inner = tip + np.outer(np.arange(n_seg) / n_seg, mouth - tip)  # tip, ..., the last vertex before the mouth
+    P = len(poly)
+    pts = np.concatenate([poly, inner])
+    facets = [(i, (i + 1) % P) for i in range(P)] + [(P + i, P + i + 1) for i in range(n_seg - 1)] + [(P + n_seg - 1, m)]
+    info = MeshInfo()
+    info.set_points(pts.tolist())
+    info.set_facets(facets)
+    u = (mouth - tip) / np.linalg.norm(mouth - tip)
+
+    def size(x):  # mm: the wanted edge length at x, by its distance from the slit
+        r = x - tip
+        along = np.clip(r @ u, 0.0, np.linalg.norm(mouth - tip))
+        return float(np.clip(h_near + 0.25 * np.linalg.norm(r - along * u), h_near, h_far))
+
+    def refine(vertices, area):
+        c = np.mean(np.asarray(vertices, float), axis=0)
+        return bool(area > 0.43 * size(c) ** 2)
+
+    mesh = build(info, refinement_func=refine, min_angle=28.0, allow_boundary_steiner=False)
+    X = np.asarray(mesh.points, float)
+    T = np.asarray(mesh.elements, np.int64)
+    # the slit's vertices (the mouth and the inner ones but the tip, with any Triangle put on it), doubled for the
+    # front's triangles
+    normal = np.asarray(normal, float) / np.linalg.norm(normal)
+    r = X - tip
+    along = r @ u
+    on = np.flatnonzero((np.abs(r @ normal) <= 1e-9 * h_far) & (along > 1e-9 * h_far) & (along <= np.linalg.norm(mouth - tip) * (1 + 1e-9)))
+    front = (X[T].mean(axis=1) - tip) @ normal > 0.0
+    copy = np.full(len(X), -1, np.int64)
+    copy[on] = len(X) + np.arange(len(on))
+    Tf = T[front]
+    Tf = np.where(copy[Tf] >= 0, copy[Tf], Tf)
+    T = T.copy()
+    T[front] = Tf
+    X = np.concatenate([X, X[on]])
+    cross = (X[T[:, 1], 0] - X[T[:, 0], 0]) * (X[T[:, 2], 1] - X[T[:, 0], 1]) - (X[T[:, 2], 0] - X[T[:, 0], 0]) * (X[T[:, 1], 1] - X[T[:, 0], 1])
+    T = np.where((cross < 0)[:, None], T[:, [0, 2, 1]], T)
+    return TriMesh(points=X, triangles=T, label=np.full(len(T), label, np.int64))
