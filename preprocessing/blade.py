@@ -111,6 +111,40 @@ class Cut:
         out[i] = np.all(np.abs(inplane) <= self.half * (1.0 + 1e-12), axis=1)
         return out
 
+    def edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """(p, q) (e, d) mm: the ends of the segments that bound the cut: its two end points (as segments of no
+        length) in 2D, the rectangle's four sides in 3D."""
+        e = self.frame[1:] * self.half[:, None]  # the half-extent vectors
+        if len(e) == 1:
+            ends = np.stack([self.centre - e[0], self.centre + e[0]])
+            return ends, ends.copy()
+        corners = self.centre + np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) @ e
+        return corners, np.roll(corners, -1, axis=0)
+
+    def around(self, a: np.ndarray, b: np.ndarray, iterations: int = 40) -> tuple[np.ndarray, np.ndarray]:
+        """(length (n,) mm, corner (n, d) mm): the shortest path from a to b (n, d) mm that passes around the cut,
+        through a point of its boundary (:meth:`edges`), and that point: the minimum of |a - c| + |c - b| over each
+        edge (convex along it: golden-section search), then over the edges."""
+        a, b = np.atleast_2d(a), np.atleast_2d(b)
+        best, corner = np.full(len(a), np.inf), np.zeros_like(a)
+        g = (np.sqrt(5.0) - 1.0) / 2.0
+        for p, q in zip(*self.edges()):
+            def f(s):
+                c = p + s[:, None] * (q - p)
+                return np.linalg.norm(a - c, axis=1) + np.linalg.norm(c - b, axis=1)
+            lo, hi = np.zeros(len(a)), np.ones(len(a))
+            if np.any(p != q):
+                for _ in range(iterations):
+                    m1, m2 = hi - g * (hi - lo), lo + g * (hi - lo)
+                    left = f(m1) < f(m2)
+                    hi, lo = np.where(left, m2, hi), np.where(left, lo, m1)
+            s = 0.5 * (lo + hi)
+            length = f(s)
+            better = length < best
+            best = np.where(better, length, best)
+            corner[better] = (p + s[:, None] * (q - p))[better]
+        return best, corner
+
     def faces(self, h: float) -> tuple[np.ndarray, np.ndarray]:
         """(x (m, d) mm, area (m,) mm^(d-1)): the midpoints of a lattice of cells about ``h`` mm across covering the
         rectangle, on the plane, and each cell's length (2D) or area (3D)."""

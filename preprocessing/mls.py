@@ -93,8 +93,8 @@ def support_radii(nodes: np.ndarray, dilatation: float) -> np.ndarray:
 
 
 def visible(domain, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(n,) bool: the segments a -> b (n, d) mm stay inside the domain and pass through none of its cuts
-    (visibility criterion).
+    """(n,) bool: the segments a -> b (n, d) mm stay inside the domain (visibility criterion; its cuts are seen
+    around, :func:`diffracted`).
 
     Only segments that could leave are sampled: when |sdf(a)| exceeds the segment length the whole
     segment lies in a ball inside the domain.
@@ -102,10 +102,8 @@ def visible(domain, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = np.ones(len(a), bool)
     if len(a) == 0:
         return out
-    for cut in domain.cuts:
-        out &= ~cut.crosses(a, b)
     length = np.linalg.norm(b - a, axis=1)
-    test = (domain.signed_distance(a) > -length) & out
+    test = domain.signed_distance(a) > -length
     if not test.any():
         return out
     ia = np.flatnonzero(test)
@@ -122,6 +120,44 @@ def visible(domain, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     blocked = np.bincount(seg, weights=outside, minlength=len(ia)) > 0
     out[ia[blocked]] = False
     return out
+
+
+# the diffraction criterion's exponent (Organ, Fleming, Terry and Belytschko 1996): 2 makes the weight's
+# derivative continuous across the line from a node through the cut's edge
+DIFFRACTION_EXPONENT = 2
+
+
+def diffracted(domain, x: np.ndarray, xj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(d (n,) mm, grad d (n, d)): the distance that the weight of node xj (n, d) mm sees at point x (n, d) mm, and
+    its gradient in x, with the domain's cuts (preprocessing.blade.Cut) seen around by the diffraction criterion
+    (Organ et al. 1996): where the segment x -> xj passes through a cut, d = ((s1 + s2) / s0)^lambda s0, s1 = |xj - c|,
+    s2 = |x - c|, s0 = |x - xj| and c the point of the cut's boundary on the shortest path around it, inside the
+    brain (a path around an edge outside it does not count: d = inf); elsewhere d = s0. The weight then falls to
+    zero towards the cut's faces and its shape functions stay continuous around the cut's edge, where the
+    visibility criterion leaves them discontinuous along the lines from each node through the edge."""
+    diff = x - xj
+    s0 = np.linalg.norm(diff, axis=1)
+    d = s0.copy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        grad = np.where(s0[:, None] > 0, diff / s0[:, None], 0.0)
+    lam = DIFFRACTION_EXPONENT
+    for cut in domain.cuts:
+        k = np.flatnonzero(cut.crosses(x, xj))
+        if not len(k):
+            continue
+        _, c = cut.around(x[k], xj[k])
+        s1 = np.linalg.norm(xj[k] - c, axis=1)
+        s2v = x[k] - c
+        s2 = np.linalg.norm(s2v, axis=1)
+        path = s1 + s2
+        dk = path**lam / s0[k] ** (lam - 1)
+        g = (lam * path ** (lam - 1) / s0[k] ** (lam - 1))[:, None] * s2v / np.maximum(s2, 1e-300)[:, None] \
+            - ((lam - 1) * path**lam / s0[k] ** lam)[:, None] * grad[k]
+        outside = domain.signed_distance(c) > 0.5 * float(np.min(domain.spacing))
+        dk[outside] = np.inf
+        d[k] = np.maximum(d[k], dk)
+        grad[k] = np.where((dk >= d[k])[:, None], g, grad[k])
+    return d, grad
 
 
 def _pairs(points, nodes, radii, tree):
@@ -149,9 +185,14 @@ def _chunk(points, nodes, radii, tree, domain, gradients, min_supports, strict=T
     if len(points) == 0:
         return np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0), (np.zeros((0, d)) if gradients else None), kept
     i, j, _ = _pairs(points, nodes, radii, tree)
+    bent = None  # (distance, its gradient) of each pair, the cuts seen around (diffracted)
     if domain is not None and len(i):
         ok = visible(domain, points[i], nodes[j])
         i, j = i[ok], j[ok]
+        if domain.cuts:
+            dist, ddx = diffracted(domain, points[i], nodes[j])
+            ok = dist < radii[j]
+            i, j, bent = i[ok], j[ok], (dist[ok], ddx[ok])
     counts = np.bincount(i, minlength=len(points))
     few = counts < max(min_supports, m)
     if few.any() and strict:
@@ -161,13 +202,15 @@ def _chunk(points, nodes, radii, tree, domain, gradients, min_supports, strict=T
             "decrease node_spacing or increase dilatation"
         )
     if few.any():
+        if bent is not None:
+            bent = (bent[0][~few[i]], bent[1][~few[i]])
         points, i, j = _keep_points(points, i, j, ~few)
         kept, counts = kept[~few], counts[~few]
         if len(points) == 0:
             return _chunk(points, nodes, radii, tree, domain, gradients, min_supports)[:4] + (kept,)
     indptr = np.concatenate([[0], np.cumsum(counts)])
     diff = nodes[j] - points[i]  # x_j - x, (nnz, d)
-    dist = np.linalg.norm(diff, axis=1)
+    dist = np.linalg.norm(diff, axis=1) if bent is None else bent[0]
     R = radii[j]
     w, dwdr = quartic_spline(dist / R)
     h = np.repeat(np.add.reduceat(R, indptr[:-1]) / counts, counts)  # mean support radius of the point
@@ -191,9 +234,13 @@ def _chunk(points, nodes, radii, tree, domain, gradients, min_supports, strict=T
     phi = np.einsum("nm,nm->n", gi, pj) * w
     if not gradients:
         return indptr, j, phi, None, kept
-    # dw/dx (derivative w.r.t. the evaluation point): dw/dr * dr/dx, dr/dx = (x - x_j) / (|x - x_j| R_j)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        dwdx = np.where(dist[:, None] > 0, (dwdr / (dist * R))[:, None] * (-diff), 0.0)  # (nnz, d)
+    # dw/dx (derivative w.r.t. the evaluation point): dw/dr * dr/dx, dr/dx = (x - x_j) / (|x - x_j| R_j), or the
+    # diffracted distance's gradient over R_j
+    if bent is not None:
+        dwdx = (dwdr / R)[:, None] * bent[1]
+    else:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dwdx = np.where(dist[:, None] > 0, (dwdr / (dist * R))[:, None] * (-diff), 0.0)  # (nnz, d)
     dA = np.add.reduceat(dwdx[:, :, None, None] * outer[:, None, :, :], indptr[:-1], axis=0)  # (P, d, m, m)
     dp = np.zeros((len(points), d, m))
     dp[:, np.arange(d), np.arange(1, m)] = 1.0 / h[indptr[:-1]][:, None]

@@ -523,22 +523,27 @@ class Discretisation:
 # the face points and face nodes of a cut lie this far [mm, times the smallest voxel spacing] off its plane, on their
 # own side, so each sees the nodes on its side only (Cut.side puts a point on the plane behind it)
 CUT_FACE_OFFSET = 1e-6
-# the cut's faces are integrated on cells of this size [times the smallest voxel spacing]
+# the cut's faces are integrated on cells of this size [times the smallest voxel spacing]: contact points as dense as
+# the outer surface's (a voxel apart, the blade's edge pushed the face through between them)
 CUT_FACE_CELL = 0.5
+# the faces' nodes lie this far apart [times the local node spacing], as the outer surface's (nodes.build_node_cloud)
+CUT_NODE_SPACING = 0.75
 
 
 def cut_discretisation(disc: Discretisation, cut, dilatation: float, time_step_safety: float) -> tuple:
     """``disc`` with the brain divided along ``cut`` (preprocessing.blade.Cut), and (N',) int64: each node's index
     in ``disc`` (-1: a new node).
 
-    No support reaches across the cut (the domain's visibility criterion). Each face gets a row (a lattice in 3D)
-    of nodes at the local node spacing h, just off the plane on its side, with radius ``dilatation`` x h, in place
-    of the interior nodes within h / 2 of the plane: the MLS of a point beside the cut then has nodes on the cut's
-    face, as a point beside the outer surface has the surface nodes (with one-sided supports of the interior
-    nodes alone, a point on the plane has a singular moment matrix). The faces are traction-free parts of the
-    surface (surface nodes, not outer ones), integrated on points just off the plane (CUT_FACE_CELL voxels apart, an
-    area weight each, the outward normal -normal on the front face, +normal on the back), so the consistent
-    integration sees the new boundary. The integration points stay; the shape functions are recomputed only within
+    No support reaches through the cut: a node's weight sees around its edge (the diffraction criterion,
+    mls.diffracted). Each face gets a row (a lattice in 3D) of nodes CUT_NODE_SPACING x the local node spacing h
+    apart, just off the plane on its side, with radius ``dilatation`` x h, in place of the interior nodes within h / 2
+    of the plane and of its edge (the outer surface's rule, nodes.build_node_cloud): the MLS of a point beside the
+    cut has nodes on the cut's face, as a point beside the outer surface has the surface nodes (with one-sided
+    supports of the interior nodes alone, a point beside a node on the plane has a singular moment matrix). The faces
+    are traction-free parts of the surface (surface nodes, not outer ones), integrated on points just off the plane
+    (CUT_FACE_CELL voxels apart, an area weight each, the outward normal -normal on the front face, +normal on the
+    back), so the consistent integration sees the new boundary. An integration point whose share of the volume the
+    cut divides is split in two (split_points); the others stay. The shape functions are recomputed only within
     reach of the changes (mls.update_shape_functions), and the mass and time step follow them. A point the cut leaves
     with too few visible nodes is dropped (its weight with it); a node left so is an InputError."""
     from scipy.spatial import cKDTree
@@ -553,11 +558,12 @@ def cut_discretisation(disc: Discretisation, cut, dilatation: float, time_step_s
     # the node spacing where the cut is: the nodes within a support radius of it
     near = np.unique(np.concatenate(cKDTree(X0).query_ball_point(fx[sd < 0.0], float(r0.max())))).astype(np.int64)
     hn = float(np.median(r0[near])) / dilatation
-    # the faces' nodes, half a spacing inside the brain or more (the outer surface's nodes are there beyond)
-    fn, _ = cut.faces(hn)
+    # the faces' nodes, CUT_NODE_SPACING x h apart along the cut, half a spacing inside the brain or more (the outer
+    # surface's nodes are there beyond), as build_node_cloud puts the outer surface's
+    fn, _ = cut.faces(CUT_NODE_SPACING * hn)
     fn = fn[dom.signed_distance(fn) < -0.5 * hn]
     t = (X0 - cut.centre) @ n
-    inplane = np.all(np.abs((X0 - cut.centre) @ cut.frame[1:].T) <= cut.half, axis=1)
+    inplane = np.all(np.abs((X0 - cut.centre) @ cut.frame[1:].T) <= cut.half + 0.5 * hn, axis=1)
     drop = (np.abs(t) < 0.5 * hn) & inplane & ~disc.surface
     off = CUT_FACE_OFFSET * h * n
     m = len(fn)
@@ -576,7 +582,10 @@ def cut_discretisation(disc: Discretisation, cut, dilatation: float, time_step_s
                                           points, X, radii, domain=dom, gradients=gradients, reach=reach,
                                           drop_singular=not strict)
 
-    sf, kept = update("sf", disc.points, True)
+    # the integration points whose share of the volume the cut divides: each replaced by its parts on either side
+    qx, qw, parent = split_points(disc.points, disc.weights, cut)
+    sf, kept = update("sf", qx, True)
+    kept_parent = parent[kept]
     node_sf = update("node_sf", X, True, strict=True)[0]
     bsf_old, bkept = update("boundary_sf", disc.boundary_points, False)
     # the faces: the cells' midpoints within half a cell of the brain, weighted by the part of the cell inside (the
@@ -591,7 +600,7 @@ def cut_discretisation(disc: Discretisation, cut, dilatation: float, time_step_s
     bsf = mls.ShapeFunctions(indptr=np.concatenate([bsf_old.indptr, bsf_old.indptr[-1] + fsf.indptr[1:]]),
                              indices=np.concatenate([bsf_old.indices, fsf.indices]), phi=np.concatenate([bsf_old.phi, fsf.phi]),
                              grad=None)
-    w, E, nu, u_q = disc.weights[kept], disc.E[kept], disc.nu[kept], disc.point_memberships[kept]
+    w, E, nu, u_q = qw[kept], disc.E[kept_parent], disc.nu[kept_parent], disc.point_memberships[kept_parent]
     dt_q = mass.point_time_steps(sf, E, nu, disc.density)
     lm = mass.lumped_mass(sf, w, disc.density, len(X))
     if np.any(lm <= 0):
@@ -603,13 +612,52 @@ def cut_discretisation(disc: Discretisation, cut, dilatation: float, time_step_s
         disc, nodes=X, radii=radii, surface=np.concatenate([disc.surface[keep], np.ones(2 * m, bool)]),
         normals=np.concatenate([disc.normals[keep], np.tile(-n, (m, 1)), np.tile(n, (m, 1))]),
         outer=np.concatenate([disc.outer[keep], np.zeros(2 * m, bool)]),
-        points=disc.points[kept], weights=w, sf=sf, node_sf=node_sf, E=E, nu=nu, point_memberships=u_q,
+        points=qx[kept], weights=w, sf=sf, node_sf=node_sf, E=E, nu=nu, point_memberships=u_q,
         boundary_points=np.concatenate([disc.boundary_points[bkept], face_x[fkept]]), boundary_sf=bsf,
         boundary_weights=np.concatenate([disc.boundary_weights[bkept], np.concatenate([fa, fa])[fkept]]),
         boundary_normals=np.concatenate([disc.boundary_normals[bkept], face_n[fkept]]),
         boundary_side=np.concatenate([side0[bkept], face_side[fkept]]), mass=lm, dt_points=dt_q,
         dt=mass.stable_time_step(dt_q, time_step_safety), domain=dom)
     return cut_disc, old
+
+
+# an integration point's share of the volume, a box of its weight's size about it, is divided by a cut on this many
+# samples per axis
+CUT_SPLIT_SAMPLES = 4
+
+
+def split_points(x: np.ndarray, w: np.ndarray, cut) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x' (Q', d) mm, w' (Q',) mm^d, parent (Q',) int64): the integration points x (Q, d) with weights w (Q,),
+    each whose share of the volume (the cube of volume w about it) the cut divides replaced by one point on each side,
+    at the centroid of that side's part, weighted by its volume (CUT_SPLIT_SAMPLES^d samples of the cube); the
+    others as they are. ``parent``: each point's index in x (its materials)."""
+    d = x.shape[1]
+    a = w ** (1.0 / d)  # mm, the side of each point's cube
+    t = (x - cut.centre) @ cut.frame[0]
+    inplane = np.all(np.abs((x - cut.centre) @ cut.frame[1:].T) <= cut.half + np.sqrt(d) * a[:, None], axis=1)
+    hit = np.flatnonzero((np.abs(t) < 0.5 * np.sqrt(d) * a) & inplane)
+    k = CUT_SPLIT_SAMPLES
+    u = (np.arange(k) + 0.5) / k - 0.5
+    offs = np.stack(np.meshgrid(*[u] * d, indexing="ij"), -1).reshape(-1, d)  # (k^d, d) in cube sides
+    xs = x[hit][:, None, :] + a[hit][:, None, None] * offs[None]  # (H, k^d, d)
+    ts = (xs - cut.centre) @ cut.frame[0]
+    ins = np.all(np.abs((xs - cut.centre) @ cut.frame[1:].T) <= cut.half, axis=2)
+    front = (ts > 0.0) | ~ins  # beyond the cut's edge the cube is not divided: its samples all go with the point
+    front = np.where(ins.any(axis=1, keepdims=True) & ~ins, (t[hit] > 0.0)[:, None], front)
+    parts_x, parts_w, parts_p = [], [], []
+    for side in (True, False):
+        sel = front == side
+        n = sel.sum(axis=1)
+        ok = n > 0
+        cen = np.einsum("hs,hsd->hd", sel, xs) / np.maximum(n, 1)[:, None]
+        parts_x.append(cen[ok])
+        parts_w.append((w[hit] * n / k**d)[ok])
+        parts_p.append(hit[ok])
+    keep = np.ones(len(x), bool)
+    keep[hit] = False
+    xs_all = np.concatenate([x[keep]] + parts_x)
+    return (xs_all, np.concatenate([w[keep]] + parts_w),
+            np.concatenate([np.flatnonzero(keep)] + parts_p).astype(np.int64))
 
 
 def loading_on(ld: boundary.Loading, old: np.ndarray, disc: Discretisation, before: Discretisation) -> boundary.Loading:

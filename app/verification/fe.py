@@ -499,7 +499,9 @@ class FEModel:
         ab = b[idx] - a[idx]
         t = np.clip(np.einsum("nkd,nkd->nk", x[:, None] - a[idx], ab) / np.einsum("nkd,nkd->nk", ab, ab), 0.0, 1.0)
         proj = a[idx] + t[..., None] * ab
-        k = np.argmin(np.linalg.norm(x[:, None] - proj, axis=2), axis=1)
+        # the nearest edge; of two at the same place (a slit's faces, geometry.slit_mesh), the one x is inside of
+        beyond = np.einsum("nkd,nkd->nk", x[:, None] - proj, n[idx]) > 0.0
+        k = np.argmin(np.linalg.norm(x[:, None] - proj, axis=2) + 1e-9 * beyond, axis=1)
         rows = np.arange(len(x))
         p, nn = proj[rows, k], n[idx[rows, k]]
         moved = np.sum((x - p) * nn, axis=1) > -tol
