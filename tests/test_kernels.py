@@ -147,6 +147,38 @@ def test_steps_against_a_moving_blade_match_the_reference(taichi_f64):
     np.testing.assert_allclose(sol.displacement(), u, rtol=0, atol=1e-10 * np.abs(u).max())
 
 
+def test_steps_against_a_blade_in_a_cut_match_the_reference(taichi_f64):
+    """Sixty steps of a blade that starts in a cut down the block's middle, moved 2 mm along its normal, kernel
+    against NumPy: each side of the cut meets the blade's face on its side (System.kside), the front is pushed, the
+    back left behind."""
+    from fuzzy_mtled.preprocessing.blade import make_blade
+    from fuzzy_mtled.preprocessing.model import cut_discretisation, loading_on, with_loading
+    from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
+    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
+
+    loading = dict(face_loading({"shape": (20, 14, 0)}, {(1, 0): [0.0, 0.0]}), hold=True)
+    m = block_model(shape=(20, 14, 0), loading=loading, cell_size=1.0)
+    top = m.nodes[:, 1].max()
+    blade = make_blade([21.0, top - 4.0], [1.0, 0.0], 14.0, 2.0, 2.0, cut=True)
+    disc, old = cut_discretisation(m.discretisation, blade.slit(), 2.0, 1.1)
+    ld = loading_on(m.loading, old, disc, m.discretisation)
+    m = with_loading(disc, replace(ld, contact=disc.surface & ~ld.loaded, blade=blade))
+    s = build_system(m)
+    assert set(np.unique(s.kside).tolist()) == {-1.0, 1.0}
+    sol = TLEDSolver(s, 100)
+    u_prev = u = np.zeros(m.nodes.shape)
+    lam, normals = np.zeros(len(s.knode)), s.kn0.copy()
+    held = 0
+    for n in range(60):
+        ramp = load_ramp(n, 40)
+        sol.step(0.95, 0.5 * s.dt**2, ramp)
+        u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp, lam, normals, n)[0]
+        held = max(held, int((reference.blade_gaps(s, reference.contact_positions(s, u), ramp)[0] > -1e-9).sum()))
+    front = (m.nodes[:, 0] > 21.0) & (m.nodes[:, 0] < 22.0) & (m.nodes[:, 1] > top - 8.0)
+    assert held >= 4 and m.node_sf.interpolate(u)[front, 0].mean() > 0.5  # the blade held the front face and pushed it
+    np.testing.assert_allclose(sol.displacement(), u, rtol=0, atol=1e-10 * np.abs(u).max())
+
+
 def test_distance_grid_slopes_bound_the_interpolated_distance():
     """sdf_slopes: |f(x) - f(y)| <= sum_a L_a |x_a - y_a| for the distance grid's multilinear interpolant f
     (clamped at the border, as the kernel samples it), for pairs inside the grid, outside it and across cells; and

@@ -85,3 +85,78 @@ def test_too_few_supports_is_an_error_naming_the_position():
     nodes = jittered_lattice(2, 6, h=3.0)
     with pytest.raises(InputError, match=r"point at \[100\.0, 100\.0\] mm has 0 supporting nodes"):
         shape_functions(np.array([[100.0, 100.0]]), nodes, support_radii(nodes, 2.0))
+
+
+def _cut_domain(d):
+    """A 16 mm square (cube) domain of 1 mm voxels with a cut through it: the plane x = 0 for y <= 2 (and |z| <= 3 in
+    3D), an edge inside at y = 2 (and the cube's faces beyond |z| = 3)."""
+    from dataclasses import replace
+
+    from fuzzy_mtled.preprocessing.blade import Cut
+
+    mask = np.ones((16,) * d, bool)
+    dom = make_domain(mask, np.ones(d), np.full(d, -7.5), fairing=False)
+    half = np.array([5.0] + ([3.0] if d == 3 else []))
+    cut = Cut(centre=np.array([0.0, -3.0] + ([0.0] if d == 3 else [])), frame=np.eye(d), half=half)
+    return replace(dom, cuts=(cut,)), cut
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_the_diffracted_distance_and_its_gradient(d):
+    """Across the cut the weight's distance is the diffraction criterion's ((s1 + s2) / s0)^2 s0 around the cut's
+    edge (>= the straight distance, equal where the path grazes the edge), elsewhere the straight one; its gradient
+    matches central differences."""
+    from fuzzy_mtled.preprocessing.mls import diffracted
+
+    dom, cut = _cut_domain(d)
+    rng = np.random.default_rng(0)
+    x, xj = rng.uniform(-4, 4, (3000, d)), rng.uniform(-4, 4, (3000, d))
+    dist, grad = diffracted(dom, x, xj)
+    across = cut.crosses(x, xj)
+    straight = np.linalg.norm(x - xj, axis=1)
+    np.testing.assert_allclose(dist[~across], straight[~across], rtol=1e-14)
+    assert across.sum() > 300 and np.all(dist[across] >= straight[across] * (1 - 1e-12))
+    # a pair on either side of the plane, the straight segment through the edge (y = 2): the two agree there
+    a, b = np.array([[-1.0, 1.0] + [0.0] * (d - 2)]), np.array([[1.0, 3.0] + [0.0] * (d - 2)])
+    np.testing.assert_allclose(diffracted(dom, a, b)[0], np.linalg.norm(a - b), rtol=1e-9)
+    e = 1e-6
+    for k in range(d):
+        step = np.zeros(d)
+        step[k] = e
+        fd = (diffracted(dom, x + step, xj)[0] - diffracted(dom, x - step, xj)[0]) / (2 * e)
+        smooth = np.isfinite(fd) & (cut.crosses(x + step, xj) == cut.crosses(x - step, xj))
+        np.testing.assert_allclose(fd[smooth], grad[smooth, k], rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_shape_functions_beside_a_cut_reproduce_linear_fields_and_stay_continuous_around_its_edge(d):
+    """With nodes doubled on the cut's faces, MLS beside the cut is still a partition of unity with linear (and
+    gradient) reproduction; around the cut's edge the shape functions are continuous (the diffraction criterion:
+    a step along a fine circle about the edge is as small as the step's length allows), while across the cut
+    they jump (a node's value on one face does not reach the other)."""
+    dom, cut = _cut_domain(d)
+    g = np.arange(-7.0, 7.01, 1.0)
+    lattice = np.stack(np.meshgrid(*[g] * d, indexing="ij"), -1).reshape(-1, d)
+    on = np.abs(lattice[:, 0]) < 1e-9
+    inside = cut.crosses(lattice[on] - [[1.0] + [0.0] * (d - 1)], lattice[on] + [[1.0] + [0.0] * (d - 1)])
+    plane = lattice[on][inside]
+    off = np.eye(d)[0] * 1e-6
+    nodes = np.concatenate([lattice[~on], lattice[on][~inside], plane + off, plane - off])
+    radii = np.full(len(nodes), 2.2)
+    rng = np.random.default_rng(2)
+    pts = rng.uniform(-4.0, 4.0, (600, d))
+    sf = shape_functions(pts, nodes, radii, domain=dom)
+    A = rng.standard_normal((d, d))
+    np.testing.assert_allclose(sf.interpolate(nodes @ A.T + 0.3), pts @ A.T + 0.3, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sf.gradient(nodes @ A.T + 0.3), np.broadcast_to(A, (len(pts), d, d)), rtol=0, atol=1e-9)
+    # a circle of radius 0.3 mm about the edge point (0, 2, 0), in the plane z = 0.2
+    th = np.linspace(-np.pi, np.pi, 3601)
+    circle = np.zeros((len(th), d))
+    circle[:, 0], circle[:, 1] = 0.3 * np.cos(th), 2.0 + 0.3 * np.sin(th)
+    if d == 3:
+        circle[:, 2] = 0.2
+    M = shape_functions(circle, nodes, radii, domain=dom, gradients=False).matrix(len(nodes)).toarray()
+    step = np.abs(np.diff(M, axis=0)).max(axis=1)
+    across = np.abs(th[:-1] + np.pi / 2) < 0.01  # where the circle passes through the cut (below the edge)
+    assert step[across].max() > 0.05
+    assert step[~across].max() < 2e-3, step[~across].max()

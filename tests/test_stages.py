@@ -113,6 +113,10 @@ def test_a_gravity_direction_of_the_wrong_dimension_exits_2_before_any_work(tmp_
     ("centre = [-200.0, 20.0], normal = [1.0, 0.0], height = 10.0, thickness = 2.0, depth = 3.0", "never reaches the brain"),
     ("centre = [-40.0, 20.0, 0.0], normal = [1.0, 0.0], height = 10.0, thickness = 2.0, depth = 3.0", "needs 2 values for this 2D image"),
     ("centre = [-200.0, 20.0], normal = [1.0, 0.0], height = 1.0, thickness = 2.0, depth = 3.0", "exceeds the blade's height"),
+    ("centre = [-200.0, 20.0], normal = [1.0, 0.0], height = 10.0, thickness = 2.0, depth = 3.0, cut = true",
+     "cut = true, but the blade does not start in the brain"),
+    ("centre = [0.0, 0.0], normal = [1.0, 0.0], height = 10.0, thickness = 2.0, depth = 3.0, cut = true }\n"
+     '[[stage]]\nname = "after"\nresection = { class = "tumour"', "the brain is cut by the retraction 'retraction' before it"),
 ])
 def test_a_blade_that_cannot_work_exits_2_before_any_work(tmp_path, capsys, blade, message):
     from fuzzy_mtled.app.cli import main
@@ -443,9 +447,10 @@ def test_the_nodal_body_force_sums_to_the_weight():
                                rtol=1e-9)
 
 
-def _retraction_block_case(folder, skull="none", depth=2.0):
+def _retraction_block_case(folder, skull="none", depth=2.0, retraction=None):
     """A 40 x 30 mm block (1 mm voxels, unfaired), its bottom face held by the first stage, then a blade (12 mm high,
-    2 mm thick, its long side on the top face's middle) pushed ``depth`` mm into it. Returns (case path, Block)."""
+    2 mm thick, its long side on the top face's middle) pushed ``depth`` mm into it, or the blade ``retraction`` (the
+    table's keys). Returns (case path, Block)."""
     from tests.blocks import Block, write_block_case
 
     block = Block((40.0, 30.0), np.eye(2), 0.0)
@@ -454,8 +459,9 @@ def _retraction_block_case(folder, skull="none", depth=2.0):
     text = text.replace('[loading]\ntype = "surface-displacements"\npath = "top.csv"\nmatch_distance = 0.25\n', "")
     text = text.replace("[discretisation]", f'[contact]\nskull = "{skull}"\n\n[discretisation]')
     text += ('\n[[stage]]\nname = "hold"\nloading = { type = "surface-displacements", path = "bottom.csv", match_distance = 0.25 }\n'
-             f'\n[[stage]]\nname = "retraction"\nretraction = {{ centre = [0.0, 16.0], normal = [0.0, -1.0], height = 12.0, '
-             f'thickness = 2.0, depth = {depth} }}\n')
+             f'\n[[stage]]\nname = "retraction"\nretraction = {{ '
+             + (retraction or f'centre = [0.0, 16.0], normal = [0.0, -1.0], height = 12.0, thickness = 2.0, depth = {depth}')
+             + ' }\n')
     open(path, "w").write(text)
     xs = np.arange(-20.0, 20.01, 0.5)
     np.savetxt(os.path.join(str(folder), "bottom.csv"), np.c_[xs, np.full_like(xs, -15.0), 0 * xs, 0 * xs], delimiter=",",
@@ -498,6 +504,48 @@ def test_a_blade_pushed_into_a_block_agrees_with_fe_with_a_rigid_indenter(tmp_pa
     assert err.mean() <= 0.05 and err.max() <= 0.6, (err.mean(), err.max())
     f_fe = 1e-6 * fem.blade_force(sol)
     assert abs(force[1] / f_fe[1] - 1.0) <= 0.05 and abs(force[0]) <= 0.01 * force[1], (force, f_fe)
+
+
+@pytest.mark.slow
+def test_a_blade_in_a_cut_agrees_with_fe_of_the_block_with_a_slit(tmp_path, taichi_f64):
+    """A retraction with ``cut = true``: a 40 x 30 mm block (1 mm voxels, unfaired, no skull), its bottom face held,
+    a blade (14 mm high, 2 mm thick) that starts in a cut from the top face down to y = 3 mm and moves 2 mm along its
+    normal, against FE of the block with a slit along the cut (quadratic triangles, the slit's nodes doubled,
+    geometry.slit_mesh) with the blade as a rigid indenter whose faces start on the slit (Blade.distance's sides).
+    Within the paper's bar (measured 0.032 mm on average, 0.20 at most, at the crack's tip), the force on the blade
+    within 5 % (measured 4.3 % above the FE's 1.99e-3 N per mm of thickness); the stage converges in 1000 steps."""
+    from fuzzy_mtled.app.case import load_case as load
+    from fuzzy_mtled.app.run import run_case
+    from fuzzy_mtled.app.verification import meshfree_at
+    from fuzzy_mtled.app.verification.fe import FEModel, SplineField
+    from fuzzy_mtled.app.verification.geometry import slit_mesh
+    from tests.blocks import outline
+
+    path, _ = _retraction_block_case(tmp_path, retraction='centre = [0.0, 10.0], normal = [1.0, 0.0], height = 14.0, '
+                                                          'thickness = 2.0, depth = 2.0, cut = true')
+    case, case_text = load(path)
+    run = run_case(case, case_text, str(tmp_path / "out"), progress=False)
+    with h5py.File(tmp_path / "out" / "result.h5") as f:
+        st = f["stages/1"]
+        assert st.attrs["converged"] and st.attrs["steps"] <= 2000
+        force = st["blade/force"][...]
+    model = run.model
+    blade = model.loading.blade
+    assert blade.cut and len(model.domain.cuts) == 1 and set(np.unique(model.contact_side).tolist()) == {-1.0, 1.0}
+    dom = model.domain
+    mesh = slit_mesh(outline(dom.surface), [0.0, 3.0], [0.0, 17.0], blade.frame[0], 0.5, 3.0)
+    fem = FEModel(mesh, [0.0, 3000.0], [0.3, 0.49], SplineField(np.full_like(dom.skull, -1e3), dom.sdf_origin, dom.spacing),
+                  lambda x: np.abs(x[:, 1] + 15.0) < 0.25, np.zeros_like, order=2, blade=blade)
+    sol = fem.solve(load_steps=8)
+    # the FE nodes on the slit, each a hair onto its own side of the cut (a point on the plane is behind it)
+    x = sol.nodes + 1e-6 * fem.sides(blade)[:, None] * blade.frame[0]
+    err = np.linalg.norm(meshfree_at(run, x) - sol.displacement, axis=1)
+    assert err.mean() <= 0.05 and err.max() <= 0.6, (err.mean(), err.max())
+    f_fe = 1e-6 * fem.blade_force(sol)
+    assert abs(force[0] / f_fe[0] - 1.0) <= 0.05, (force, f_fe)
+    # the cut opened: behind the blade the back face stays short of it, the front face is pushed by the full 2 mm
+    at = lambda p: meshfree_at(run, np.array([p]))[0, 0]
+    assert at([1e-6, 9.0]) == pytest.approx(2.0, abs=0.02) and at([-1e-6, 9.0]) < 1.5
 
 
 @pytest.mark.slow
@@ -566,3 +614,47 @@ def test_the_stage_demo_retracts_the_cavity_wall_after_the_resection(tmp_path, t
     assert change[wall, 0].mean() > 1.5 and force[0] < 0.0, (change[wall].mean(axis=0), force)
     rec = rr.chunk.RrdReader(str(out / "recording.rrd"))
     assert rec.stream().filter(content="/model/blade").to_chunks()
+
+
+def test_a_blade_in_a_cut_meets_each_sides_face_on_the_cut_plane():
+    """Blade.distance with sides: a point on the front of the mid-plane meets the blade's front face there (the
+    blade's thickness is taken up by the cut), one behind it the back face; as the blade moves along its normal the
+    front is pushed by what it moved, the back left behind; without sides the blade is as it is."""
+    from fuzzy_mtled.preprocessing.blade import make_blade
+
+    blade = make_blade([0.0, 10.0], [1.0, 0.0], 14.0, 2.0, 2.0, cut=True)
+    x = np.array([[0.3, 8.0], [-0.3, 8.0], [0.0, 8.0]])
+    side = blade.side(x)
+    np.testing.assert_array_equal(side, [1.0, -1.0, -1.0])  # the plane's own points are behind it
+    np.testing.assert_allclose(blade.distance(x, 0.0, side)[0], [0.3, 0.3, 0.0], atol=1e-12)
+    np.testing.assert_allclose(blade.distance(x, 0.5, side)[0], [-0.7, 1.3, 1.0], atol=1e-12)  # moved 1 mm
+    np.testing.assert_allclose(blade.distance(x, 0.0)[0], [-0.7, -0.7, -1.0], atol=1e-12)
+    cut = blade.slit()  # the blade's outline in its mid-plane: 14 mm along its height
+    assert cut.crosses(np.array([[-1.0, 3.5], [-1.0, 2.5]]), np.array([[1.0, 3.5], [1.0, 2.5]])).tolist() == [True, False]
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_a_cut_splits_the_integration_points_whose_volume_it_divides(d):
+    """split_points: a point whose cube of volume w the cut's plane passes through becomes one point on each side, at
+    the centroid of its part, with its part's volume; the total volume and first moment are kept; a point beyond the
+    cut's edge or away from it is kept as it is."""
+    from fuzzy_mtled.preprocessing.blade import Cut
+    from fuzzy_mtled.preprocessing.model import split_points
+
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-3, 3, (400, d))
+    w = np.full(len(x), 0.8**d)
+    normal = np.eye(d)[0]
+    cut = Cut(centre=np.zeros(d), frame=np.eye(d), half=np.full(d - 1, 1.0))
+    xs, ws, parent = split_points(x, w, cut)
+    np.testing.assert_allclose(ws.sum(), w.sum(), rtol=1e-12)
+    np.testing.assert_allclose(ws @ xs, w @ x, rtol=0, atol=1e-9)  # the parts' centroids keep the first moment
+    split = np.bincount(parent, minlength=len(x)) == 2
+    t = x @ normal
+    inside = np.all(np.abs(x[:, 1:]) < 1.0 - 0.4 * np.sqrt(d), axis=1)
+    assert np.all(split[(np.abs(t) < 0.3) & inside]) and not np.any(split[np.abs(t) > 0.5 * np.sqrt(d) * 0.8])
+    pairs = np.flatnonzero(split)
+    for p in pairs[:20]:
+        k = np.flatnonzero(parent == p)
+        assert set(cut.side(xs[k]).tolist()) == {-1.0, 1.0}
+        np.testing.assert_allclose(ws[k[0]] / w[p] + ws[k[1]] / w[p], 1.0)
