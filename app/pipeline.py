@@ -202,8 +202,11 @@ def retraction_blade(spec: dict, prepared: Prepared, brain: np.ndarray, where: s
     x = image.origin + np.argwhere(brain) * image.spacing
     tol = 0.5 * float(np.min(image.spacing))
     inside = blade.distance(x, 0.0)[0] < -tol
-    if blade.cut:
-        if not (blade.distance(x, 0.0)[0] < 0.0).any():
+    if blade.cut:  # the cut must pass through the brain's voxels
+        fx, _ = blade.slit().faces(tol)
+        idx = np.floor((fx - image.origin) / image.spacing + 0.5).astype(np.int64)
+        ok = np.all((idx >= 0) & (idx < brain.shape), axis=1)
+        if not brain[tuple(idx[ok].T)].any():
             raise InputError(f"{where}: retraction: cut = true, but the blade does not start in the brain: move its centre "
                              "into the brain, or leave the cut out")
         return blade
