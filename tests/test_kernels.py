@@ -125,17 +125,14 @@ def _blade_block(shape=(20, 14, 0)):
     return with_loading(m.discretisation, replace(m.loading, contact=m.surface & ~m.loading.loaded, blade=blade))
 
 
-def test_steps_against_a_moving_blade_match_the_reference(taichi_f64):
-    """Sixty steps of a blade pushed into a block, kernel against NumPy: the points it presses take its gap and
-    its normals (the larger of the skull's and the blade's), the blade moving with the load ramp."""
+def _blade_steps(s):
+    """Sixty steps of ``s`` (a System with a blade, its load ramp over 40), kernel and NumPy side by side: (the
+    solver, the reference's displacement, the most contact points inside the blade at any step)."""
     from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
     from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
-    m = _blade_block()
-    s = build_system(m)
-    assert s.blade is not None
     sol = TLEDSolver(s, 100)
-    u_prev = u = np.zeros(m.nodes.shape)
+    u_prev = u = np.zeros(s.X.shape)
     lam, normals = np.zeros(len(s.knode)), s.kn0.copy()
     held = 0
     for n in range(60):
@@ -143,6 +140,16 @@ def test_steps_against_a_moving_blade_match_the_reference(taichi_f64):
         sol.step(0.95, 0.5 * s.dt**2, ramp)
         u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp, lam, normals, n)[0]
         held = max(held, int((reference.blade_gaps(s, reference.contact_positions(s, u), ramp)[0] > -1e-9).sum()))
+    return sol, u, held
+
+
+def test_steps_against_a_moving_blade_match_the_reference(taichi_f64):
+    """Sixty steps of a blade pushed into a block, kernel against NumPy: the points it presses take its gap and
+    its normals (the larger of the skull's and the blade's), the blade moving with the load ramp."""
+    m = _blade_block()
+    s = build_system(m)
+    assert s.blade is not None
+    sol, u, held = _blade_steps(s)
     assert held >= 4 and m.node_sf.interpolate(u)[:, 1].min() < -0.5  # the blade held points and pressed them in
     np.testing.assert_allclose(sol.displacement(), u, rtol=0, atol=1e-10 * np.abs(u).max())
 
@@ -153,8 +160,6 @@ def test_steps_against_a_blade_in_a_cut_match_the_reference(taichi_f64):
     back left behind."""
     from fuzzy_mtled.preprocessing.blade import make_blade
     from fuzzy_mtled.preprocessing.model import cut_discretisation, loading_on, with_loading
-    from fuzzy_mtled.taichi_kernels.relaxation import load_ramp
-    from fuzzy_mtled.taichi_kernels.solver import TLEDSolver
 
     loading = dict(face_loading({"shape": (20, 14, 0)}, {(1, 0): [0.0, 0.0]}), hold=True)
     m = block_model(shape=(20, 14, 0), loading=loading, cell_size=1.0)
@@ -165,15 +170,7 @@ def test_steps_against_a_blade_in_a_cut_match_the_reference(taichi_f64):
     m = with_loading(disc, replace(ld, contact=disc.surface & ~ld.loaded, blade=blade))
     s = build_system(m)
     assert set(np.unique(s.kside).tolist()) == {-1.0, 1.0}
-    sol = TLEDSolver(s, 100)
-    u_prev = u = np.zeros(m.nodes.shape)
-    lam, normals = np.zeros(len(s.knode)), s.kn0.copy()
-    held = 0
-    for n in range(60):
-        ramp = load_ramp(n, 40)
-        sol.step(0.95, 0.5 * s.dt**2, ramp)
-        u_prev, u = u, reference.relaxation_step(s, u_prev, u, 0.95, 0.5 * s.dt**2, ramp, lam, normals, n)[0]
-        held = max(held, int((reference.blade_gaps(s, reference.contact_positions(s, u), ramp)[0] > -1e-9).sum()))
+    sol, u, held = _blade_steps(s)
     front = (m.nodes[:, 0] > 21.0) & (m.nodes[:, 0] < 22.0) & (m.nodes[:, 1] > top - 8.0)
     assert held >= 4 and m.node_sf.interpolate(u)[front, 0].mean() > 0.5  # the blade held the front face and pushed it
     np.testing.assert_allclose(sol.displacement(), u, rtol=0, atol=1e-10 * np.abs(u).max())
