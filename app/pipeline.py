@@ -201,7 +201,6 @@ def retraction_blade(spec: dict, prepared: Prepared, brain: np.ndarray, where: s
                        where=f"{where}: retraction", cut=spec.get("cut", False))
     x = image.origin + np.argwhere(brain) * image.spacing
     tol = 0.5 * float(np.min(image.spacing))
-    inside = blade.distance(x, 0.0)[0] < -tol
     if blade.cut:  # the cut must pass through the brain's voxels
         fx, _ = blade.slit().faces(tol)
         idx = np.floor((fx - image.origin) / image.spacing + 0.5).astype(np.int64)
@@ -210,6 +209,7 @@ def retraction_blade(spec: dict, prepared: Prepared, brain: np.ndarray, where: s
             raise InputError(f"{where}: retraction: cut = true, but the blade does not start in the brain: move its centre "
                              "into the brain, or leave the cut out")
         return blade
+    inside = blade.distance(x, 0.0)[0] < -tol
     if inside.any():
         raise InputError(f"{where}: retraction: the blade starts inside the brain ({int(inside.sum())} voxels, e.g. at "
                          f"{np.round(x[np.flatnonzero(inside)[0]], 2).tolist()} mm): start it in a cavity or outside the brain")

@@ -6,7 +6,7 @@ so its outline is smooth (C1) and its faces are flat. Its signed distance is the
 radius, which the solver's contact and the FE reference's penalty both use. Units: mm.
 
 A blade may start in a cut (``Blade.cut``): the brain is divided along the plate's outline in its mid-plane (a
-:class:`Cut`, opaque to the visibility criterion), and the blade's thickness is taken up by the cut: the tissue on
+:class:`Cut`: no support reaches through it, mls.diffracted), and the blade's thickness is taken up by the cut: the tissue on
 each side of the mid-plane meets the blade's face on its own side, which starts on the mid-plane (``side`` in
 :meth:`Blade.distance`). The blade then opens the cut as it moves; the tissue is not pushed apart by inserting it.
 """
@@ -83,8 +83,8 @@ class Blade:
 @dataclass(frozen=True)
 class Cut:
     """A flat cut through the brain: the rectangle (3D; a segment in 2D) of half-extents ``half`` about ``centre``
-    in the plane normal to ``frame[0]``. Tissue on its two sides is separated where it lies: no segment through it
-    is visible (the visibility criterion, mls.visible), so no support reaches across it. Units: mm."""
+    in the plane normal to ``frame[0]``. Tissue on its two sides is separated where it lies: a node's weight sees a
+    point across it only around its edge (the diffraction criterion, mls.diffracted). Units: mm."""
 
     centre: np.ndarray  # (d,) float64 mm
     frame: np.ndarray  # (d, d) float64, rows: the plane's normal, then its in-plane axes; orthonormal

@@ -27,8 +27,8 @@ class Domain:
     sdf_origin: np.ndarray  # (d,) float64 mm, centre of sdf voxel 0 (= origin - PAD * spacing)
     skull: np.ndarray  # same grid as sdf, float64 mm: the rigid skull's signed distance (the initial surface)
     surface: Surface  # the smooth brain surface and its boundary quadrature
-    # cuts through the brain (preprocessing.blade.Cut: a retraction's blade that starts in one), opaque to the
-    # visibility criterion; the signed distance does not see them
+    # cuts through the brain (preprocessing.blade.Cut: a retraction's blade that starts in one), seen around by the
+    # MLS supports (mls.diffracted); the signed distance does not see them
     cuts: tuple = ()
 
     @property

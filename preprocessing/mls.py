@@ -145,11 +145,9 @@ def diffracted(domain, x: np.ndarray, xj: np.ndarray) -> tuple[np.ndarray, np.nd
         k = np.flatnonzero(cut.crosses(x, xj))
         if not len(k):
             continue
-        _, c = cut.around(x[k], xj[k])
-        s1 = np.linalg.norm(xj[k] - c, axis=1)
+        path, c = cut.around(x[k], xj[k])  # s1 + s2, and c
         s2v = x[k] - c
         s2 = np.linalg.norm(s2v, axis=1)
-        path = s1 + s2
         dk = path**lam / s0[k] ** (lam - 1)
         g = (lam * path ** (lam - 1) / s0[k] ** (lam - 1))[:, None] * s2v / np.maximum(s2, 1e-300)[:, None] \
             - ((lam - 1) * path**lam / s0[k] ** lam)[:, None] * grad[k]

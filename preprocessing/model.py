@@ -524,7 +524,7 @@ class Discretisation:
 # own side, so each sees the nodes on its side only (Cut.side puts a point on the plane behind it)
 CUT_FACE_OFFSET = 1e-6
 # the cut's faces are integrated on cells of this size [times the smallest voxel spacing]: contact points as dense as
-# the outer surface's (a voxel apart, the blade's edge pushed the face through between them)
+# the outer surface's (a voxel apart, the blade's edge pushes the face through between them)
 CUT_FACE_CELL = 0.5
 # the faces' nodes lie this far apart [times the local node spacing], as the outer surface's (nodes.build_node_cloud)
 CUT_NODE_SPACING = 0.75
