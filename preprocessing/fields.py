@@ -59,11 +59,20 @@ def displacement_field(model, nodal: np.ndarray, voxels: VoxelInterpolant | None
     return field
 
 
-def pullback_field(spacing: np.ndarray, field: np.ndarray, iterations: int = 20) -> np.ndarray:
+# voxels: a voxel's pull-back is converged when its fixed-point iteration moves it by less than this
+PULLBACK_TOL = 1e-4
+
+
+def pullback_field(spacing: np.ndarray, field: np.ndarray, iterations: int = 20, tol: float = PULLBACK_TOL) -> np.ndarray:
     """(*shape, d) mm: for every voxel centre x of the deformed configuration, X - x, where X is the reference
     point that the deformation X -> X + u(X) takes to x (the fixed point X = x - u(X), iterated, trilinear
     sampling of u, extended outside the mask by its nearest inside value). ``field`` (*shape, d) mm: u at the
-    voxel centres, NaN outside the mask. Exact for translations."""
+    voxel centres, NaN outside the mask. Exact for translations.
+
+    Each voxel's iteration is its own (X depends on x alone), so a voxel stops once an iteration moves it by less
+    than ``tol`` voxels, and the others go on, up to ``iterations``: most of an update's voxels do not move, or
+    converge in a few iterations, and outside the mask, where the craniotomy draws the surface in, the extended
+    field need not make a contraction."""
     d = field.shape[-1]
     shape = field.shape[:-1]
     u = np.array(field, dtype=np.float64)
@@ -71,13 +80,18 @@ def pullback_field(spacing: np.ndarray, field: np.ndarray, iterations: int = 20)
     if not inside.all():
         _, idx = ndimage.distance_transform_edt(~inside, return_indices=True)
         u = u[tuple(idx)]
-    grid = np.indices(shape).astype(np.float64)  # voxel coordinates of x
+    grid = np.indices(shape).astype(np.float64).reshape(d, -1)  # voxel coordinates of x
     comps = [u[..., a] / spacing[a] for a in range(d)]  # displacement in voxel units
     X = grid.copy()
+    active = np.arange(grid.shape[1])
     for _ in range(iterations):
-        uX = np.stack([ndimage.map_coordinates(c, X.reshape(d, -1), order=1, mode="nearest").reshape(shape) for c in comps])
-        X = grid - uX
-    return np.stack([(X[a] - grid[a]) * spacing[a] for a in range(d)], axis=-1)
+        new = grid[:, active] - np.stack([ndimage.map_coordinates(c, X[:, active], order=1, mode="nearest") for c in comps])
+        moved = np.abs(new - X[:, active]).max(axis=0)
+        X[:, active] = new
+        active = active[moved >= tol]
+        if not len(active):
+            break
+    return np.stack([(X[a] - grid[a]).reshape(shape) * spacing[a] for a in range(d)], axis=-1)
 
 
 def warp_image(image: np.ndarray, spacing: np.ndarray, field: np.ndarray, iterations: int = 20,

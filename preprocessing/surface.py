@@ -190,7 +190,9 @@ def distance_to_surface(surface: Surface, x: np.ndarray, spacing) -> np.ndarray:
     centroid (off by at most half an element, a voxel or less, where no contact point ever goes)."""
     x = np.atleast_2d(x)
     tree = cKDTree(surface.points)
-    d0, _ = tree.query(x, k=1)
+    # every core: a grid point far outside the brain searches many leaves (the 3D demo's 1.3 M grid points: 15.8 s on
+    # one core of this 2-core VM, 9.1 s on both); the result does not depend on the number of workers
+    d0, _ = tree.query(x, k=1, workers=-1)
     band = np.flatnonzero(d0 < EXACT_BAND * float(np.max(spacing)))
     out = d0.copy()
     if len(band):
