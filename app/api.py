@@ -132,6 +132,21 @@ class OpenCase:
         self.last: Result | None = None
         self._voxel_cache = {}  # id(discretisation) -> (discretisation, its VoxelInterpolant): _voxels
         self._equilibria = {}  # stage name -> its StageResult in the last solve of the case's own stages
+        self._compiled = None  # (Model, System) of the first stage, its solver's kernels run once: compile()
+
+    def compile(self) -> None:
+        """Build the first stage's System and solver and run each of the solver's kernels once (compiled, or loaded
+        from Taichi's offline cache): the first solve, and an update of the same layout (a new craniotomy depth, the
+        same surface points moved), then compile nothing. :func:`open_case` calls it."""
+        from fuzzy_mtled.taichi_kernels.system import build_system
+
+        from .run import solver_for
+
+        settings = solve_settings(self.case["solver"])
+        model = self.prepared.model
+        system = build_system(model, colour_contact=settings.colour_contact)
+        solver_for(system, settings.max_steps, settings.precision).warm_up()
+        self._compiled = (model, system)
 
     @property
     def image(self) -> Image:
@@ -192,7 +207,8 @@ class OpenCase:
                 _check_blade_start(m, u0, name)
             if on_stage is not None:
                 on_stage(k, name, m, sum(st.run.steps for st in done))
-            run = relax_model(m, case["solver"], report, u0, name if staged else None)
+            system = self._compiled[1] if self._compiled is not None and self._compiled[0] is m else None
+            run = relax_model(m, case["solver"], report, u0, name if staged else None, system)
             done.append(self._result(name, m, run, removed))
             if table is None and case is self.case:  # the case's own stages: their equilibria, for a moved blade
                 self._equilibria[name] = done[-1]
@@ -322,14 +338,14 @@ def _transferred(before: StageResult, model: Model) -> np.ndarray:
     return transfer_state(before.model, before.run.nodal, model)
 
 
-def relax_model(model: Model, sol_cfg: dict, report=None, u0=None, name=None) -> Solution:
+def relax_model(model: Model, sol_cfg: dict, report=None, u0=None, name=None, system=None) -> Solution:
     """One solve of ``model`` (from nodal parameters ``u0``, or rest; relax.solve) with the case's ``[solver]``
     values, on the last solver where its layout fits (no compilation) or a new one. A failure of a named stage
     says which."""
     from .run import solver_for
 
     try:
-        return solve(model, solve_settings(sol_cfg), u0=u0, progress=report, solver_for=solver_for)
+        return solve(model, solve_settings(sol_cfg), u0=u0, progress=report, solver_for=solver_for, system=system)
     except SolveFailed as exc:
         if name is not None:
             raise SolveFailed(f"stage {name!r}: {exc}", exc.result) from None
@@ -344,8 +360,8 @@ def demo_case(three_d: bool = False, stages: bool = False) -> str:
 
 
 def open_case(path: str, overrides=(), memberships: np.ndarray | None = None, threads: int | None = None) -> OpenCase:
-    """Read and prepare the case file ``path`` (``overrides``: ``section.key=value`` strings, as ``--set``) and start
-    Taichi: everything before the first solve. ``memberships`` (C, *image shape) replaces the fuzzy classification.
+    """Read and prepare the case file ``path`` (``overrides``: ``section.key=value`` strings, as ``--set``), start
+    Taichi and compile the first stage's solver (:meth:`OpenCase.compile`): everything before the first solve. ``memberships`` (C, *image shape) replaces the fuzzy classification.
     Raises InputError naming what is wrong."""
     case, text = load_case(path, overrides)
     return prepared_case(case, text, memberships, threads)
@@ -358,4 +374,6 @@ def prepared_case(case: dict, case_text: str, memberships=None, threads=None) ->
     prepared = prepare(case, memberships)  # all input validation happens here, before Taichi starts
     stages = prepare_stages(case, prepared)
     init_taichi(case["solver"]["arch"], case["solver"]["precision"], threads=threads)
-    return OpenCase(case, case_text, prepared, stages)
+    opened = OpenCase(case, case_text, prepared, stages)
+    opened.compile()
+    return opened

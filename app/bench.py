@@ -125,11 +125,7 @@ def bench_case(name: str, case: dict, numpy_repeats: int = 3, case_text: str = "
     preprocess_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     solver = solver_for(system, sol["max_steps"], sol["precision"])  # the pool's: the warm update reuses it
-    solver.step(0.99, 0.5 * system.dt**2, 0.0)  # first launches: compile (or load from the offline cache) every
-    solver.rayleigh_sums()  # kernel the loop calls, the copies out (to_numpy) included: ~0.5 s of the demo's
-    solver.history(0, 1)  # solve when left to the first relaxation
-    solver.failure()
-    solver.displacement()
+    solver.warm_up()  # compile (or load from the offline cache) every kernel the loop calls, as open_case does
     _sync()
     first_s = time.perf_counter() - t1
     # step_s: the median over the solve's own steps, each synchronised (a few microseconds each, on the CPU a

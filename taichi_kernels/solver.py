@@ -61,6 +61,17 @@ class TLEDSolver(Storage, ForcePass, Constraints):
         self._allocate(system, plan)
         self._upload(system, plan)
 
+    def warm_up(self):
+        """Run each kernel and copy out that the relaxation loop calls once (compiling it, or loading it from Taichi's
+        offline cache), then :meth:`reset`: a solve that follows compiles nothing."""
+        self.step(0.99, 0.5 * self.sys.dt**2, 0.0)
+        self.rayleigh_sums()
+        self.history(0, 1)
+        self.failure()
+        self.displacement()
+        self.forces_at(np.zeros((self.sys.n_nodes, self.sys.dim)))  # the Lanczos estimate's force pass
+        self.reset()
+
     def reset(self, u0: np.ndarray | None = None):
         """Zero state (or start from u0 (N, d) mm), zero history."""
         self.u.fill(0)

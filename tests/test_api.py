@@ -36,14 +36,21 @@ def test_the_documented_example_runs_and_saves_the_outputs_of_a_run(tmp_path, mo
 def test_a_warm_solve_equals_a_solve_from_rest_and_takes_fewer_steps(taichi_f64):
     """The demo's craniotomy 10 % deeper (the same loaded nodes: the kernels of the first solve), from the first
     solve's equilibrium and from rest, both to 0.001 mm: the same answer within 0.005 mm, the warm one in fewer
-    steps (measured 0.00008 mm; 650 against 725 steps; at the default tolerance 375 against 600, 0.012 mm apart)."""
-    from fuzzy_mtled.app.api import demo_case, open_case
+    steps (measured 0.00008 mm; 650 against 725 steps; at the default tolerance 375 against 600, 0.012 mm apart).
+    open_case compiled the solver that all three solves run on, and its warm-up left nothing behind: the first solve
+    is bitwise a solve on a System built afresh."""
+    from fuzzy_mtled.app import run
+    from fuzzy_mtled.app.api import demo_case, open_case, relax_model
 
     m = open_case(demo_case(), ["solver.tolerance=0.001"])
+    compiled = run._POOL["solver"]
+    assert compiled.step_index == 0 and not compiled.hist.to_numpy().any()
     first = m.solve()
+    np.testing.assert_array_equal(first.last.run.nodal, relax_model(m.prepared.model, m.case["solver"]).nodal)
     deeper = dict(m.case["loading"], depth=1.1 * m.case["loading"]["depth"])
     warm = m.solve(loading=deeper)
     cold = m.solve(loading=deeper, from_rest=True)
+    assert run._POOL["solver"] is compiled
     assert warm.converged and cold.converged and warm.steps < cold.steps
     assert np.abs(warm.node_displacement - cold.node_displacement).max() <= 0.005
     assert np.linalg.norm(warm.node_displacement, axis=1).max() > 1.05 * np.linalg.norm(first.node_displacement, axis=1).max()
