@@ -218,12 +218,13 @@ class _Factor:
         return self.lu.solve(b[self.order])[self.inverse]
 
 
-def _offsets(X, ops, G, g, side):
+def _offsets(X, ops, G, g, side, polish: bool = True):
     """The offsets h (V,) mm that minimise the energy c + L h |-> (c + L h)^T K (c + L h) subject to side (G h - g) <= 0.
 
-    ADMM on the constraint rows (one factorisation; Boyd et al. 2011, with over-relaxation) finds the active set to
-    within a few constraints; semismooth Newton on a quadratic penalty of the violations then makes it exact, each
-    step's length by exact line search on that convex piecewise-quadratic objective."""
+    ADMM on the constraint rows (one factorisation; Boyd et al. 2011, with over-relaxation), at most ADMM_STEPS
+    iterations, approaches the active set; with ``polish``, semismooth Newton on a quadratic penalty of the violations
+    (at most POLISH steps, each step's length by exact line search on that convex piecewise-quadratic objective)
+    pushes the violated constraints back. Neither runs to convergence on the demos' surfaces (docs/solver.md)."""
     V = len(X)
     K, M = ops.stiffness, ops.mass
     L, c = _curvature_operator(X, ops)
@@ -255,7 +256,7 @@ def _offsets(X, ops, G, g, side):
             break
     w = PENALTY * scale
     v = SG @ h - sg
-    for _ in range(POLISH):
+    for _ in range(POLISH if polish else 0):
         active = v > 0
         Ga = SG[active]
         step = _Factor((B + w * (Ga.T @ Ga)).tocsr(), order).solve(q + w * (Ga.T @ sg[active])) - h
@@ -291,12 +292,13 @@ def _exact_step(H, dH, K, m, h, dh, v, dv, w, t_max: float = 2.0) -> float:
 def fair(X: np.ndarray, S: np.ndarray, points: np.ndarray, side: np.ndarray, outer: int = OUTER) -> np.ndarray:
     """(V, d) mm: the vertices X (V, d) mm of the surface S (S, d) int (oriented: normals outward) moved along their
     normals to the surface of least curvature variation that keeps ``points`` (n, d) mm on their ``side`` (+1 outside,
-    -1 inside), :func:`corridor`'s voxel centres."""
+    -1 inside), :func:`corridor`'s voxel centres. Only the last linearisation is polished: an earlier one places the
+    next one's operators, and its polish moved the 3D demo's surface by 0.006 mm at most for four factorisations."""
     X = np.asarray(X, np.float64).copy()
-    for _ in range(outer):
+    for k in range(outer):
         ops = surface_operators(X, S)
         G, g = _constraint_rows(points, X, S, ops)
-        X += _offsets(X, ops, G, g, side)[:, None] * ops.vertex_normals
+        X += _offsets(X, ops, G, g, side, polish=k == outer - 1)[:, None] * ops.vertex_normals
     return X
 
 
