@@ -42,7 +42,7 @@ def _summary(s, out, case=None):
     print(
         f"nodes {s.nodes}, integration points {s.integration_points}, steps {s.steps}, "
         f"converged {s.converged}, peak displacement {s.peak_displacement_mm:.3f} mm, "
-        f"wall time {s.wall_s:.2f} s (preprocessing {s.preprocess_s:.2f} s, solve {s.solve_s:.2f} s)"
+        f"wall time {s.wall_s:.2f} s (preprocessing and compiling {s.preprocess_s:.2f} s, solve {s.solve_s:.2f} s)"
     )
     if out:
         from .run import OUTPUTS, outputs_of

@@ -34,7 +34,7 @@ class RunSummary:
     converged: bool
     peak_displacement_mm: float
     mean_displacement_mm: float
-    preprocess_s: float
+    preprocess_s: float  # s, the image to a model with its solver compiled (api.prepared_case)
     solve_s: float
     wall_s: float
     node_displacement: np.ndarray  # (N, d) mm, approximated
