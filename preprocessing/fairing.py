@@ -84,11 +84,19 @@ def surface_operators(X: np.ndarray, S: np.ndarray) -> SurfaceOperators:
     R = sparse.csr_matrix(((np.sqrt(measure)[:, None, None] * grads).ravel(),
                            (np.repeat(rows[:, :, None], k, axis=2).ravel(), np.repeat(S[:, None, :], d, axis=1).ravel())),
                           shape=(len(S) * d, V))
-    vn = np.zeros((V, d))
-    for i in range(k):
+    return SurfaceOperators(stiffness=K, mass=M, gradient=R, vertex_normals=vertex_normals(X, S, normals, measure),
+                            element_normals=normals)
+
+
+def vertex_normals(X: np.ndarray, S: np.ndarray, normals: np.ndarray | None = None, measure: np.ndarray | None = None) -> np.ndarray:
+    """(V, d) unit: the measure-weighted mean of the element normals at each vertex of the surface S on X (V, d) mm;
+    ``normals``, ``measure``: :func:`element_measures` of it, when already computed."""
+    if normals is None:
+        normals, measure = element_measures(X, S)
+    vn = np.zeros(X.shape)
+    for i in range(S.shape[1]):
         np.add.at(vn, S[:, i], normals * measure[:, None])
-    vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
-    return SurfaceOperators(stiffness=K, mass=M, gradient=R, vertex_normals=vn, element_normals=normals)
+    return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
 
 
 def _segment_bary(x, a, b):
@@ -316,7 +324,7 @@ def relax(X: np.ndarray, S: np.ndarray, level, iterations: int = 10) -> np.ndarr
     deg = np.asarray(A.sum(axis=1)).ravel()
     X = np.asarray(X, np.float64).copy()
     for _ in range(iterations):
-        n = surface_operators(X, S).vertex_normals
+        n = vertex_normals(X, S)
         dx = (A @ X) / deg[:, None] - X
         X += 0.5 * (dx - np.einsum("vd,vd->v", dx, n)[:, None] * n)
         for _ in range(2):
