@@ -132,7 +132,7 @@ class OpenCase:
         self.last: Result | None = None
         self._voxel_cache = {}  # id(discretisation) -> (discretisation, its VoxelInterpolant): _voxels
         self._equilibria = {}  # stage name -> its StageResult in the last solve of the case's own stages
-        self._compiled = None  # (Model, System) of the first stage, its solver's kernels run once: compile()
+        self._compiled = None  # (Model, System) of the first stage whose solver compile() warmed, until a solve takes it
 
     def compile(self) -> None:
         """Build the first stage's System and solver and run each of the solver's kernels once (compiled, or loaded
@@ -207,7 +207,9 @@ class OpenCase:
                 _check_blade_start(m, u0, name)
             if on_stage is not None:
                 on_stage(k, name, m, sum(st.run.steps for st in done))
-            system = self._compiled[1] if self._compiled is not None and self._compiled[0] is m else None
+            system = None
+            if self._compiled is not None and self._compiled[0] is m:  # once: a System is large (the 3D demo's 0.3 GB)
+                system, self._compiled = self._compiled[1], None
             run = relax_model(m, case["solver"], report, u0, name if staged else None, system)
             done.append(self._result(name, m, run, removed))
             if table is None and case is self.case:  # the case's own stages: their equilibria, for a moved blade
@@ -361,8 +363,8 @@ def demo_case(three_d: bool = False, stages: bool = False) -> str:
 
 def open_case(path: str, overrides=(), memberships: np.ndarray | None = None, threads: int | None = None) -> OpenCase:
     """Read and prepare the case file ``path`` (``overrides``: ``section.key=value`` strings, as ``--set``), start
-    Taichi and compile the first stage's solver (:meth:`OpenCase.compile`): everything before the first solve. ``memberships`` (C, *image shape) replaces the fuzzy classification.
-    Raises InputError naming what is wrong."""
+    Taichi and compile the first stage's solver (:meth:`OpenCase.compile`): everything before the first solve.
+    ``memberships`` (C, *image shape) replaces the fuzzy classification. Raises InputError naming what is wrong."""
     case, text = load_case(path, overrides)
     return prepared_case(case, text, memberships, threads)
 
